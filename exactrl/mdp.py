@@ -1,0 +1,281 @@
+r"""The tabular MDP every solver in exactrl trusts.
+
+A finite discounted MDP is a tuple :math:`(\mathcal S, \mathcal A, P, r, \gamma, \nu_0)`. exactrl
+stores the transition kernel as one sparse matrix of shape ``(S*A, S)`` whose row ``s*A + a`` is
+:math:`P(\cdot \mid s, a)` (C order, state major), so that the Bellman backup of a value vector is
+one sparse product:
+
+.. math::
+
+    Q(s, a) = r(s, a) + \gamma \sum_{s'} P(s' \mid s, a) V(s')
+    \quad\Longleftrightarrow\quad
+    Q = r + \gamma\, (P V).\mathrm{reshape}(S, A).
+
+Conventions (``DESIGN.md``): terminal states are a single absorbing, zero-reward state at the last
+index; policies are ``(S, A)`` row-stochastic arrays; occupancy measures are normalized,
+:math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t 1\{s_t=s, a_t=a\}]`. γ = 1 is a valid MDP; only
+solvers with an average-reward form accept it (:data:`AVERAGE_REWARD_ALGORITHMS`).
+
+The container is validated once, in ``__post_init__``; its arrays are read-only afterwards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.sparse as sp
+
+from exactrl.errors import InvalidMDPError, UnsupportedDiscountError
+
+__all__ = [
+    "AVERAGE_REWARD_ALGORITHMS",
+    "PROBABILITY_ATOL",
+    "TabularMDP",
+    "require_discounted",
+]
+
+#: How far a row of P, or ν0, may be from summing to one (the rule of ``TabularMDP``).
+PROBABILITY_ATOL = 1e-9
+
+#: Algorithms that implement an average-reward form and so accept γ = 1.
+AVERAGE_REWARD_ALGORITHMS: tuple[str, ...] = ("lp",)
+
+
+def require_discounted(gamma: float, algorithm: str) -> None:
+    """Raise :class:`UnsupportedDiscountError` unless ``gamma < 1``.
+
+    The message names the algorithms that accept γ = 1, so a user knows where to go.
+    """
+    if gamma >= 1.0:
+        accepted = ", ".join(AVERAGE_REWARD_ALGORITHMS)
+        raise UnsupportedDiscountError(
+            f"{algorithm} needs gamma < 1, got gamma = {gamma:g}; it has no average-reward form. "
+            f"Use one that does ({accepted}) or pass a discount below 1 (e.g. --gamma 0.99)"
+        )
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+def _as_csr(name: str, value, num_states: int | None) -> sp.csr_matrix:
+    """Cast ``value`` (dense (S, A, S), dense (S*A, S) or sparse) to a canonical float64 CSR."""
+    if sp.issparse(value):
+        matrix = sp.csr_matrix(value, dtype=np.float64, copy=True)
+    else:
+        dense = np.asarray(value, dtype=np.float64)
+        if dense.ndim == 3:
+            S, A, T = dense.shape
+            if S != T:
+                raise InvalidMDPError(
+                    f"{name} as a dense array must have shape (S, A, S); got {dense.shape}"
+                )
+            dense = dense.reshape(S * A, T)
+        elif dense.ndim != 2:
+            raise InvalidMDPError(
+                f"{name} must be an array of shape (S, A, S) or a sparse matrix of shape (S*A, S); "
+                f"got an array with shape {dense.shape}"
+            )
+        matrix = sp.csr_matrix(dense)
+    if matrix.ndim != 2:
+        raise InvalidMDPError(f"{name} must be 2-D as a sparse matrix; got {matrix.ndim} dims")
+    if num_states is not None and matrix.shape[1] != num_states:
+        raise InvalidMDPError(
+            f"{name} must have S = {num_states} columns; got shape {matrix.shape}"
+        )
+    matrix.sum_duplicates()
+    matrix.sort_indices()
+    return matrix
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TabularMDP:
+    r"""A finite MDP with sparse transitions, validated once.
+
+    Parameters
+    ----------
+    P : array_like or scipy.sparse matrix
+        Transition kernel, dense ``(S, A, S)`` or sparse/dense ``(S*A, S)`` with row ``s*A + a``
+        equal to :math:`P(\cdot \mid s, a)`. Stored as a float64 CSR matrix of shape ``(S*A, S)``.
+    r : array_like, shape (S, A), optional
+        Expected reward :math:`r(s, a)`. Required unless ``R`` is given.
+    gamma : float
+        Discount factor in [0, 1]; 1 is valid but only average-reward solvers accept it.
+    nu0 : array_like, shape (S,), optional
+        Initial state distribution; uniform if omitted.
+    R : array_like or sparse, optional
+        Reward depending on the next state, ``R[s, a, s']`` (same shapes as ``P``), kept for
+        sampling. If given, ``r(s, a) = \sum_{s'} P(s' \mid s, a) R(s, a, s')``; if ``r`` is given
+        too, the two must agree.
+    name : str
+        A label used in printed output.
+
+    Raises
+    ------
+    InvalidMDPError
+        Naming the rule, the first offending entry and its value.
+
+    Examples
+    --------
+    A two-state chain: action 0 stays, action 1 moves to the other state and pays 1.
+
+    >>> import numpy as np
+    >>> P = np.zeros((2, 2, 2))
+    >>> P[0, 0, 0] = P[1, 0, 1] = P[0, 1, 1] = P[1, 1, 0] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[0.0, 1.0], [0.0, 1.0]], gamma=0.9, nu0=[1.0, 0.0])
+    >>> mdp.num_states, mdp.num_actions, mdp.P.shape
+    (2, 2, (4, 2))
+    >>> TabularMDP(P=P, r=[[0.0, 1.0], [0.0, 1.0]], gamma=1.5)
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidMDPError: gamma must lie in [0, 1]; got gamma = 1.5
+    """
+
+    P: sp.csr_matrix
+    r: np.ndarray | None = None
+    gamma: float = 0.99
+    nu0: np.ndarray | None = None
+    R: sp.csr_matrix | None = None
+    name: str = "mdp"
+
+    def __post_init__(self) -> None:
+        P = _as_csr("P", self.P, None)
+        SA, S = P.shape
+        if S == 0:
+            raise InvalidMDPError("an MDP needs at least one state; got P with 0 columns")
+        if SA % S != 0 or SA == 0:
+            raise InvalidMDPError(
+                f"P must have S*A rows for S = {S} states (its columns); got {SA} rows, "
+                f"which is not a positive multiple of {S}"
+            )
+        A = SA // S
+        self._check_probabilities(P, A)
+
+        R = None
+        if self.R is not None:
+            R = _as_csr("R", self.R, S)
+            if R.shape != P.shape:
+                raise InvalidMDPError(f"R must have the shape of P, {P.shape}; got {R.shape}")
+            if not np.all(np.isfinite(R.data)):
+                bad = int(np.flatnonzero(~np.isfinite(R.data))[0])
+                row = int(np.searchsorted(R.indptr, bad, side="right") - 1)
+                raise InvalidMDPError(
+                    f"R must be finite: violated for (s, a) = {divmod(row, A)}, "
+                    f"s' = {int(R.indices[bad])}, value = {R.data[bad]}"
+                )
+            r_from_R = np.asarray(P.multiply(R).sum(axis=1)).reshape(S, A)
+
+        if self.r is None:
+            if R is None:
+                raise InvalidMDPError("give the reward as r (S, A) or as R (S, A, S); got neither")
+            r = r_from_R
+        else:
+            r = np.array(self.r, dtype=np.float64)
+            if r.shape != (S, A):
+                raise InvalidMDPError(
+                    f"r must have shape (S, A) = ({S}, {A}) to match P; got {r.shape}"
+                )
+            if not np.all(np.isfinite(r)):
+                s, a = np.argwhere(~np.isfinite(r))[0]
+                raise InvalidMDPError(
+                    f"r must be finite: violated for (s, a) = ({s}, {a}), value = {r[s, a]}"
+                )
+            if R is not None and not np.allclose(r, r_from_R, rtol=1e-9, atol=1e-9):
+                s, a = np.unravel_index(np.argmax(np.abs(r - r_from_R)), r.shape)
+                raise InvalidMDPError(
+                    "r must equal sum_s' P R when both are given: violated for "
+                    f"(s, a) = ({s}, {a}), r = {r[s, a]}, sum_s' P R = {r_from_R[s, a]}"
+                )
+
+        gamma = self.gamma
+        if isinstance(gamma, bool) or not isinstance(gamma, int | float | np.floating | np.integer):
+            raise InvalidMDPError(f"gamma must be a number in [0, 1]; got {gamma!r}")
+        gamma = float(gamma)
+        if not 0.0 <= gamma <= 1.0:
+            raise InvalidMDPError(f"gamma must lie in [0, 1]; got gamma = {gamma:g}")
+
+        if self.nu0 is None:
+            nu0 = np.full(S, 1.0 / S)
+        else:
+            nu0 = np.array(self.nu0, dtype=np.float64)
+            if nu0.shape != (S,):
+                raise InvalidMDPError(f"nu0 must have shape (S,) = ({S},); got {nu0.shape}")
+            bad = np.flatnonzero(~(nu0 >= 0.0))  # catches NaN too
+            if bad.size:
+                raise InvalidMDPError(
+                    f"nu0 must be a distribution (nonnegative): violated for s = {bad[0]}, "
+                    f"value = {nu0[bad[0]]}"
+                )
+            total = nu0.sum()
+            if not abs(total - 1.0) <= PROBABILITY_ATOL:
+                raise InvalidMDPError(
+                    f"nu0 must be a distribution (sum to 1 within {PROBABILITY_ATOL:g}); "
+                    f"sum = {float(total)!r}"
+                )
+
+        for matrix in (P,) if R is None else (P, R):
+            for array in (matrix.data, matrix.indices, matrix.indptr):
+                _readonly(array)
+        object.__setattr__(self, "P", P)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "r", _readonly(r))
+        object.__setattr__(self, "gamma", gamma)
+        object.__setattr__(self, "nu0", _readonly(nu0))
+
+    @staticmethod
+    def _check_probabilities(P: sp.csr_matrix, A: int) -> None:
+        """Entries finite and nonnegative, every row summing to one within PROBABILITY_ATOL."""
+        bad = np.flatnonzero(~(P.data >= 0.0) | ~np.isfinite(P.data))
+        if bad.size:
+            k = int(bad[0])
+            row = int(np.searchsorted(P.indptr, k, side="right") - 1)
+            value = P.data[k]
+            raise InvalidMDPError(
+                f"P[s, a, :] must be nonnegative and finite: violated for (s, a) = "
+                f"{divmod(row, A)}, s' = {int(P.indices[k])}, value = {value}"
+            )
+        sums = np.asarray(P.sum(axis=1)).ravel()
+        off = np.flatnonzero(np.abs(sums - 1.0) > PROBABILITY_ATOL)
+        if off.size:
+            row = int(off[0])
+            raise InvalidMDPError(
+                f"P[s, a, :] must sum to 1 (within {PROBABILITY_ATOL:g}): violated for "
+                f"(s, a) = {divmod(row, A)}, sum = {float(sums[row])!r}"
+            )
+
+    @property
+    def num_states(self) -> int:
+        """S, the number of states."""
+        return self.P.shape[1]
+
+    @property
+    def num_actions(self) -> int:
+        """A, the number of actions (the same in every state)."""
+        return self.P.shape[0] // self.P.shape[1]
+
+    def dense_P(self) -> np.ndarray:
+        """The kernel as a dense ``(S, A, S)`` array (for small MDPs and tests)."""
+        S, A = self.num_states, self.num_actions
+        return self.P.toarray().reshape(S, A, S)
+
+    def backup(self, V: np.ndarray) -> np.ndarray:
+        r"""The Bellman backup :math:`Q = r + \gamma P V`, shape ``(S, A)``."""
+        return self.r + self.gamma * (self.P @ V).reshape(self.r.shape)
+
+    def replace(self, **changes) -> TabularMDP:
+        """A copy with some fields changed (e.g. ``mdp.replace(gamma=0.9)``), validated again."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if fields["R"] is not None and "P" in changes and "r" not in changes:
+            fields["r"] = None  # r follows from the new P and the kept R
+        fields.update(changes)
+        return TabularMDP(**fields)
+
+    def describe(self) -> str:
+        """One line: name, sizes, number of transitions, gamma."""
+        return (
+            f"{self.name}: S = {self.num_states}, A = {self.num_actions}, "
+            f"nnz(P) = {self.P.nnz}, gamma = {self.gamma:g}"
+        )
+
