@@ -267,9 +267,9 @@ class TabularMDP:
     def replace(self, **changes) -> TabularMDP:
         """A copy with some fields changed (e.g. ``mdp.replace(gamma=0.9)``), validated again."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if fields["R"] is not None and "P" in changes and "r" not in changes:
-            fields["r"] = None  # r follows from the new P and the kept R
         fields.update(changes)
+        if fields["R"] is not None and "r" not in changes and ({"P", "R"} & changes.keys()):
+            fields["r"] = None  # r follows from the new P and R
         return TabularMDP(**fields)
 
     def describe(self) -> str:

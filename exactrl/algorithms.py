@@ -1,0 +1,114 @@
+"""The registry of exact algorithms: what ``exactrl solve NAME`` and ``exactrl list`` know.
+
+Each entry names the function that implements it as ``"module:function"`` and is imported only when
+it runs, so ``import exactrl`` stays light (the LP lives in :mod:`lp_models`, which needs CVXPY) and
+the core never imports the packages built on top of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+from collections.abc import Callable
+
+from exactrl.errors import InvalidInputError
+from exactrl.mdp import AVERAGE_REWARD_ALGORITHMS
+
+__all__ = ["ALGORITHMS", "AlgorithmSpec", "Option", "get_algorithm"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """A keyword argument of an algorithm that the command line exposes as ``--NAME``."""
+
+    name: str
+    type: type
+    default: object
+    help: str
+
+    @property
+    def flag(self) -> str:
+        """The command-line spelling, e.g. ``--max-iter`` for ``max_iter``."""
+        return "--" + self.name.replace("_", "-")
+
+
+@dataclasses.dataclass(frozen=True)
+class AlgorithmSpec:
+    """One exact algorithm: its name, what it is, where it lives and which options it takes."""
+
+    name: str
+    summary: str
+    target: str
+    options: tuple[Option, ...]
+    progress: bool = False
+
+    @property
+    def average_reward(self) -> bool:
+        """Whether the algorithm accepts γ = 1 (has an average-reward form)."""
+        return self.name in AVERAGE_REWARD_ALGORITHMS
+
+    def load(self) -> Callable:
+        """Import and return the implementing function."""
+        module_name, function_name = self.target.split(":")
+        return getattr(importlib.import_module(module_name), function_name)
+
+
+_TOL = Option("tol", float, 1e-8, "certified bound on ||V - V*||_inf")
+_MAX_ITER = Option("max_iter", int, 100_000, "iteration limit (a SolverError beyond it)")
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    spec.name: spec
+    for spec in (
+        AlgorithmSpec(
+            "vi",
+            "value iteration with a certified stopping rule",
+            "exactrl.dp:value_iteration",
+            (_TOL, _MAX_ITER),
+            progress=True,
+        ),
+        AlgorithmSpec(
+            "pi",
+            "policy iteration: exact (Krylov) evaluation, strict-improvement switching",
+            "exactrl.dp:policy_iteration",
+            (_TOL, Option("max_iter", int, 10_000, "policy-improvement steps at most")),
+            progress=True,
+        ),
+        AlgorithmSpec(
+            "mpi",
+            "modified policy iteration (Gauss-Seidel, numba, on large MDPs)",
+            "exactrl.dp:modified_policy_iteration",
+            (
+                _TOL,
+                _MAX_ITER,
+                Option("backend", str, "auto", "auto, numpy or numba"),
+            ),
+            progress=True,
+        ),
+        AlgorithmSpec(
+            "lp",
+            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs; gamma = 1 allowed)",
+            "lp_models:solve_occupancy_lp",
+            (Option("solver", str, "CLARABEL", "any installed CVXPY solver"),),
+        ),
+    )
+}
+
+
+def get_algorithm(name: str) -> AlgorithmSpec:
+    """The registry entry for ``name``; an unknown name lists the valid ones with a close match.
+
+    >>> get_algorithm("lp").average_reward
+    True
+    >>> get_algorithm("vl")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: unknown algorithm 'vl'; did you mean 'vi'? Valid: lp, ...
+    """
+    try:
+        return ALGORITHMS[name]
+    except KeyError:
+        close = difflib.get_close_matches(name, ALGORITHMS, n=1, cutoff=0.5)
+        hint = f"; did you mean {close[0]!r}?" if close else ";"
+        valid = ", ".join(sorted(ALGORITHMS))
+        raise InvalidInputError(f"unknown algorithm {name!r}{hint} Valid: {valid}") from None

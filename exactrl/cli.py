@@ -1,0 +1,376 @@
+"""The ``exactrl`` command line (``DESIGN.md``, "Command line contract").
+
+::
+
+    exactrl solve ALGORITHM ENV [--gamma G] [--tol T] [--max-iter N] [--solver S] [--json]
+    exactrl list [--json]
+    exactrl export ENV out.npz [--gamma G]
+
+Errors are one line on stderr saying what is wrong and how to fix it; the exit status is 2 for bad
+input and 1 for a solver that failed. No traceback reaches the user unless ``EXACTRL_DEBUG=1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn, TextIO
+
+import numpy as np
+
+from exactrl import envs
+from exactrl.algorithms import ALGORITHMS, AlgorithmSpec, get_algorithm
+from exactrl.errors import ExactRLError, InvalidInputError, SolverError
+from exactrl.mdp import TabularMDP, require_discounted
+from exactrl.solution import Solution
+
+__all__ = ["main"]
+
+EXIT_OK, EXIT_SOLVER_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+#: Solves that run longer than this print a progress line on stderr.
+PROGRESS_AFTER_S = 2.0
+#: States shown in the readable table before it is cut (``--json`` has them all).
+TABLE_ROWS = 20
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors raised as InvalidInputError instead of usage + exit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise InvalidInputError(f"{message} (see '{self.prog} --help')")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _ArgumentParser(
+        prog="exactrl",
+        description="Exact answers for the objectives of (offline) reinforcement learning.",
+    )
+    commands = parser.add_subparsers(
+        dest="command", metavar="COMMAND", parser_class=_ArgumentParser
+    )
+    commands.required = True
+
+    solve = commands.add_parser(
+        "solve",
+        help="solve an MDP exactly and print the certified answer",
+        description=(
+            "Solve ENV with ALGORITHM and print V*, the policy, the objective, the certificate "
+            "and the time. Algorithms: "
+            + "; ".join(f"{s.name}: {s.summary}" for s in ALGORITHMS.values())
+            + ". The LP (CVXPY) is for small MDPs, up to about 10^4 state-action pairs; use pi "
+            "or mpi beyond that."
+        ),
+    )
+    solve.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(ALGORITHMS))
+    solve.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
+    solve.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
+    options: dict[str, Any] = {}
+    for spec in ALGORITHMS.values():
+        for option in spec.options:
+            options.setdefault(option.name, option)
+    for option in options.values():
+        users = [s.name for s in ALGORITHMS.values() if option in s.options]
+        solve.add_argument(
+            option.flag,
+            dest=option.name,
+            type=option.type,
+            default=None,
+            help=f"{option.help} (default {option.default}; for {', '.join(users)})",
+        )
+    solve.add_argument("--json", action="store_true", help="print one JSON object")
+    solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+
+    listing = commands.add_parser("list", help="list algorithms and environments")
+    listing.add_argument("--json", action="store_true", help="print one JSON object")
+
+    export = commands.add_parser("export", help="write an environment's MDP as .npz")
+    export.add_argument("env", metavar="ENV")
+    export.add_argument("path", metavar="OUT.npz")
+    export.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
+    return parser
+
+
+# --------------------------------------------------------------------------------------- progress
+
+
+class _Progress:
+    """Prints elapsed time (and the solver's last iteration/residual) once a solve passes 2 s."""
+
+    def __init__(self, label: str, stream: TextIO) -> None:
+        self.label = label
+        self.stream = stream
+        self.latest = ""
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._start = time.perf_counter()
+        self._printed = False
+
+    def update(self, iteration: int, residual: float) -> None:
+        self.latest = f", iteration {iteration}, residual {residual:.2e}"
+
+    def _run(self) -> None:
+        interval = 0.5 if self.stream.isatty() else 5.0
+        if self._done.wait(PROGRESS_AFTER_S):
+            return
+        while True:
+            elapsed = time.perf_counter() - self._start
+            line = f"exactrl: {self.label}: {elapsed:.0f} s{self.latest}"
+            end = "\r" if self.stream.isatty() else "\n"
+            self.stream.write(line.ljust(72) + end)
+            self.stream.flush()
+            self._printed = True
+            if self._done.wait(interval):
+                return
+
+    def __enter__(self) -> _Progress:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join()
+        if self._printed and self.stream.isatty():
+            self.stream.write(" " * 72 + "\r")
+            self.stream.flush()
+
+
+# ---------------------------------------------------------------------------------------- solving
+
+
+def _algorithm_kwargs(spec: AlgorithmSpec, args: argparse.Namespace) -> dict[str, Any]:
+    """The options the user set, checked against those the algorithm takes."""
+    accepted = {option.name for option in spec.options}
+    kwargs = {}
+    for name in {option.name for s in ALGORITHMS.values() for option in s.options}:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if name not in accepted:
+            flag = "--" + name.replace("_", "-")
+            takers = [s.name for s in ALGORITHMS.values() if name in {o.name for o in s.options}]
+            raise InvalidInputError(
+                f"{flag} does not apply to {spec.name}; it applies to: {', '.join(takers)}"
+            )
+        kwargs[name] = value
+    return kwargs
+
+
+def _policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
+    from exactrl import dp
+
+    return dp.policy_value(mdp, policy)
+
+
+def _to_json_value(value: Any) -> Any:
+    """numpy → JSON: arrays to lists, non-finite floats (unreachable, -inf) to null."""
+    if isinstance(value, np.ndarray):
+        return (
+            [_to_json_value(v) for v in value.tolist()]
+            if value.ndim
+            else _to_json_value(value.item())
+        )
+    if isinstance(value, list | tuple):
+        return [_to_json_value(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _to_json_value(v) for k, v in value.items()}
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def solution_record(
+    solution: Solution, mdp: TabularMDP, env: str, policy_value: float
+) -> dict[str, Any]:
+    """The JSON object of ``DESIGN.md``: the contract's keys first, then the algorithm's extras."""
+    record: dict[str, Any] = {
+        "algorithm": solution.algorithm,
+        "env": env,
+        "gamma": mdp.gamma,
+        "num_states": mdp.num_states,
+        "num_actions": mdp.num_actions,
+        "V": solution.V,
+        "Q": solution.Q,
+        "policy": solution.policy,
+        "objective": solution.objective,
+        "policy_value": policy_value,
+        "certificate": dict(solution.certificate),
+        "solver": solution.solver,
+        "status": solution.status,
+        "iterations": solution.iterations,
+        "time_s": solution.time_s,
+    }
+    for key, value in solution.extras.items():
+        record.setdefault(key, value)
+    return _to_json_value(record)
+
+
+def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: float) -> str:
+    gamma_note = " (average reward)" if mdp.gamma == 1.0 else ""
+    lines = [
+        f"{solution.algorithm} on {env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
+        f"gamma = {mdp.gamma:g}{gamma_note}",
+        f"  status       {solution.status} ({solution.solver}, {solution.iterations} iterations, "
+        f"{solution.time_s:.3f} s)",
+        f"  objective    {solution.objective:.10g}",
+        f"  policy value {policy_value:.10g}   (<nu0, V^pi> of the returned policy, exact)",
+        "  certificate  " + ", ".join(f"{k} = {v:.3g}" for k, v in solution.certificate.items()),
+        "",
+        f"  {'s':>6}  {'V(s)':>16}  policy",
+    ]
+    S = mdp.num_states
+    for s in range(min(S, TABLE_ROWS)):
+        row = solution.policy[s]
+        if np.max(row) == 1.0:
+            action = f"a = {int(np.argmax(row))}"
+        else:
+            action = "[" + ", ".join(f"{x:.3f}" for x in row) + "]"
+        lines.append(f"  {s:>6}  {solution.V[s]:>16.10g}  {action}")
+    if S > TABLE_ROWS:
+        lines.append(f"  ... {S - TABLE_ROWS} more states (--json prints them all)")
+    return "\n".join(lines)
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except OSError as error:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise InvalidInputError(f"cannot write {path!r}: {error.strerror}") from None
+
+
+def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    spec = get_algorithm(args.algorithm)
+    kwargs = _algorithm_kwargs(spec, args)
+    mdp = envs.make(args.env, gamma=args.gamma)
+    if not spec.average_reward:
+        require_discounted(mdp.gamma, spec.name)  # before any solver is imported or run
+    solver: Callable[..., Solution] = spec.load()
+    with _Progress(f"{spec.name} on {args.env} (S = {mdp.num_states})", stderr) as progress:
+        if spec.progress:
+            kwargs["progress"] = progress.update
+        solution = solver(mdp, **kwargs)
+        policy_value = _policy_value(mdp, solution.policy)
+    record = solution_record(solution, mdp, args.env, policy_value)
+    text = json.dumps(record)
+    if args.out:
+        _atomic_write_text(args.out, text + "\n")
+    if args.json:
+        stdout.write(text + "\n")
+    else:
+        stdout.write(_format_table(solution, mdp, args.env, policy_value) + "\n")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- list / export
+
+
+def _listing() -> dict[str, Any]:
+    algorithms = {
+        spec.name: {
+            "summary": spec.summary,
+            "average_reward": spec.average_reward,
+            "options": {o.name: {"default": o.default, "help": o.help} for o in spec.options},
+        }
+        for spec in ALGORITHMS.values()
+    }
+    environments = {
+        spec.name: {
+            "summary": spec.summary,
+            "parameters": {
+                p.name: {"type": p.type.__name__, "default": p.default, "help": p.help}
+                for p in spec.parameters
+            },
+        }
+        for spec in envs.ENVIRONMENTS.values()
+    }
+    return {"algorithms": algorithms, "environments": environments}
+
+
+def _list(args: argparse.Namespace, stdout: TextIO) -> int:
+    listing = _listing()
+    if args.json:
+        stdout.write(json.dumps(_to_json_value(listing)) + "\n")
+        return EXIT_OK
+    lines = ["Algorithms (exactrl solve ALGORITHM ENV):"]
+    for name, entry in listing["algorithms"].items():
+        gamma_one = "  [gamma = 1 allowed]" if entry["average_reward"] else ""
+        lines.append(f"  {name:<6} {entry['summary']}{gamma_one}")
+        for option, meta in entry["options"].items():
+            flag = "--" + option.replace("_", "-")
+            lines.append(f"         {flag} (default {meta['default']}): {meta['help']}")
+    lines += ["", "Environments (ENV = name[:key=value,...], gym:ID or PATH.npz):"]
+    for name, entry in listing["environments"].items():
+        lines.append(f"  {name:<10} {entry['summary']}")
+        for parameter, meta in entry["parameters"].items():
+            lines.append(
+                f"             {parameter}={meta['default']} ({meta['type']}): {meta['help']}"
+            )
+    lines.append("  gym:ID     a gymnasium toy-text env exposing P (e.g. gym:FrozenLake-v1)")
+    lines.append("  PATH.npz   an MDP file (r, P or P_data/P_indices/P_indptr, nu0, gamma)")
+    stdout.write("\n".join(lines) + "\n")
+    return EXIT_OK
+
+
+def _export(args: argparse.Namespace, stdout: TextIO) -> int:
+    mdp = envs.make(args.env, gamma=args.gamma)
+    envs.save_npz(mdp, args.path)
+    stdout.write(f"wrote {args.path}: {mdp.describe()}\n")
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 solver failed, 2 bad input)."""
+    stdout, stderr = sys.stdout, sys.stderr
+    try:
+        args = _build_parser().parse_args(argv)
+        if args.command == "solve":
+            return _solve(args, stdout, stderr)
+        if args.command == "list":
+            return _list(args, stdout)
+        return _export(args, stdout)
+    except SystemExit as exit_:  # --help
+        return int(exit_.code or 0)
+    except InvalidInputError as error:
+        stderr.write(f"exactrl: error: {error}\n")
+        return EXIT_BAD_INPUT
+    except SolverError as error:
+        stderr.write(f"exactrl: solver failed: {error}\n")
+        return EXIT_SOLVER_FAILED
+    except ExactRLError as error:
+        stderr.write(f"exactrl: error: {error}\n")
+        return EXIT_SOLVER_FAILED
+    except OSError as error:  # a file the user named could not be read or written
+        stderr.write(f"exactrl: error: {error.strerror or error}: {error.filename or ''}\n")
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        stderr.write("exactrl: interrupted\n")
+        return 130
+    except MemoryError:
+        stderr.write("exactrl: out of memory; try a smaller MDP or the pi/mpi solvers\n")
+        return EXIT_SOLVER_FAILED
+    except Exception as error:  # never a traceback for the user
+        if os.environ.get("EXACTRL_DEBUG"):
+            raise
+        stderr.write(
+            f"exactrl: internal error: {type(error).__name__}: {error} "
+            "(rerun with EXACTRL_DEBUG=1 for the traceback and please report it)\n"
+        )
+        return EXIT_SOLVER_FAILED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
