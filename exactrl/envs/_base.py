@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 
 from exactrl.errors import InvalidInputError
-from exactrl.mdp import TabularMDP
+from exactrl.mdp import PROBABILITY_ATOL, TabularMDP
 
 __all__ = [
     "DEFAULT_GAMMA",
     "EnvSpec",
     "Parameter",
     "check_float",
+    "check_gamma",
     "check_int",
     "terminal_state",
 ]
@@ -149,7 +150,17 @@ def check_float(
 
 
 def check_gamma(env: str, gamma: object) -> float:
-    """The discount, a number in [0, 1] (1 is valid; only average-reward solvers accept it)."""
+    """The discount, a number in [0, 1] (1 is valid; only average-reward solvers accept it).
+
+    The message for a number out of range is :class:`~exactrl.TabularMDP`'s, with the env's name.
+
+    >>> check_gamma("nchain", 1.5)
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: nchain: gamma must lie in [0, 1]; got gamma = 1.5
+    """
+    if _is_real(gamma) and not 0.0 <= gamma <= 1.0:
+        raise InvalidInputError(f"{env}: gamma must lie in [0, 1]; got gamma = {gamma:g}")
     return check_float(env, "gamma", gamma, low=0.0, high=1.0)
 
 
@@ -175,7 +186,7 @@ def terminal_state(mdp: TabularMDP) -> int | None:
     if np.any(mdp.r[last] != 0.0):
         return None
     diagonal = np.asarray(rows[:, last].todense()).ravel()
-    if not np.all(diagonal == 1.0):
+    if not np.all(diagonal >= 1.0 - PROBABILITY_ATOL):
         return None
     if mdp.R is not None and mdp.R[last * A : (last + 1) * A].count_nonzero() != 0:
         return None
