@@ -1,0 +1,22 @@
+"""CVXPY models of exactrl's objectives (Clarabel by default).
+
+This package imports :mod:`exactrl`; :mod:`exactrl` never imports it (nor cvxpy), so the core stays
+numpy/scipy only. Each model solves its problem *and* its dual as separate CVXPY problems and
+returns an :class:`exactrl.Solution` with the certificate that ties the two together.
+"""
+
+from lp_models.occupancy import (
+    CLARABEL_TOLERANCES,
+    DEFAULT_MAX_PAIRS,
+    MULTIPLIER_MASS_TOL,
+    SUPPORT_TOL,
+    solve_occupancy_lp,
+)
+
+__all__ = [
+    "CLARABEL_TOLERANCES",
+    "DEFAULT_MAX_PAIRS",
+    "MULTIPLIER_MASS_TOL",
+    "SUPPORT_TOL",
+    "solve_occupancy_lp",
+]
