@@ -87,7 +87,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         ),
         AlgorithmSpec(
             "lp",
-            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs; gamma = 1 allowed)",
+            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs)",
             "lp_models:solve_occupancy_lp",
             (Option("solver", str, "CLARABEL", "any installed CVXPY solver"),),
         ),

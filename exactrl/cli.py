@@ -38,6 +38,8 @@ EXIT_OK, EXIT_SOLVER_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 PROGRESS_AFTER_S = 2.0
 #: States shown in the readable table before it is cut (``--json`` has them all).
 TABLE_ROWS = 20
+#: A policy row within this of one-hot is printed as its action (the LP's p has ~1e-12 noise).
+DETERMINISTIC_ATOL = 1e-9
 
 
 class _ArgumentParser(argparse.ArgumentParser):
@@ -215,21 +217,23 @@ def solution_record(
 
 def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: float) -> str:
     gamma_note = " (average reward)" if mdp.gamma == 1.0 else ""
+    value_note = "average reward" if mdp.gamma == 1.0 else "<nu0, V^pi>"
     lines = [
         f"{solution.algorithm} on {env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
         f"gamma = {mdp.gamma:g}{gamma_note}",
         f"  status       {solution.status} ({solution.solver}, {solution.iterations} iterations, "
         f"{solution.time_s:.3f} s)",
         f"  objective    {solution.objective:.10g}",
-        f"  policy value {policy_value:.10g}   (<nu0, V^pi> of the returned policy, exact)",
-        "  certificate  " + ", ".join(f"{k} = {v:.3g}" for k, v in solution.certificate.items()),
+        f"  policy value {policy_value:.10g}   ({value_note} of the returned policy, exact)",
+        "  certificate  "
+        + "\n               ".join(f"{k} = {v:.3g}" for k, v in solution.certificate.items()),
         "",
         f"  {'s':>6}  {'V(s)':>16}  policy",
     ]
     S = mdp.num_states
     for s in range(min(S, TABLE_ROWS)):
         row = solution.policy[s]
-        if np.max(row) == 1.0:
+        if np.max(row) >= 1.0 - DETERMINISTIC_ATOL:
             action = f"a = {int(np.argmax(row))}"
         else:
             action = "[" + ", ".join(f"{x:.3f}" for x in row) + "]"
