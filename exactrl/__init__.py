@@ -1,8 +1,8 @@
 """exactrl: exact answers for the objectives of (offline) reinforcement learning on small MDPs.
 
-The core (this package) needs only numpy and scipy (numba for the fast sweeps); CVXPY models live in
-:mod:`lp_models` and torch code in :mod:`function_approx`, which import this package, never the other
-way round.
+The core (this package) needs only numpy and scipy (numba for the fast sweeps); CVXPY models live
+in :mod:`lp_models` and torch code in :mod:`function_approx`, which import this package, never
+the other way round.
 """
 
 from exactrl import dp, envs

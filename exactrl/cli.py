@@ -25,6 +25,7 @@ from typing import Any, NoReturn, TextIO
 import numpy as np
 
 from exactrl import envs
+from exactrl._atomic import atomic_open
 from exactrl.algorithms import ALGORITHMS, AlgorithmSpec, get_algorithm
 from exactrl.errors import ExactRLError, InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
@@ -243,19 +244,6 @@ def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: f
     return "\n".join(lines)
 
 
-def _atomic_write_text(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except OSError as error:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise InvalidInputError(f"cannot write {path!r}: {error.strerror}") from None
-
-
 def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     spec = get_algorithm(args.algorithm)
     kwargs = _algorithm_kwargs(spec, args)
@@ -271,7 +259,8 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     record = solution_record(solution, mdp, args.env, policy_value)
     text = json.dumps(record)
     if args.out:
-        _atomic_write_text(args.out, text + "\n")
+        with atomic_open(args.out, "w") as handle:
+            handle.write(text + "\n")
     if args.json:
         stdout.write(text + "\n")
     else:

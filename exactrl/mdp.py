@@ -13,8 +13,8 @@ one sparse product:
 
 Conventions (``DESIGN.md``): terminal states are a single absorbing, zero-reward state at the last
 index; policies are ``(S, A)`` row-stochastic arrays; occupancy measures are normalized,
-:math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t 1\{s_t=s, a_t=a\}]`. γ = 1 is a valid MDP; only
-solvers with an average-reward form accept it (:data:`AVERAGE_REWARD_ALGORITHMS`).
+:math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t 1\{s_t=s, a_t=a\}]`. γ = 1 is a valid MDP;
+only solvers with an average-reward form accept it (:data:`AVERAGE_REWARD_ALGORITHMS`).
 
 The container is validated once, in ``__post_init__``; its arrays are read-only afterwards.
 """
@@ -278,4 +278,3 @@ class TabularMDP:
             f"{self.name}: S = {self.num_states}, A = {self.num_actions}, "
             f"nnz(P) = {self.P.nnz}, gamma = {self.gamma:g}"
         )
-

@@ -1,11 +1,11 @@
 r"""The result every exact solver returns.
 
 A :class:`Solution` holds what the command line prints and what ``--json`` writes (``DESIGN.md``,
-"Command line contract"): the values ``V`` (S,) and ``Q`` (S, A), the ``policy`` (S, A), the value of
-the ``objective`` the algorithm optimizes, a ``certificate`` of residuals and gaps that says how far
-the answer can be from the truth, the ``solver`` that produced it, its ``status``, the number of
-``iterations`` and the wall-clock ``time_s``. Algorithm-specific arrays (an occupancy measure, the
-value of the dual LP) go in ``extras``.
+"Command line contract"): the values ``V`` (S,) and ``Q`` (S, A), the ``policy`` (S, A), the
+value of the ``objective`` the algorithm optimizes, a ``certificate`` of residuals and gaps that
+says how far the answer can be from the truth, the ``solver`` that produced it, its ``status``,
+the number of ``iterations`` and the wall-clock ``time_s``. Algorithm-specific arrays (an
+occupancy measure, the value of the dual LP) go in ``extras``.
 """
 
 from __future__ import annotations

@@ -22,12 +22,12 @@ dense array; it writes atomically (a temporary file in the target's directory, t
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 
 import numpy as np
 import scipy.sparse as sp
 
+from exactrl._atomic import atomic_open
 from exactrl.envs._base import DEFAULT_GAMMA
 from exactrl.errors import InvalidInputError
 from exactrl.mdp import TabularMDP
@@ -71,18 +71,8 @@ def save_npz(mdp: TabularMDP, path: str | os.PathLike, *, compress: bool = False
         for part in _CSR_PARTS:
             arrays[f"{key}_{part}"] = np.asarray(getattr(matrix, part))
         arrays[f"{key}_shape"] = np.asarray(matrix.shape, dtype=np.int64)
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise InvalidInputError(f"save_npz: the folder {folder!r} does not exist; create it first")
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=".exactrl-", suffix=".npz.tmp")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            (np.savez_compressed if compress else np.savez)(file, **arrays)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
+    with atomic_open(path, "wb") as file:
+        (np.savez_compressed if compress else np.savez)(file, **arrays)
 
 
 def _matrix(arrays, key: str, path: str, S: int, A: int):
