@@ -1,31 +1,170 @@
 r"""Exact dynamic programming on sparse transition kernels.
 
-(The solvers are being written; this module already holds the certificate that all of them share.)
+The Bellman equation
+--------------------
+For a policy :math:`\pi` let :math:`P_\pi(s' \mid s) = \sum_a \pi(a \mid s) P(s' \mid s, a)` and
+:math:`r_\pi(s) = \sum_a \pi(a \mid s) r(s, a)`. Its value is the unique solution of the linear
+system
 
-For any value vector :math:`V` let :math:`\delta = TV - V` with the Bellman optimality operator
-:math:`(TV)(s) = \max_a r(s,a) + \gamma \sum_{s'} P(s' \mid s,a) V(s')`. Monotonicity and
-:math:`T(V + c) = TV + \gamma c` give, elementwise,
+.. math::
+
+    (I - \gamma P_\pi)\, V^\pi = r_\pi, \qquad 0 \le \gamma < 1,
+
+and the optimal value :math:`V^*` is the unique fixed point of the Bellman optimality operator
+
+.. math::
+
+    (TV)(s) = \max_a Q_V(s, a), \qquad Q_V = r + \gamma P V \quad(\texttt{mdp.backup(V)}),
+
+a :math:`\gamma`-contraction in the sup norm (Puterman 1994, §6.2). A policy that is greedy for
+:math:`V^*` is optimal.
+
+The certificate
+---------------
+For any :math:`V` let :math:`\delta = TV - V`. Monotonicity of :math:`T` and
+:math:`T(V + c\mathbf 1) = TV + \gamma c\mathbf 1` give, elementwise (MacQueen 1966; Porteus 1971),
 
 .. math::
 
     V + \frac{\min \delta}{1-\gamma} \;\le\; V^* \;\le\; V + \frac{\max \delta}{1-\gamma},
     \qquad\text{so}\qquad \|V - V^*\|_\infty \le \frac{\|TV - V\|_\infty}{1-\gamma}.
 
-The certificate of every DP solver is this bound, computed from the *returned* V by one more backup,
-so it does not trust the solver's own bookkeeping.
+The certificate of every DP solver here is this bound (:func:`certify`), computed from the
+*returned* V by one more backup, so it does not trust the solver's own bookkeeping.
+
+Value iteration with the midpoint shift
+---------------------------------------
+Plain value iteration :math:`V_{k+1} = TV_k` only shrinks :math:`\|\delta_k\|_\infty` by
+:math:`\gamma` per sweep, and a stop on the *span* of :math:`\delta` (as in pymdptoolbox) says
+nothing about :math:`V_k` itself: the iterate can sit far from :math:`V^*` by a constant. We
+instead move every iterate to the midpoint of its MacQueen bounds,
+
+.. math::
+
+    W_k = V_k + c_k \mathbf 1,\qquad c_k = \frac{\max\delta_k + \min\delta_k}{2(1-\gamma)},
+    \qquad TW_k - W_k = \delta_k - \frac{\max\delta_k + \min\delta_k}{2}\mathbf 1,
+
+so :math:`\|TW_k - W_k\|_\infty = \operatorname{sp}(\delta_k)/2`, known without another backup
+because :math:`TW_k = TV_k + \gamma c_k`. We stop when
+:math:`\operatorname{sp}(\delta_k) / (2(1-\gamma)) \le \mathrm{tol}` and return :math:`W_k`; the
+stopping quantity *is* the certified bound :math:`\|TW_k - W_k\|_\infty/(1-\gamma)` of the returned
+vector, re-checked by :func:`certify`. The next iterate is :math:`V_{k+1} = TW_k`. Since the span
+contracts at least by :math:`\gamma` per sweep (faster when the chain mixes), this costs about as
+many sweeps as the span stop while certifying :math:`\|W_k - V^*\|_\infty \le \mathrm{tol}`.
+
+Policy iteration with a strict-improvement rule
+-----------------------------------------------
+Howard's policy iteration evaluates :math:`\pi_k` exactly and switches to a greedy action. In
+floating point, tied actions have Q values that differ by roundoff, so a naive argmax can flip
+between them forever (QuantEcon's ``DiscreteDP.policy_iteration`` does, until ``max_iter``). Here
+the evaluation returns V with a residual :math:`\rho = \|(I - \gamma P_\pi) V - r_\pi\|_\infty`,
+which implies :math:`\|V - V^\pi\|_\infty \le \rho/(1-\gamma)`, hence an error of at most
+:math:`\gamma\rho/(1-\gamma)` in every Q value. A state switches only when
+
+.. math::
+
+    Q_V(s, a_{\mathrm{new}}) > Q_V(s, \pi_k(s)) + \theta,\qquad
+    \theta = \frac{2\gamma\rho}{1-\gamma} + \theta_{\mathrm{fp}},
+
+with :math:`\theta_{\mathrm{fp}}` the roundoff of the backup itself. Every switch is then a
+*strict* improvement of the exact Q values, so :math:`V^{\pi_{k+1}} \ge V^{\pi_k}` with
+:math:`V^{\pi_{k+1}} \ne V^{\pi_k}` (Puterman 1994, Thm 6.4.2): no policy repeats and the method
+stops after finitely many steps. When no state switches, :func:`certify` checks the result; if the
+bound is above ``tol`` (possible only through near-ties within :math:`\theta`), the evaluation is
+tightened by a factor of 100 and the improvement step repeated.
+
+Policy evaluation is a sparse direct (SuperLU) solve up to :data:`DIRECT_SOLVE_MAX_STATES` states.
+Beyond that, BiCGSTAB warm-started with the previous V; if it has not converged within
+:data:`KRYLOV_BUDGET` iterations (slowly mixing chains such as mazes, where a Krylov method needs
+about one iteration per step of the longest path), GMRES preconditioned by an incomplete LU
+factorization takes over. Every route ends with the explicit residual check.
+
+Modified policy iteration
+-------------------------
+Between two greedy steps, MPI applies the fixed policy's operator :math:`T_\pi` ``m`` times
+(``m = 1`` is value iteration; Puterman 1994, §6.5). With the same midpoint shift as value
+iteration — a constant commutes with :math:`T_\pi` up to the factor :math:`\gamma` — it stops on
+the same certified bound.
+
+The average-reward case (γ = 1)
+-------------------------------
+Only :func:`policy_value` and :func:`occupancy_measure` accept γ = 1. They use the Cesàro limit
+:math:`d_\infty = \lim_T \frac1T \sum_{t<T} \nu_0 P_\pi^t`, computed exactly for multichain
+policies: the closed strongly connected classes of :math:`P_\pi` are its recurrent classes; each
+receives the probability mass that :math:`\nu_0` puts on it directly or sends into it through the
+transient states (one solve with :math:`(I - P_{TT})^\top`) and spreads it by its own stationary
+distribution. The average reward of :math:`\pi` from :math:`\nu_0` is :math:`\langle d_\infty,
+r_\pi\rangle`.
+
+References
+----------
+M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.3 (value iteration), §6.4 (policy
+iteration), §6.5 (modified policy iteration), §6.6 (bounds), §8.2 (the Cesàro limit).
+J. MacQueen, "A modified dynamic programming method for Markovian decision problems", J. Math.
+Anal. Appl. 14 (1966). E. L. Porteus, "Some bounds for discounted sequential decision processes",
+Management Science 18 (1971).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
+import math
+import numbers
+import time
+import warnings
+from collections.abc import Callable
+
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
 
-from exactrl.mdp import TabularMDP
+from exactrl.errors import InvalidInputError, SolverError
+from exactrl.mdp import TabularMDP, require_discounted
+from exactrl.solution import Solution
 
-__all__ = ["certify", "greedy_policy"]
+__all__ = [
+    "DIRECT_SOLVE_MAX_STATES",
+    "KRYLOV_BUDGET",
+    "POLICY_ATOL",
+    "certify",
+    "greedy_policy",
+    "modified_policy_iteration",
+    "occupancy_measure",
+    "policy_evaluation",
+    "policy_iteration",
+    "policy_value",
+    "value_iteration",
+]
+
+#: How far a policy row may be from summing to one.
+POLICY_ATOL = 1e-9
+#: Linear systems with at most this many unknowns are solved by a sparse direct (SuperLU) solve.
+DIRECT_SOLVE_MAX_STATES = 2000
+#: BiCGSTAB iterations tried before switching to ILU-preconditioned GMRES.
+KRYLOV_BUDGET = 300
+#: Refinement rounds of a Krylov solve (each restarts on the current residual).
+_MAX_REFINEMENTS = 8
+#: Smallest relative (2-norm) reduction asked of one Krylov round: near machine precision Krylov
+#: methods stagnate, and the next refinement round, on a freshly computed residual, gets further.
+_KRYLOV_RTOL_FLOOR = 1e-10
+#: Relative roundoff of a residual or a backup: a few hundred units in the last place.
+_ROUNDOFF = 256 * np.finfo(np.float64).eps
+_MPI_BACKENDS = ("auto", "numpy", "numba")
+#: S*A from which backend="auto" uses the numba Gauss-Seidel MPI (when it is installed).
+_NUMBA_MIN_PAIRS = 10_000
+
+Progress = Callable[[int, float], object] | None
+
+
+# --------------------------------------------------------------------------------------------
+# shared helpers
+# --------------------------------------------------------------------------------------------
 
 
 def greedy_policy(Q: np.ndarray) -> np.ndarray:
-    """The deterministic greedy policy of ``Q`` (S, A) as one-hot rows; ties go to the lowest action.
+    """The deterministic greedy policy of ``Q`` (S, A) as one-hot rows; ties go to the lowest one.
 
     >>> greedy_policy(np.array([[1.0, 2.0], [3.0, 3.0]]))
     array([[0., 1.],
@@ -49,3 +188,747 @@ def certify(mdp: TabularMDP, V: np.ndarray) -> dict[str, float]:
     V = np.asarray(V, dtype=np.float64)
     residual = float(np.max(np.abs(mdp.backup(V).max(axis=1) - V)))
     return {"bellman_residual": residual, "error_bound": residual / (1.0 - mdp.gamma)}
+
+
+def _check_tol(tol) -> float:
+    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not (0.0 < tol < math.inf):
+        raise InvalidInputError(
+            f"tol must be a positive finite number (e.g. 1e-8); got tol = {tol!r}"
+        )
+    return float(tol)
+
+
+def _check_count(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise InvalidInputError(f"{name} must be an integer >= {minimum}; got {name} = {value!r}")
+    return int(value)
+
+
+def _check_progress(progress) -> None:
+    if progress is not None and not callable(progress):
+        raise InvalidInputError(
+            f"progress must be None or a callable(iteration, residual); got {progress!r}"
+        )
+
+
+def _check_policy(mdp: TabularMDP, policy, name: str = "policy") -> np.ndarray:
+    """A float64 copy of ``policy`` after checking shape (S, A), nonnegativity and row sums."""
+    S, A = mdp.num_states, mdp.num_actions
+    policy = np.array(policy, dtype=np.float64)
+    if policy.shape != (S, A):
+        raise InvalidInputError(f"{name} must have shape (S, A) = ({S}, {A}); got {policy.shape}")
+    bad = np.argwhere(~(policy >= 0.0) | ~np.isfinite(policy))
+    if bad.size:
+        s, a = bad[0]
+        raise InvalidInputError(
+            f"{name} must be nonnegative and finite: violated for (s, a) = ({s}, {a}), "
+            f"value = {policy[s, a]}"
+        )
+    sums = policy.sum(axis=1)
+    off = np.flatnonzero(np.abs(sums - 1.0) > POLICY_ATOL)
+    if off.size:
+        s = int(off[0])
+        raise InvalidInputError(
+            f"{name} rows must sum to 1 (within {POLICY_ATOL:g}): violated for s = {s}, "
+            f"sum = {float(sums[s])!r}; normalize each row"
+        )
+    return policy
+
+
+def _is_deterministic(policy: np.ndarray) -> bool:
+    return bool(np.all((policy == 0.0) | (policy == 1.0)))
+
+
+def _policy_kernel(mdp: TabularMDP, policy: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    r""":math:`P_\pi` (S, S) as CSR and :math:`r_\pi` (S,) of a (checked) policy."""
+    S, A = mdp.num_states, mdp.num_actions
+    if _is_deterministic(policy):
+        return _action_kernel(mdp, np.argmax(policy, axis=1))
+    # Pi[s, s*A + a] = pi(a|s), so that P_pi = Pi @ P.
+    Pi = sp.csr_matrix(
+        (policy.ravel(), np.arange(S * A), np.arange(0, S * A + 1, A)), shape=(S, S * A)
+    )
+    P_pi = (Pi @ mdp.P).tocsr()
+    P_pi.eliminate_zeros()
+    return P_pi, np.einsum("sa,sa->s", policy, mdp.r)
+
+
+def _action_kernel(mdp: TabularMDP, actions: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The kernel and reward of the deterministic policy s -> actions[s] (row selection of P)."""
+    S, A = mdp.num_states, mdp.num_actions
+    states = np.arange(S)
+    return mdp.P[states * A + actions], mdp.r[states, actions]
+
+
+def _roundoff_floor(M: sp.spmatrix, b: np.ndarray, x: np.ndarray) -> float:
+    """The residual float64 can certify for ``M x = b``: roundoff of computing ``b - M x``."""
+    scale = float(np.max(np.abs(b), initial=0.0)) + float(abs(M).max()) * float(
+        np.max(np.abs(x), initial=0.0)
+    )
+    return _ROUNDOFF * max(scale, np.finfo(np.float64).tiny)
+
+
+def _residual(M, b, x) -> float:
+    return float(np.max(np.abs(b - M @ x), initial=0.0))
+
+
+def _solve(
+    M: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None, target: float, what: str
+) -> tuple[np.ndarray, float]:
+    """Solve ``M x = b`` to ``||b - M x||_inf <= max(target, roundoff)``; return (x, residual).
+
+    Direct SuperLU solve for small systems; otherwise BiCGSTAB from ``x0``, then, if it is slow,
+    GMRES preconditioned by an incomplete LU factorization. Raises SolverError if the explicit
+    residual check fails.
+    """
+    n = M.shape[0]
+    if n <= DIRECT_SOLVE_MAX_STATES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", spla.MatrixRankWarning)
+            try:
+                lu = spla.splu(sp.csc_matrix(M))
+            except (RuntimeError, spla.MatrixRankWarning) as error:
+                raise SolverError(f"{what}: the linear system is singular ({error})") from error
+        x = lu.solve(b)
+        rho = _residual(M, b, x)
+        for _ in range(2):  # iterative refinement, rarely needed
+            if rho <= max(target, _roundoff_floor(M, b, x)):
+                break
+            x = x + lu.solve(b - M @ x)
+            rho = _residual(M, b, x)
+    else:
+        x = np.zeros(n) if x0 is None else np.array(x0, dtype=np.float64)
+        x, rho, slow = _krylov(M, b, x, target, spla.bicgstab, None, KRYLOV_BUDGET)
+        if slow and rho > max(target, _roundoff_floor(M, b, x)):
+            # A slowly mixing chain (a maze: one Krylov iteration per step of the longest path).
+            # Such chains are near-planar and their ILU factors stay sparse; well-mixing chains,
+            # whose factors fill in, converge above and never get here.
+            try:
+                ilu = spla.spilu(sp.csc_matrix(M), drop_tol=1e-6, fill_factor=5)
+            except RuntimeError as error:
+                raise SolverError(
+                    f"{what}: the incomplete LU preconditioner failed ({error})"
+                ) from error
+            preconditioner = spla.LinearOperator(M.shape, ilu.solve)
+            x, rho, _ = _krylov(M, b, x, target, spla.gmres, preconditioner, 20)
+    floor = _roundoff_floor(M, b, x)
+    if not np.all(np.isfinite(x)) or rho > max(target, floor):
+        raise SolverError(
+            f"{what}: the linear solve did not reach the residual {max(target, floor):.3g} "
+            f"(||b - M x||_inf = {rho:.3g} for n = {n} unknowns); use value_iteration or "
+            "modified_policy_iteration for this MDP, or a looser tol"
+        )
+    return x, rho
+
+
+def _krylov(M, b, x, target, method, preconditioner, maxiter) -> tuple[np.ndarray, float, bool]:
+    """Refinement rounds of ``method`` on the current residual, checked in the sup norm.
+
+    Returns (x, sup-norm residual, whether a round ran out of iterations or broke down).
+    """
+    rho = _residual(M, b, x)
+    for _ in range(_MAX_REFINEMENTS):
+        goal = max(target, _roundoff_floor(M, b, x))
+        if rho <= goal or not np.isfinite(rho):
+            break
+        residual = b - M @ x
+        # Ask for the sup-norm reduction in the 2-norm, with room to spare; the next round, on a
+        # freshly computed residual, catches any shortfall.
+        rtol = max(0.1 * goal / rho, _KRYLOV_RTOL_FLOOR)
+        correction, info = method(M, residual, rtol=rtol, maxiter=maxiter, M=preconditioner)
+        if info != 0:  # out of iterations (> 0) or a breakdown (< 0): keep the better iterate
+            new_rho = _residual(M, b, x + correction)
+            return (x + correction, new_rho, True) if new_rho < rho else (x, rho, True)
+        candidate = x + correction
+        new_rho = _residual(M, b, candidate)
+        if not new_rho < rho:
+            break
+        stalled = new_rho > 0.9 * rho  # roundoff: further rounds cannot help
+        x, rho = candidate, new_rho
+        if stalled:
+            break
+    return x, rho, False
+
+
+def _evaluate(
+    mdp: TabularMDP, P_pi: sp.csr_matrix, r_pi: np.ndarray, V0, target: float, what: str
+) -> tuple[np.ndarray, float]:
+    r"""Solve :math:`(I - \gamma P_\pi) V = r_\pi`; return V and the sup-norm residual."""
+    M = (sp.identity(mdp.num_states, format="csr") - mdp.gamma * P_pi).tocsr()
+    return _solve(M, r_pi, V0, target, what)
+
+
+def _finish(
+    algorithm: str,
+    mdp: TabularMDP,
+    V: np.ndarray,
+    tol: float,
+    extra_certificate: dict[str, float],
+    iterations: int,
+    start: float,
+    extras: dict | None = None,
+) -> Solution:
+    Q = mdp.backup(V)
+    certificate = certify(mdp, V)
+    certificate["tol"] = tol
+    certificate.update(extra_certificate)
+    return Solution(
+        algorithm=algorithm,
+        V=V,
+        Q=Q,
+        policy=greedy_policy(Q),
+        objective=float(mdp.nu0 @ V),
+        certificate=certificate,
+        solver="numpy",
+        status="optimal",
+        iterations=iterations,
+        time_s=time.perf_counter() - start,
+        extras=extras or {},
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# value iteration and modified policy iteration
+# --------------------------------------------------------------------------------------------
+
+
+def value_iteration(
+    mdp: TabularMDP,
+    *,
+    tol: float = 1e-8,
+    max_iter: int = 100_000,
+    V0: np.ndarray | None = None,
+    progress: Progress = None,
+) -> Solution:
+    r"""Value iteration with the MacQueen midpoint shift, certified :math:`\|V - V^*\| \le` ``tol``.
+
+    Iterates :math:`V_{k+1} = T W_k` with :math:`W_k = V_k + \frac{\max\delta_k +
+    \min\delta_k}{2(1-\gamma)}`, :math:`\delta_k = TV_k - V_k`, and returns the first :math:`W_k`
+    whose certified bound
+
+    .. math::
+
+        \|W_k - V^*\|_\infty \le \frac{\|TW_k - W_k\|_\infty}{1-\gamma}
+        = \frac{\max\delta_k - \min\delta_k}{2(1-\gamma)} \le \mathrm{tol}
+
+    (see the module docstring; the final certificate is recomputed from the returned V).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        With ``gamma < 1``.
+    tol : float
+        The guaranteed sup-norm distance of the returned V to :math:`V^*`.
+    max_iter : int
+        Most Bellman sweeps.
+    V0 : ndarray, shape (S,), optional
+        Starting values (zeros by default).
+    progress : callable(iteration, residual), optional
+        Called after every sweep with the Bellman residual :math:`\|TW_k - W_k\|_\infty`.
+
+    Returns
+    -------
+    Solution
+        ``algorithm="vi"``; certificate ``bellman_residual``, ``error_bound``, ``tol`` and
+        ``span_residual`` (:math:`\operatorname{sp}(TV - V)` of the returned V).
+
+    Raises
+    ------
+    UnsupportedDiscountError
+        If ``gamma = 1``.
+    InvalidInputError
+        For a bad ``tol``, ``max_iter``, ``V0`` or ``progress``.
+    SolverError
+        If ``max_iter`` sweeps do not reach ``tol``.
+
+    Examples
+    --------
+    >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[2.0]], gamma=0.9)
+    >>> solution = value_iteration(mdp)
+    >>> solution.V, solution.certificate["error_bound"] <= 1e-8
+    (array([20.]), True)
+    """
+    start = time.perf_counter()
+    require_discounted(mdp.gamma, "vi")
+    tol = _check_tol(tol)
+    max_iter = _check_count("max_iter", max_iter)
+    _check_progress(progress)
+    V = _initial_values(mdp, V0)
+    V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, None, "vi")
+    delta = mdp.backup(V).max(axis=1) - V
+    span = float(delta.max() - delta.min())
+    return _finish("vi", mdp, V, tol, {"span_residual": span}, iterations, start)
+
+
+def modified_policy_iteration(
+    mdp: TabularMDP,
+    *,
+    tol: float = 1e-8,
+    m: int = 20,
+    max_iter: int = 100_000,
+    backend: str = "auto",
+    progress: Progress = None,
+) -> Solution:
+    r"""Modified policy iteration, certified :math:`\|V - V^*\|_\infty \le` ``tol``.
+
+    Each iteration takes the greedy policy :math:`\pi_k` of :math:`W_k` (the midpoint-shifted
+    iterate, as in :func:`value_iteration`) and applies its operator
+    :math:`T_{\pi_k} V = r_{\pi_k} + \gamma P_{\pi_k} V` ``m`` times,
+
+    .. math::
+
+        V_{k+1} = T_{\pi_k}^{\,m}\, W_k, \qquad T_{\pi_k} W_k = T W_k,
+
+    so ``m = 1`` is value iteration and ``m -> inf`` policy iteration (Puterman 1994, §6.5). It
+    stops on the same certified bound as value iteration.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        With ``gamma < 1``.
+    tol : float
+        The guaranteed sup-norm distance of the returned V to :math:`V^*`.
+    m : int
+        Sweeps of the fixed policy per improvement step (numpy backend), ``>= 1``.
+    max_iter : int
+        Most improvement steps (numpy) or sweeps (numba).
+    backend : {"auto", "numpy", "numba"}
+        ``"numba"`` delegates to :func:`exactrl._gauss_seidel.gauss_seidel_mpi` (Gauss-Seidel
+        sweeps; ``m`` is not used); ``"auto"`` does so when ``S*A >= 10**4`` and that module is
+        installed, and uses numpy otherwise.
+    progress : callable(iteration, residual), optional
+        Called after every improvement step with the Bellman residual of the shifted iterate.
+
+    Returns
+    -------
+    Solution
+        ``algorithm="mpi"``; certificate as :func:`value_iteration`; ``extras["sweeps"]`` counts
+        all sweeps (backups and fixed-policy sweeps).
+
+    Raises
+    ------
+    UnsupportedDiscountError
+        If ``gamma = 1``.
+    InvalidInputError
+        For a bad ``tol``, ``m``, ``max_iter``, ``backend`` or ``progress``.
+    SolverError
+        If ``max_iter`` steps do not reach ``tol``.
+
+    Examples
+    --------
+    >>> P = np.zeros((2, 2, 2))
+    >>> P[0, 0] = P[1, 0] = [1.0, 0.0]
+    >>> P[0, 1] = P[1, 1] = [0.0, 1.0]
+    >>> mdp = TabularMDP(P=P, r=[[0.0, 1.0], [0.0, 2.0]], gamma=0.5)
+    >>> solution = modified_policy_iteration(mdp, backend="numpy")
+    >>> np.round(solution.V, 8), solution.policy[:, 1]
+    (array([3., 4.]), array([1., 1.]))
+    """
+    start = time.perf_counter()
+    require_discounted(mdp.gamma, "mpi")
+    if not isinstance(backend, str) or backend not in _MPI_BACKENDS:
+        raise InvalidInputError(
+            f"backend must be one of {', '.join(map(repr, _MPI_BACKENDS))}; got {backend!r}"
+        )
+    tol = _check_tol(tol)
+    m = _check_count("m", m)
+    max_iter = _check_count("max_iter", max_iter)
+    _check_progress(progress)
+    numba_available = importlib.util.find_spec("exactrl._gauss_seidel") is not None
+    if backend == "numba" and not numba_available:
+        raise InvalidInputError(
+            "backend='numba' needs exactrl._gauss_seidel, which is not installed; "
+            "use backend='numpy' or 'auto'"
+        )
+    large = mdp.num_states * mdp.num_actions >= _NUMBA_MIN_PAIRS
+    if backend == "numba" or (backend == "auto" and large and numba_available):
+        from exactrl._gauss_seidel import gauss_seidel_mpi
+
+        return gauss_seidel_mpi(mdp, tol=tol, max_iter=max_iter, progress=progress)
+
+    V = np.zeros(mdp.num_states)
+    V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, m, "mpi")
+    delta = mdp.backup(V).max(axis=1) - V
+    span = float(delta.max() - delta.min())
+    return _finish(
+        "mpi",
+        mdp,
+        V,
+        tol,
+        {"span_residual": span},
+        iterations,
+        start,
+        extras={"m": m, "sweeps": (iterations - 1) * m + 1},
+    )
+
+
+def _initial_values(mdp: TabularMDP, V0) -> np.ndarray:
+    S = mdp.num_states
+    if V0 is None:
+        return np.zeros(S)
+    V = np.array(V0, dtype=np.float64)
+    if V.shape != (S,):
+        raise InvalidInputError(f"V0 must have shape (S,) = ({S},); got {V.shape}")
+    if not np.all(np.isfinite(V)):
+        s = int(np.flatnonzero(~np.isfinite(V))[0])
+        raise InvalidInputError(f"V0 must be finite: violated for s = {s}, value = {V[s]}")
+    return V
+
+
+def _shifted_iteration(
+    mdp: TabularMDP,
+    V: np.ndarray,
+    tol: float,
+    max_iter: int,
+    progress: Progress,
+    m: int | None,
+    name: str,
+) -> tuple[np.ndarray, int]:
+    """Value iteration (``m is None``) or MPI with the midpoint shift; return (W, iterations)."""
+    gamma = mdp.gamma
+    residual = math.inf
+    for iteration in range(1, max_iter + 1):
+        Q = mdp.backup(V)
+        actions = np.argmax(Q, axis=1)
+        TV = Q[np.arange(mdp.num_states), actions]
+        delta = TV - V
+        high, low = float(delta.max()), float(delta.min())
+        # Midpoint of the MacQueen bounds: W = V + c has ||TW - W|| = span(delta) / 2.
+        c = (high + low) / (2.0 * (1.0 - gamma))
+        V = V + c
+        TV = TV + gamma * c
+        residual = (high - low) / 2.0
+        if progress is not None:
+            progress(iteration, residual)
+        if residual / (1.0 - gamma) <= tol and certify(mdp, V)["error_bound"] <= tol:
+            return V, iteration
+        V = TV
+        if m is not None and m > 1:
+            P_pi, r_pi = _action_kernel(mdp, actions)
+            for _ in range(m - 1):
+                V = r_pi + gamma * (P_pi @ V)
+    raise SolverError(
+        f"{name} did not reach tol = {tol:g} within max_iter = {max_iter} iterations: the "
+        f"certified error bound is {residual / (1.0 - gamma):.3g} (Bellman residual "
+        f"{residual:.3g}); raise max_iter, loosen tol, or use policy iteration"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# policy iteration and policy evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def policy_iteration(
+    mdp: TabularMDP,
+    *,
+    tol: float = 1e-8,
+    max_iter: int = 10_000,
+    policy0: np.ndarray | None = None,
+    progress: Progress = None,
+) -> Solution:
+    r"""Howard's policy iteration with exact evaluation and strict improvement.
+
+    Each step solves :math:`(I - \gamma P_{\pi_k}) V = r_{\pi_k}` (residual :math:`\rho`) and
+    switches state s to :math:`\arg\max_a Q_V(s, a)` only if that beats the current action by more
+    than :math:`\theta = 2\gamma\rho/(1-\gamma) + \theta_{\mathrm{fp}}`, the largest error the
+    evaluation can put on a Q difference; so every switch strictly improves the policy and tied
+    actions never cycle. It stops when no state switches and :func:`certify` gives
+    :math:`\|V - V^*\|_\infty \le` ``tol``.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        With ``gamma < 1``.
+    tol : float
+        The guaranteed sup-norm distance of the returned V to :math:`V^*`.
+    max_iter : int
+        Most evaluations.
+    policy0 : ndarray, shape (S, A), optional
+        A deterministic (one-hot) starting policy; the greedy policy of ``r`` by default.
+    progress : callable(iteration, residual), optional
+        Called after every evaluation with the Bellman residual :math:`\|TV - V\|_\infty`.
+
+    Returns
+    -------
+    Solution
+        ``algorithm="pi"``, ``policy`` the final deterministic policy (greedy for V up to ties);
+        certificate ``bellman_residual``, ``error_bound``, ``tol``, ``evaluation_residual``
+        (:math:`\rho` of the last evaluation) and ``improvement_threshold`` (:math:`\theta`).
+
+    Raises
+    ------
+    UnsupportedDiscountError
+        If ``gamma = 1``.
+    InvalidInputError
+        For a bad ``tol``, ``max_iter``, ``policy0`` or ``progress``.
+    SolverError
+        If ``max_iter`` is reached, an evaluation fails its residual check, or float64 cannot
+        certify ``tol``.
+
+    Examples
+    --------
+    Puterman's Example 6.2.1 (γ = 0.95): :math:`V^* = (-8.5714..., -20)`.
+
+    >>> P = np.zeros((2, 2, 2))
+    >>> P[0, 0] = [0.5, 0.5]
+    >>> P[0, 1] = P[1, 0] = P[1, 1] = [0.0, 1.0]
+    >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95)
+    >>> solution = policy_iteration(mdp)
+    >>> np.round(solution.V, 6), solution.policy[0], solution.iterations
+    (array([ -8.571429, -20.      ]), array([1., 0.]), 2)
+    """
+    start = time.perf_counter()
+    require_discounted(mdp.gamma, "pi")
+    tol = _check_tol(tol)
+    max_iter = _check_count("max_iter", max_iter)
+    _check_progress(progress)
+    S, gamma = mdp.num_states, mdp.gamma
+    if policy0 is None:
+        actions = np.argmax(mdp.r, axis=1)
+    else:
+        policy0 = _check_policy(mdp, policy0, "policy0")
+        if not _is_deterministic(policy0):
+            s = int(np.flatnonzero(policy0.max(axis=1) < 1.0)[0])
+            raise InvalidInputError(
+                f"policy0 must be deterministic (one-hot rows); row s = {s} is "
+                f"{policy0[s].tolist()}; pass greedy_policy(policy0) or a one-hot policy"
+            )
+        actions = np.argmax(policy0, axis=1)
+    states = np.arange(S)
+    r_scale = float(np.max(np.abs(mdp.r), initial=0.0))
+    # Evaluation accuracy: rho <= (1-γ)^2 tol / 4 makes θ <= γ tol (1-γ) / 2, so a stop with no
+    # switch certifies tol even if every non-switch were a near-tie.
+    target = (1.0 - gamma) ** 2 * tol / 4.0
+    V = None
+    for iteration in range(1, max_iter + 1):
+        P_pi, r_pi = _action_kernel(mdp, actions)
+        V, rho = _evaluate(mdp, P_pi, r_pi, V, target, f"pi (evaluation {iteration})")
+        Q = mdp.backup(V)
+        best = np.argmax(Q, axis=1)
+        gain = Q[states, best] - Q[states, actions]
+        theta = 2.0 * gamma * rho / (1.0 - gamma) + _ROUNDOFF * (
+            r_scale + float(np.max(np.abs(V), initial=0.0))
+        )
+        if progress is not None:
+            progress(iteration, float(np.max(np.abs(Q[states, best] - V))))
+        switch = gain > theta
+        if switch.any():
+            actions = np.where(switch, best, actions)
+            continue
+        certificate = certify(mdp, V)
+        if certificate["error_bound"] <= tol:
+            extra = {"evaluation_residual": rho, "improvement_threshold": theta}
+            solution = _finish("pi", mdp, V, tol, extra, iteration, start)
+            policy = np.zeros((S, mdp.num_actions))
+            policy[states, actions] = 1.0
+            return dataclasses.replace(solution, policy=policy)
+        floor = _ROUNDOFF * (r_scale + float(np.max(np.abs(V), initial=0.0)))
+        if target <= floor:
+            raise SolverError(
+                f"pi stopped improving but its certified error bound "
+                f"{certificate['error_bound']:.3g} exceeds tol = {tol:g}: float64 cannot "
+                f"evaluate more accurately (residual {rho:.3g}); loosen tol"
+            )
+        target = max(target / 100.0, floor)
+    raise SolverError(
+        f"pi did not converge within max_iter = {max_iter} policy evaluations; raise max_iter "
+        "or use modified_policy_iteration (fewer, cheaper steps on large MDPs)"
+    )
+
+
+def policy_evaluation(mdp: TabularMDP, policy: np.ndarray, *, tol: float = 1e-10) -> np.ndarray:
+    r"""The value :math:`V^\pi` of a (stochastic) policy, with a certified residual.
+
+    Solves
+
+    .. math::
+
+        (I - \gamma P_\pi)\, V = r_\pi,\qquad
+        P_\pi(s'\mid s) = \sum_a \pi(a\mid s) P(s'\mid s,a),\quad
+        r_\pi(s) = \sum_a \pi(a\mid s) r(s,a),
+
+    by the solver of :func:`policy_iteration` and checks the residual
+    :math:`\rho = \|(I - \gamma P_\pi) V - r_\pi\|_\infty`, which bounds
+    :math:`\|V - V^\pi\|_\infty \le \rho / (1-\gamma)`.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        With ``gamma < 1``.
+    policy : ndarray, shape (S, A)
+        Row-stochastic.
+    tol : float
+        Required bound :math:`\rho/(1-\gamma)`; float64 roundoff (about
+        :math:`10^{-13}\,\|V\|_\infty`) is accepted where it is larger.
+
+    Returns
+    -------
+    ndarray, shape (S,)
+
+    Raises
+    ------
+    UnsupportedDiscountError
+        If ``gamma = 1`` (use :func:`policy_value` for the average reward).
+    InvalidInputError
+        For a policy of the wrong shape, with negative entries or rows not summing to 1.
+    SolverError
+        If the residual check fails.
+
+    Examples
+    --------
+    >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 3.0]], gamma=0.5)
+    >>> policy_evaluation(mdp, np.array([[0.5, 0.5]]))
+    array([4.])
+    """
+    require_discounted(mdp.gamma, "policy_evaluation")
+    policy = _check_policy(mdp, policy)
+    tol = _check_tol(tol)
+    P_pi, r_pi = _policy_kernel(mdp, policy)
+    V, _ = _evaluate(mdp, P_pi, r_pi, None, (1.0 - mdp.gamma) * tol, "policy_evaluation")
+    return V
+
+
+# --------------------------------------------------------------------------------------------
+# value and occupancy of a policy, γ <= 1
+# --------------------------------------------------------------------------------------------
+
+
+def policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
+    r"""The value of a policy from :math:`\nu_0`: discounted, or the average reward for γ = 1.
+
+    .. math::
+
+        \gamma < 1:\ \langle \nu_0, V^\pi \rangle, \qquad
+        \gamma = 1:\ g^\pi = \lim_{T\to\infty} \frac1T\, \mathbb E_{\nu_0,\pi}\Big[\sum_{t<T}
+        r(s_t, a_t)\Big] = \langle d_\infty, r_\pi \rangle,
+
+    with :math:`d_\infty` the Cesàro limit of :math:`\nu_0 P_\pi^t`, exact also for multichain
+    policies (see the module docstring).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    policy : ndarray, shape (S, A)
+        Row-stochastic.
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    InvalidInputError
+        For a bad policy.
+    SolverError
+        If a linear solve fails its residual check.
+
+    Examples
+    --------
+    Two absorbing states paying 1 and 3, started half in each: average reward 2.
+
+    >>> P = np.zeros((2, 1, 2))
+    >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[1.0], [3.0]], gamma=1.0)
+    >>> policy_value(mdp, np.ones((2, 1)))
+    2.0
+    """
+    policy = _check_policy(mdp, policy)
+    P_pi, r_pi = _policy_kernel(mdp, policy)
+    if mdp.gamma < 1.0:
+        V, _ = _evaluate(mdp, P_pi, r_pi, None, (1.0 - mdp.gamma) * 1e-10, "policy_value")
+        return float(mdp.nu0 @ V)
+    return float(_cesaro_limit(P_pi, mdp.nu0) @ r_pi)
+
+
+def occupancy_measure(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
+    r"""The normalized occupancy measure :math:`p(s, a) = d(s)\,\pi(a \mid s)` of a policy.
+
+    .. math::
+
+        \gamma < 1:\ d = (1-\gamma)\,(I - \gamma P_\pi^\top)^{-1} \nu_0, \qquad
+        \gamma = 1:\ d = d_\infty = \lim_{T\to\infty} \frac1T \sum_{t<T} \nu_0 P_\pi^t.
+
+    So :math:`\sum p = 1`, the flow constraint :math:`\sum_a p(s',a) = \gamma \sum_{s,a}
+    P(s'\mid s,a) p(s,a) + (1-\gamma)\nu_0(s')` holds, and :math:`\langle p, r\rangle =
+    (1-\gamma)\langle\nu_0, V^\pi\rangle` (for γ = 1, the average reward).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    policy : ndarray, shape (S, A)
+        Row-stochastic.
+
+    Returns
+    -------
+    ndarray, shape (S, A)
+        Nonnegative, summing to 1 (the flow residual is certified below about 1e-13).
+
+    Raises
+    ------
+    InvalidInputError
+        For a bad policy.
+    SolverError
+        If a linear solve fails its residual check.
+
+    Examples
+    --------
+    >>> P = np.zeros((2, 1, 2))
+    >>> P[:, 0, 1] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[0.0], [1.0]], gamma=0.5, nu0=[1.0, 0.0])
+    >>> occupancy_measure(mdp, np.ones((2, 1))).ravel()
+    array([0.5, 0.5])
+    """
+    policy = _check_policy(mdp, policy)
+    P_pi, _ = _policy_kernel(mdp, policy)
+    gamma, S = mdp.gamma, mdp.num_states
+    if gamma < 1.0:
+        M = (sp.identity(S, format="csr") - gamma * P_pi.T).tocsr()
+        d, _ = _solve(M, (1.0 - gamma) * mdp.nu0, None, 1e-14, "occupancy_measure")
+    else:
+        d = _cesaro_limit(P_pi, mdp.nu0)
+    # Roundoff can leave entries of order -1e-17 where the mass is zero.
+    return np.maximum(d, 0.0)[:, None] * policy
+
+
+def _cesaro_limit(P_pi: sp.csr_matrix, nu0: np.ndarray) -> np.ndarray:
+    r""":math:`d_\infty = \lim_T \frac1T\sum_{t<T} \nu_0 P_\pi^t` for any (multichain) chain."""
+    S = P_pi.shape[0]
+    _, labels = csgraph.connected_components(P_pi, directed=True, connection="strong")
+    coo = P_pi.tocoo()
+    leaves = labels[coo.row] != labels[coo.col]
+    is_open = np.zeros(labels.max() + 1, dtype=bool)
+    is_open[labels[coo.row[leaves]]] = True
+    recurrent = ~is_open[labels]
+    transient = np.flatnonzero(~recurrent)
+    # Mass arriving in each recurrent state: directly from nu0, or from the transient states,
+    # whose expected visit counts y solve (I - P_TT)^T y = nu0_T.
+    arrival = np.where(recurrent, nu0, 0.0)
+    if transient.size:
+        P_T = P_pi[transient]
+        M = (sp.identity(transient.size, format="csr") - P_T[:, transient].T).tocsr()
+        y, _ = _solve(M, nu0[transient], None, 1e-14, "the transient part of the Cesàro limit")
+        arrival = arrival + np.where(recurrent, P_T.T @ y, 0.0)
+    class_mass = np.bincount(labels, weights=arrival, minlength=labels.max() + 1)
+    d = np.zeros(S)
+    sizes = np.bincount(labels[recurrent], minlength=labels.max() + 1)
+    single = recurrent & (sizes[labels] == 1)
+    d[single] = class_mass[labels[single]]
+    for c in np.flatnonzero((sizes > 1) & (class_mass > 0.0)):
+        members = np.flatnonzero(labels == c)
+        d[members] = class_mass[c] * _stationary(P_pi[members][:, members])
+    return d
+
+
+def _stationary(P_C: sp.csr_matrix) -> np.ndarray:
+    r"""The stationary distribution of an irreducible chain: :math:`\mu(I - P) = 0,\ \sum\mu = 1`.
+
+    The last balance equation is replaced by the normalization (the system stays nonsingular).
+    """
+    k = P_C.shape[0]
+    M = (sp.identity(k, format="csr") - P_C.T).tolil()
+    M[k - 1, :] = np.ones(k)
+    b = np.zeros(k)
+    b[k - 1] = 1.0
+    mu, _ = _solve(M.tocsr(), b, np.full(k, 1.0 / k), 1e-14, "the stationary distribution")
+    return np.maximum(mu, 0.0)
