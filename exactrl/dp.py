@@ -73,11 +73,13 @@ stops after finitely many steps. When no state switches, :func:`certify` checks 
 bound is above ``tol`` (possible only through near-ties within :math:`\theta`), the evaluation is
 tightened by a factor of 100 and the improvement step repeated.
 
-Policy evaluation is a sparse direct (SuperLU) solve up to :data:`DIRECT_SOLVE_MAX_STATES` states.
-Beyond that, BiCGSTAB warm-started with the previous V; if it has not converged within
-:data:`KRYLOV_BUDGET` iterations (slowly mixing chains such as mazes, where a Krylov method needs
-about one iteration per step of the longest path), GMRES preconditioned by an incomplete LU
-factorization takes over. Every route ends with the explicit residual check.
+Policy evaluation is a sparse direct (SuperLU) solve up to :data:`DIRECT_SOLVE_MAX_STATES`
+states. Beyond that, BiCGSTAB warm-started with the previous V, which converges fast on chains that
+mix well (whose LU factors would fill in); if it has not converged within :data:`KRYLOV_BUDGET`
+iterations (slowly mixing chains such as mazes, where a Krylov method needs about one iteration per
+step of the longest path), a sparse direct solve takes over: such chains are near-planar and their
+factors stay sparse (an 8·10^5-state maze at slip 0.2 factors in about 2 s; ILU-preconditioned
+GMRES took 35 s there). Every route ends with the explicit residual check.
 
 Modified policy iteration
 -------------------------
@@ -142,7 +144,7 @@ __all__ = [
 POLICY_ATOL = 1e-9
 #: Linear systems with at most this many unknowns are solved by a sparse direct (SuperLU) solve.
 DIRECT_SOLVE_MAX_STATES = 2000
-#: BiCGSTAB iterations tried before switching to ILU-preconditioned GMRES.
+#: BiCGSTAB iterations tried before switching to a sparse direct solve.
 KRYLOV_BUDGET = 300
 #: Refinement rounds of a Krylov solve (each restarts on the current residual).
 _MAX_REFINEMENTS = 8
@@ -277,40 +279,22 @@ def _solve(
 ) -> tuple[np.ndarray, float]:
     """Solve ``M x = b`` to ``||b - M x||_inf <= max(target, roundoff)``; return (x, residual).
 
-    Direct SuperLU solve for small systems; otherwise BiCGSTAB from ``x0``, then, if it is slow,
-    GMRES preconditioned by an incomplete LU factorization. Raises SolverError if the explicit
+    Direct SuperLU solve for small systems; otherwise BiCGSTAB from ``x0``, then, if it is slow
+    (a slowly mixing, near-planar chain), the direct solve. Raises SolverError if the explicit
     residual check fails.
     """
     n = M.shape[0]
     if n <= DIRECT_SOLVE_MAX_STATES:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", spla.MatrixRankWarning)
-            try:
-                lu = spla.splu(sp.csc_matrix(M))
-            except (RuntimeError, spla.MatrixRankWarning) as error:
-                raise SolverError(f"{what}: the linear system is singular ({error})") from error
-        x = lu.solve(b)
-        rho = _residual(M, b, x)
-        for _ in range(2):  # iterative refinement, rarely needed
-            if rho <= max(target, _roundoff_floor(M, b, x)):
-                break
-            x = x + lu.solve(b - M @ x)
-            rho = _residual(M, b, x)
+        x, rho = _direct(M, b, target, what)
     else:
         x = np.zeros(n) if x0 is None else np.array(x0, dtype=np.float64)
-        x, rho, slow = _krylov(M, b, x, target, spla.bicgstab, None, KRYLOV_BUDGET)
+        x, rho, slow = _krylov(M, b, x, target)
         if slow and rho > max(target, _roundoff_floor(M, b, x)):
             # A slowly mixing chain (a maze: one Krylov iteration per step of the longest path).
-            # Such chains are near-planar and their ILU factors stay sparse; well-mixing chains,
-            # whose factors fill in, converge above and never get here.
-            try:
-                ilu = spla.spilu(sp.csc_matrix(M), drop_tol=1e-6, fill_factor=5)
-            except RuntimeError as error:
-                raise SolverError(
-                    f"{what}: the incomplete LU preconditioner failed ({error})"
-                ) from error
-            preconditioner = spla.LinearOperator(M.shape, ilu.solve)
-            x, rho, _ = _krylov(M, b, x, target, spla.gmres, preconditioner, 20)
+            # Such chains are near-planar, so a sparse direct factorization stays sparse (an
+            # 8e5-state maze: 2 s, residual 4e-15), while on well-mixing chains, whose factors
+            # fill in, Krylov converged above and we never get here.
+            x, rho = _direct(M, b, target, what)
     floor = _roundoff_floor(M, b, x)
     if not np.all(np.isfinite(x)) or rho > max(target, floor):
         raise SolverError(
@@ -321,8 +305,26 @@ def _solve(
     return x, rho
 
 
-def _krylov(M, b, x, target, method, preconditioner, maxiter) -> tuple[np.ndarray, float, bool]:
-    """Refinement rounds of ``method`` on the current residual, checked in the sup norm.
+def _direct(M: sp.csr_matrix, b: np.ndarray, target: float, what: str) -> tuple[np.ndarray, float]:
+    """SuperLU solve of ``M x = b`` with up to two steps of iterative refinement."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", spla.MatrixRankWarning)
+        try:
+            lu = spla.splu(sp.csc_matrix(M))
+        except (RuntimeError, spla.MatrixRankWarning) as error:
+            raise SolverError(f"{what}: the linear system is singular ({error})") from error
+    x = lu.solve(b)
+    rho = _residual(M, b, x)
+    for _ in range(2):  # iterative refinement, rarely needed
+        if rho <= max(target, _roundoff_floor(M, b, x)):
+            break
+        x = x + lu.solve(b - M @ x)
+        rho = _residual(M, b, x)
+    return x, rho
+
+
+def _krylov(M, b, x, target) -> tuple[np.ndarray, float, bool]:
+    """Refinement rounds of BiCGSTAB on the current residual, checked in the sup norm.
 
     Returns (x, sup-norm residual, whether a round ran out of iterations or broke down).
     """
@@ -335,7 +337,7 @@ def _krylov(M, b, x, target, method, preconditioner, maxiter) -> tuple[np.ndarra
         # Ask for the sup-norm reduction in the 2-norm, with room to spare; the next round, on a
         # freshly computed residual, catches any shortfall.
         rtol = max(0.1 * goal / rho, _KRYLOV_RTOL_FLOOR)
-        correction, info = method(M, residual, rtol=rtol, maxiter=maxiter, M=preconditioner)
+        correction, info = spla.bicgstab(M, residual, rtol=rtol, maxiter=KRYLOV_BUDGET)
         if info != 0:  # out of iterations (> 0) or a breakdown (< 0): keep the better iterate
             new_rho = _residual(M, b, x + correction)
             return (x + correction, new_rho, True) if new_rho < rho else (x, rho, True)

@@ -217,12 +217,16 @@ def test_krylov_evaluation_agrees_with_direct(monkeypatch):
     assert pi_krylov.certificate["error_bound"] <= 1e-8
 
 
-def test_ilu_fallback_on_a_slowly_mixing_chain(monkeypatch):
+def test_direct_fallback_on_a_slowly_mixing_chain(monkeypatch):
     mdp = corridor_mdp(300, gamma=0.999)
     V_direct = dp.policy_iteration(mdp).V
     monkeypatch.setattr(dp, "DIRECT_SOLVE_MAX_STATES", 10)
     monkeypatch.setattr(dp, "KRYLOV_BUDGET", 3)  # BiCGSTAB cannot cross 300 steps in 3 iterations
+    fallbacks = []
+    direct = dp._direct
+    monkeypatch.setattr(dp, "_direct", lambda *args: fallbacks.append(1) or direct(*args))
     solution = dp.policy_iteration(mdp)
+    assert fallbacks, "the slow Krylov solve must hand over to the direct solve"
     np.testing.assert_allclose(solution.V, V_direct, atol=ROUTE_ATOL)
     np.testing.assert_allclose(solution.V[:-1], 0.999 ** np.arange(298, -1, -1), atol=ROUTE_ATOL)
 
