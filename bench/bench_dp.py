@@ -1,0 +1,369 @@
+r"""Benchmark: exact DP solvers of exactrl against QuantEcon and pymdptoolbox, in one run.
+
+Usage::
+
+    python bench/bench_dp.py [--quick] [--out bench/results.md] [--cap 30] [--headline-cap 240]
+
+Every solver runs in a forked child process with a wall-clock cap (a solver past its cap is
+reported as ``> cap``); only the solve is timed, never the construction of the peer's model.
+Every returned V is checked in the parent against a reference V* (the Gauss-Seidel solver at a
+certified 1e-10) and by the Jacobi certificate :func:`exactrl.dp.certify`:
+``certified = ||TV - V||/(1-γ)``, ``measured = max|V - V_ref|``.
+
+Accuracy. exactrl's solvers are asked for a certified ``acc`` (``tol=acc``). QuantEcon's
+``epsilon`` asks for an epsilon-optimal *policy*; its value iteration stops when
+``||Tv - v|| < ε(1-β)/(2β)`` and its MPI when ``span(Tv - v) < ε(1-β)/β`` (then shifts by the
+midrange), so its returned v is within about ``ε/2`` of V*: it gets ``epsilon = 2 acc`` and the
+table shows the certificate actually reached. pymdptoolbox gets ``epsilon = acc`` (its span test
+does not shift V, so V can be far from V*: the table shows the measured error).
+
+Machine and memory bandwidth: the output starts with the CPU model, core count and library
+versions, a STREAM-like copy bandwidth and, per problem, how long one Gauss-Seidel Bellman sweep
+takes against the time to stream its bytes (P.data, P.indices, indptr, r, V) at that bandwidth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+import traceback
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import problems
+
+from exactrl import _gauss_seidel as gs
+from exactrl import dp
+
+_MDP = None  # the problem of the current child process (inherited by fork)
+
+
+# ------------------------------------------------------------------------------------------
+# Solvers: each returns V (natural state order) and the solve time, timing only the solve.
+# ------------------------------------------------------------------------------------------
+
+
+def _ours(name: str, acc: float):
+    mdp = _MDP
+    if name == "exactrl GS-MPI (numba)":
+        call = lambda: gs.gauss_seidel_mpi(mdp, tol=acc)  # noqa: E731
+    elif name == "exactrl VI":
+        call = lambda: dp.value_iteration(mdp, tol=acc)  # noqa: E731
+    elif name == "exactrl PI":
+        call = lambda: dp.policy_iteration(mdp, tol=acc)  # noqa: E731
+    elif name == "exactrl MPI (numpy)":
+        call = lambda: dp.modified_policy_iteration(mdp, tol=acc, backend="numpy")  # noqa: E731
+    elif name == "exactrl LP (CVXPY/Clarabel)":
+        from lp_models import solve_occupancy_lp
+
+        call = lambda: solve_occupancy_lp(mdp)  # noqa: E731
+    else:
+        raise KeyError(name)
+    t = time.perf_counter()
+    sol = call()
+    return np.asarray(sol.V), time.perf_counter() - t
+
+
+def _quantecon(method: str, acc: float):
+    from quantecon.markov import DiscreteDP
+
+    mdp = _MDP
+    S, A = mdp.num_states, mdp.num_actions
+    ddp = DiscreteDP(
+        mdp.r.ravel(), mdp.P, mdp.gamma, np.repeat(np.arange(S), A), np.tile(np.arange(A), S)
+    )
+    t = time.perf_counter()
+    res = ddp.solve(method, epsilon=2.0 * acc, max_iter=10**6)
+    return np.asarray(res.v), time.perf_counter() - t
+
+
+def _mdptoolbox(cls: str, acc: float):
+    import mdptoolbox.mdp as tb
+
+    mdp = _MDP
+    A = mdp.num_actions
+    P = [mdp.P[a::A].tocsr() for a in range(A)]
+    R = np.asarray(mdp.r)
+    t = time.perf_counter()
+    if cls == "ValueIteration":
+        solver = tb.ValueIteration(P, R, mdp.gamma, epsilon=acc, max_iter=10**6)
+    else:
+        solver = tb.PolicyIterationModified(P, R, mdp.gamma, epsilon=acc, max_iter=10**6)
+    solver.run()
+    return np.asarray(solver.V, dtype=np.float64), time.perf_counter() - t
+
+
+SOLVERS = [
+    ("exactrl GS-MPI (numba)", _ours, "exactrl GS-MPI (numba)"),
+    ("exactrl VI", _ours, "exactrl VI"),
+    ("exactrl PI", _ours, "exactrl PI"),
+    ("exactrl MPI (numpy)", _ours, "exactrl MPI (numpy)"),
+    ("exactrl LP (CVXPY/Clarabel)", _ours, "exactrl LP (CVXPY/Clarabel)"),
+    ("QuantEcon VI", _quantecon, "value_iteration"),
+    ("QuantEcon PI", _quantecon, "policy_iteration"),
+    ("QuantEcon MPI", _quantecon, "modified_policy_iteration"),
+    ("pymdptoolbox VI", _mdptoolbox, "ValueIteration"),
+    ("pymdptoolbox MPI", _mdptoolbox, "PolicyIterationModified"),
+]
+
+
+def _child(conn, func, arg, acc):
+    try:
+        V, seconds = func(arg, acc)
+        conn.send(("ok", V, seconds))
+    except Exception as exc:  # report, never crash the benchmark
+        conn.send(("error", f"{type(exc).__name__}: {str(exc)[:120]}", traceback.format_exc()))
+    conn.close()
+
+
+def run_capped(func, arg, acc, cap):
+    """Run ``func(arg, acc)`` in a forked child; ("ok", V, s) | ("cap",) | ("error", msg, tb)."""
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(child, func, arg, acc))
+    proc.start()
+    child.close()
+    result = ("cap",)
+    if parent.poll(cap):
+        try:
+            result = parent.recv()
+        except EOFError:
+            result = ("error", "child died", "")
+    proc.kill()
+    proc.join()
+    return result
+
+
+# ------------------------------------------------------------------------------------------
+# Machine and bandwidth
+# ------------------------------------------------------------------------------------------
+
+
+def machine() -> list[str]:
+    model = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import numba
+    import quantecon
+    import scipy
+
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    return [
+        f"- CPU: {model}, {os.cpu_count()} logical cores, load average at start {load:.2f}",
+        f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
+        f"numba {numba.__version__}, quantecon {quantecon.__version__}, pymdptoolbox 4.0b3",
+    ]
+
+
+def bandwidth() -> float:
+    """STREAM-like copy bandwidth in bytes/s (read + write of a 400 MB array, best of 5)."""
+    a = np.ones(50_000_000)
+    b = np.empty_like(a)
+    best = np.inf
+    for _ in range(5):
+        t = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t)
+    return 2 * a.nbytes / best
+
+
+def sweep_bound(mdp, bw: float) -> tuple[float, float, float]:
+    """(bytes of one Bellman sweep, its streaming time at ``bw``, the measured GS sweep time)."""
+    S, A = mdp.num_states, mdp.num_actions
+    order, _ = gs._order_and_depth(mdp)
+    P = mdp.P
+    ip, ix, data, r = gs._relabel(
+        P.indptr, P.indices, P.data, mdp.r.ravel(), order, mdp.gamma, A, True
+    )
+    V = np.zeros(S)
+    policy = np.zeros(S, dtype=np.int64)
+    nbytes = data.nbytes + ix.nbytes + ip.nbytes + r.nbytes + 2 * V.nbytes + policy.nbytes
+    best = np.inf
+    for _ in range(5):
+        t = time.perf_counter()
+        gs._bellman_sweep(ip, ix, data, r, A, V, policy)
+        best = min(best, time.perf_counter() - t)
+    return nbytes, nbytes / bw, best
+
+
+# ------------------------------------------------------------------------------------------
+# The run
+# ------------------------------------------------------------------------------------------
+
+
+def problem_list(quick: bool):
+    if quick:
+        return [("random", 1000), ("random", 10_000), ("gridmaze", 100)]
+    return [("random", 1000), ("random", 10_000), ("random", 100_000), ("gridmaze", 350),
+            ("gridmaze", 1000)]  # fmt: skip
+
+
+def build(kind: str, size: int, gamma: float):
+    if kind == "random":
+        return problems.random_sparse_mdp(size, A=5, k=5, gamma=gamma, seed=0), "random"
+    mdp, source = problems.gridmaze(size, slip=0.2, seed=0, gamma=gamma)
+    return mdp, source
+
+
+def warm_up() -> None:
+    """Compile the numba kernels in the parent so that forked children inherit them."""
+    for gamma in (0.5, 0.99):
+        small = problems.fallback_gridmaze(12, gamma=gamma)
+        gs.gauss_seidel_mpi(small)
+        gs._solve(small, 1e-8, 10_000, None, "jacobi")
+        gs._solve(problems.random_sparse_mdp(50, gamma=gamma), 1e-8, 10_000, None, "gauss-seidel")
+
+
+def main(argv: list[str] | None = None) -> int:
+    global _MDP
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes only (about a minute)")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results.md"))
+    ap.add_argument("--cap", type=float, default=None, help="seconds per solver run (20; 4 quick)")
+    ap.add_argument(
+        "--headline-cap", type=float, default=None,
+        help="seconds for QuantEcon MPI on the largest maze (the headline comparison)",
+    )  # fmt: skip
+    args = ap.parse_args(argv)
+    if args.cap is None:
+        args.cap = 4.0 if args.quick else 20.0
+    if args.headline_cap is None:
+        args.headline_cap = 10.0 if args.quick else 240.0
+    acc = 1e-8
+    start = time.perf_counter()
+    lines = ["# exactrl DP benchmark", "", *machine()]
+    bw = bandwidth()
+    lines.append(f"- STREAM-like copy bandwidth (numpy, 400 MB, 1 core): {bw / 1e9:.1f} GB/s")
+    print("\n".join(lines), flush=True)
+    warm_up()
+    rows, sweep_rows = [], []
+    largest = problem_list(args.quick)[-1]
+    second = problem_list(args.quick)[-2]
+    capped = set()  # (kind, gamma, solver) that hit the cap: skipped at larger sizes
+    for kind, size in problem_list(args.quick):
+        for gamma in (0.9, 0.99):
+            mdp, source = build(kind, size, gamma)
+            _MDP = mdp
+            S, A = mdp.num_states, mdp.num_actions
+            label = f"{kind}({size})" + ("" if kind == "random" else f" [{source}]")
+            ref = gs.gauss_seidel_mpi(mdp, tol=1e-10)
+            V_ref = np.asarray(ref.V)
+            if gamma == 0.99:
+                nbytes, t_bw, t_sweep = sweep_bound(mdp, bw)
+                sweep_rows.append((label, S, nbytes, t_bw, t_sweep))
+            results = {}
+            accuracies = [acc] + ([1e-6] if (kind, size) == second and gamma == 0.99 else [])
+            for target in accuracies:
+                for name, func, arg in SOLVERS:
+                    if target != acc and name not in ("exactrl GS-MPI (numba)", "QuantEcon MPI"):
+                        continue
+                    if name.startswith("exactrl LP") and S * A > 4 * 10**4:
+                        continue
+                    if (kind, gamma, name) in capped:
+                        entry = (
+                            label,
+                            S,
+                            gamma,
+                            target,
+                            name,
+                            "skipped",
+                            None,
+                            "> cap at a smaller size",
+                        )
+                        rows.append(entry)
+                        continue
+                    cap = args.cap
+                    if name == "QuantEcon MPI" and (kind, size) == largest:
+                        cap = args.headline_cap
+                    out = run_capped(func, arg, target, cap)
+                    if out[0] == "ok":
+                        V = out[1]
+                        cert = dp.certify(mdp, V)["error_bound"]
+                        err = float(np.max(np.abs(V - V_ref)))
+                        results[(name, target)] = out[2]
+                        entry = (label, S, gamma, target, name, f"{out[2]:.3f}", cert, err)
+                    elif out[0] == "cap":
+                        if not (name == "QuantEcon MPI" and (kind, size) == largest):
+                            capped.add((kind, gamma, name))
+                        entry = (label, S, gamma, target, name, f"> {cap:g}", None, None)
+                    else:
+                        entry = (label, S, gamma, target, name, "error", None, out[1])
+                    rows.append(entry)
+                    print(entry, flush=True)
+            qe_caps = {r[3]: r[5] for r in rows if r[0] == label and r[2] == gamma
+                       and r[4] == "QuantEcon MPI" and r[5].startswith(">")}  # fmt: skip
+            for i, row in enumerate(rows):
+                if row[0] != label or row[2] != gamma or len(row) > 8:
+                    continue
+                qe = results.get(("QuantEcon MPI", row[3]))
+                t = results.get((row[4], row[3]))
+                speed = ""
+                if qe and t:
+                    speed = f"{qe / t:.1f}x"
+                elif t and row[3] in qe_caps:
+                    speed = f"> {float(qe_caps[row[3]][2:]) / t:.0f}x"
+                rows[i] = (*row, speed)
+    elapsed = time.perf_counter() - start
+    lines += [f"- total benchmark time: {elapsed:.0f} s", ""]
+    lines += [
+        "| problem | S | γ | target | solver | time (s) | certified ‖V−V*‖ bound | measured max|V−V_ref| | speedup vs QuantEcon MPI |",  # noqa: E501
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for label, S, gamma, target, name, t, cert, err, *speed in rows:
+        cert_s = "" if cert is None else f"{cert:.1e}"
+        err_s = err if isinstance(err, str) else ("" if err is None else f"{err:.1e}")
+        sp_s = speed[0] if speed else ""
+        lines.append(
+            f"| {label} | {S} | {gamma} | {target:g} | {name} | {t} | {cert_s} | {err_s} | {sp_s} |"
+        )
+    lines += [
+        "",
+        "One Gauss-Seidel Bellman sweep against the memory-bandwidth bound (γ = 0.99 problems):",
+        "",
+        "| problem | S | bytes per sweep | streaming time at copy bandwidth (ms) | measured sweep (ms) | ratio |",  # noqa: E501
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for label, S, nbytes, t_bw, t_sweep in sweep_rows:
+        lines.append(
+            f"| {label} | {S} | {nbytes / 1e6:.1f} MB | {1e3 * t_bw:.2f} | {1e3 * t_sweep:.2f} | "
+            f"{t_sweep / t_bw:.1f}x |"
+        )
+    lines += [
+        "",
+        "Notes:",
+        "- target = the accuracy asked for: exactrl `tol=target` (a certified bound); QuantEcon "
+        "`epsilon = 2·target` (its epsilon is for an epsilon-optimal policy; its returned v is "
+        "within about epsilon/2 of V*); pymdptoolbox `epsilon = target` (span-based stop without a "
+        "shift). The certified column is `exactrl.dp.certify` of each returned V, the measured "
+        "column its distance to a reference V* (GS-MPI at a certified 1e-10).",
+        f"- `> cap`: stopped after the cap ({args.cap:g} s; {args.headline_cap:g} s for QuantEcon "
+        "MPI on the largest maze); `skipped`: the solver hit the cap on a smaller problem of the "
+        "same kind and γ. Times exclude building each library's model. LP only where S·A ≤ 4·10^4.",
+        "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
+        "- The machine is shared and noisy: compare times within this run only.",
+    ]
+    with open(args.out, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines[-(len(rows) + len(sweep_rows) + 12) :]))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,192 @@
+"""Gauss-Seidel modified policy iteration (numba) against an independent exact route.
+
+The oracle is policy iteration written here with dense (or sparse) linear solves: it returns
+V^* up to rounding, independent of any sweep, ordering or stopping rule of the solver under test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from hypothesis import given, settings
+
+from exactrl import InvalidInputError, SolverError, TabularMDP, UnsupportedDiscountError
+from exactrl._gauss_seidel import _solve, gauss_seidel_mpi, sweep_order
+from exactrl.dp import certify
+from tests.strategies import mdps
+
+#: The accuracy the brief asks of every exact DP solver against an independent route.
+AGREEMENT = 1e-7
+#: Rounding slack for comparing a certified bound to a measured error (values are O(10^3) at most).
+ROUNDING = 1e-9
+TOL = 1e-8
+
+
+def oracle_values(mdp: TabularMDP) -> np.ndarray:
+    """V* by exact policy iteration: solve (I - γ P_π) V = r_π, improve, repeat until stable."""
+    S, A = mdp.num_states, mdp.num_actions
+    policy = np.zeros(S, dtype=np.int64)
+    for _ in range(1000):
+        rows = np.arange(S) * A + policy
+        P_pi = mdp.P[rows]
+        V = spla.spsolve(
+            sp.identity(S, format="csc") - mdp.gamma * P_pi.tocsc(), mdp.r.ravel()[rows]
+        )
+        V = np.atleast_1d(V)
+        Q = mdp.backup(V)
+        # Switch only on a strict improvement so that ties cannot cycle.
+        better = Q.max(axis=1) > Q[np.arange(S), policy] + 1e-12 * (1.0 + np.abs(V))
+        if not better.any():
+            return V
+        policy = np.where(better, Q.argmax(axis=1), policy)
+    raise AssertionError("oracle policy iteration did not stabilize")
+
+
+def small_maze(size: int, slip: float, seed: int, gamma: float) -> TabularMDP:
+    """A grid maze built here, independently of exactrl.envs: walls w.p. 0.2, G bottom-right
+    (absorbing, last state, reward 10 on entry), actions up/right/down/left, slip to the sides.
+    Walled-in pockets are kept: their states never reach G (value 0) and sweep last."""
+    rng = np.random.default_rng(seed)
+    wall = rng.random((size, size)) < 0.2
+    wall[0, :] = wall[:, -1] = False  # an open top row and right column connect S to G
+    cells = [(i, j) for i in range(size) for j in range(size) if not wall[i, j]]
+    goal = (size - 1, size - 1)
+    cells.remove(goal)
+    cells.append(goal)
+    index = {c: k for k, c in enumerate(cells)}
+    S, A = len(cells), 4
+    moves = [(-1, 0), (0, 1), (1, 0), (0, -1)]
+    P = np.zeros((S, A, S))
+    for (i, j), s in index.items():
+        if (i, j) == goal:
+            P[s, :, s] = 1.0
+            continue
+        for a in range(A):
+            for d, p in ((a, 1 - slip), ((a + 1) % 4, slip / 2), ((a + 3) % 4, slip / 2)):
+                t = (i + moves[d][0], j + moves[d][1])
+                P[s, a, index.get(t, s)] += p
+    r = 10.0 * P[:, :, S - 1]
+    r[S - 1] = 0.0
+    return TabularMDP(P=P, r=r, gamma=gamma, name=f"small_maze({size})")
+
+
+def check(mdp: TabularMDP, sol, tol: float = TOL) -> None:
+    V_star = oracle_values(mdp)
+    recomputed = certify(mdp, sol.V)
+    assert sol.certificate["error_bound"] == pytest.approx(recomputed["error_bound"], abs=1e-15)
+    assert sol.certificate["error_bound"] <= tol
+    # The certificate is truthful: the measured error lies within the certified bound.
+    assert np.max(np.abs(sol.V - V_star)) <= sol.certificate["error_bound"] + ROUNDING
+    np.testing.assert_allclose(sol.V, V_star, rtol=0, atol=AGREEMENT)
+    np.testing.assert_allclose(sol.Q, mdp.backup(sol.V), rtol=0, atol=1e-12)
+    assert sol.objective == pytest.approx(float(mdp.nu0 @ sol.V), abs=1e-12)
+    assert sol.status == "optimal" and sol.algorithm == "mpi"
+    assert sol.solver == "numba-gauss-seidel"
+    # The returned policy is greedy for the returned Q (one-hot rows).
+    np.testing.assert_array_equal(sol.policy.sum(axis=1), 1.0)
+    chosen = sol.Q[np.arange(mdp.num_states), sol.policy.argmax(axis=1)]
+    np.testing.assert_allclose(chosen, sol.Q.max(axis=1), rtol=0, atol=0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(mdps())
+def test_agrees_with_policy_iteration_on_random_mdps(mdp):
+    """Property: V agrees with exact policy iteration to 1e-7 and its certificate is truthful."""
+    check(mdp, gauss_seidel_mpi(mdp, tol=TOL))
+
+
+@settings(max_examples=25, deadline=None)
+@given(mdps(min_states=2))
+def test_both_sweep_kinds_agree_with_policy_iteration(mdp):
+    """Property: forced Gauss-Seidel and forced Jacobi sweeps both certify (oracle: exact PI)."""
+    for method in ("gauss-seidel", "jacobi"):
+        check(mdp, _solve(mdp, TOL, 100_000, None, method))
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.99])
+def test_maze(gamma):
+    """A 25x25 slippery maze against exact policy iteration, with either kind of sweep."""
+    mdp = small_maze(25, slip=0.2, seed=3, gamma=gamma)
+    sol = gauss_seidel_mpi(mdp, tol=TOL)
+    check(mdp, sol)
+    assert sol.V[-1] == pytest.approx(0.0, abs=TOL)  # the goal is absorbing with zero reward
+    assert sol.extras["depth"] > 40  # the goal is connected: BFS reaches the far corner
+    for method in ("gauss-seidel", "jacobi"):
+        check(mdp, _solve(mdp, TOL, 100_000, None, method))
+
+
+def test_maze_from_environment_registry():
+    """The real gridmaze environment, where it exists."""
+    envs = pytest.importorskip("exactrl.envs")
+    if not hasattr(envs, "make"):
+        pytest.skip("exactrl.envs.make does not exist yet")
+    mdp = envs.make("gridmaze:size=20,slip=0.2,seed=0").replace(gamma=0.99)
+    check(mdp, gauss_seidel_mpi(mdp, tol=TOL))
+
+
+def test_known_answer_two_state(two_state_mdp):
+    """Puterman Example 6.2.1: V* = (-8.5714..., -20) with action 0 in state 0."""
+    sol = gauss_seidel_mpi(two_state_mdp, tol=1e-10)
+    np.testing.assert_allclose(sol.V, [-4.5 / 0.525, -20.0], rtol=0, atol=1e-10)
+    assert sol.policy.argmax(axis=1)[0] == 0
+
+
+def test_one_state(one_state_mdp):
+    """V* = r / (1 - γ) = 20."""
+    sol = gauss_seidel_mpi(one_state_mdp, tol=1e-12)
+    assert sol.V[0] == pytest.approx(20.0, abs=1e-12)
+
+
+def test_sweep_order_walks_back_from_the_goal():
+    """A chain 0 -> 1 -> ... -> 4 with 4 absorbing: the order is 4, 3, 2, 1, 0, then state 5,
+    which stays or jumps to 0 (not absorbing: one of its actions leaves), five steps from 4."""
+    S = 6
+    P = np.zeros((S, 2, S))
+    for s in range(4):
+        P[s, :, s + 1] = 1.0
+    P[4, :, 4] = 1.0
+    P[5, 0, 5] = 1.0
+    P[5, 1, 0] = 1.0
+    r = np.full((S, 2), -1.0)
+    r[4] = 0.0
+    order = sweep_order(TabularMDP(P=P, r=r, gamma=0.9))
+    np.testing.assert_array_equal(order, [4, 3, 2, 1, 0, 5])
+
+
+def test_progress_is_called_every_iteration():
+    mdp = small_maze(10, slip=0.2, seed=0, gamma=0.95)
+    calls = []
+    sol = gauss_seidel_mpi(mdp, progress=lambda i, res: calls.append((i, res)))
+    assert [i for i, _ in calls] == list(range(1, sol.iterations + 1))
+    assert all(np.isfinite(res) and res >= 0 for _, res in calls)
+
+
+def test_gamma_one_rejected():
+    mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=1.0)
+    with pytest.raises(UnsupportedDiscountError, match=r"mpi needs gamma < 1.*lp"):
+        gauss_seidel_mpi(mdp)
+
+
+@pytest.mark.parametrize("tol", [0.0, -1e-8, float("nan"), float("inf"), "1e-8", True, None])
+def test_bad_tol_rejected(one_state_mdp, tol):
+    with pytest.raises(InvalidInputError, match="tol must be"):
+        gauss_seidel_mpi(one_state_mdp, tol=tol)
+
+
+@pytest.mark.parametrize("max_iter", [0, -3, 2.5, True])
+def test_bad_max_iter_rejected(one_state_mdp, max_iter):
+    with pytest.raises(InvalidInputError, match="max_iter must be a positive integer"):
+        gauss_seidel_mpi(one_state_mdp, max_iter=max_iter)
+
+
+def test_bad_progress_rejected(one_state_mdp):
+    with pytest.raises(InvalidInputError, match="progress must be a callable"):
+        gauss_seidel_mpi(one_state_mdp, progress=3)
+
+
+def test_iteration_limit_raises_instead_of_returning_uncertified_values():
+    mdp = small_maze(15, slip=0.2, seed=1, gamma=0.99)
+    with pytest.raises(SolverError, match="max_iter = 2"):
+        gauss_seidel_mpi(mdp, tol=1e-10, max_iter=2)
