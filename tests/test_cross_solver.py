@@ -1,8 +1,8 @@
 """Every exact route to V* agrees: VI = PI = MPI (numpy and numba) = LP primal = LP dual.
 
 Oracle: each solver is an independent route (fixed-point iteration, exact linear solves, an
-interior-point LP on the occupancy measure and another on the values), so agreement to 1e-7 on random
-MDPs checks all of them at once.
+interior-point LP on the occupancy measure and another on the values), so agreement to 1e-7 on
+random MDPs checks all of them at once.
 """
 
 from __future__ import annotations
