@@ -26,7 +26,7 @@ import numpy as np
 
 from exactrl import envs
 from exactrl._atomic import atomic_open
-from exactrl.algorithms import ALGORITHMS, AlgorithmSpec, get_algorithm
+from exactrl.algorithms import ALGORITHMS, AlgorithmSpec, Option, get_algorithm
 from exactrl.errors import ExactRLError, InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
 from exactrl.solution import Solution
@@ -74,18 +74,18 @@ def _build_parser() -> argparse.ArgumentParser:
     solve.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(ALGORITHMS))
     solve.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
     solve.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
-    options: dict[str, Any] = {}
-    for spec in ALGORITHMS.values():
-        for option in spec.options:
-            options.setdefault(option.name, option)
-    for option in options.values():
-        users = [s.name for s in ALGORITHMS.values() if option in s.options]
+    for name, takers in _options_by_name().items():
+        first = takers[0][1]
+        by_default: dict[str, list[str]] = {}
+        for algorithm, option in takers:
+            by_default.setdefault(str(option.default), []).append(algorithm)
+        defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
         solve.add_argument(
-            option.flag,
-            dest=option.name,
-            type=option.type,
+            first.flag,
+            dest=name,
+            type=first.type,
             default=None,
-            help=f"{option.help} (default {option.default}; for {', '.join(users)})",
+            help=f"{first.help} (default {defaults})",
         )
     solve.add_argument("--json", action="store_true", help="print one JSON object")
     solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
@@ -147,19 +147,27 @@ class _Progress:
 # ---------------------------------------------------------------------------------------- solving
 
 
+def _options_by_name() -> dict[str, list[tuple[str, Option]]]:
+    """Each option name, with the algorithms that take it and their own Option records."""
+    takers: dict[str, list[tuple[str, Option]]] = {}
+    for spec in ALGORITHMS.values():
+        for option in spec.options:
+            takers.setdefault(option.name, []).append((spec.name, option))
+    return takers
+
+
 def _algorithm_kwargs(spec: AlgorithmSpec, args: argparse.Namespace) -> dict[str, Any]:
     """The options the user set, checked against those the algorithm takes."""
     accepted = {option.name for option in spec.options}
     kwargs = {}
-    for name in {option.name for s in ALGORITHMS.values() for option in s.options}:
+    for name, takers in _options_by_name().items():
         value = getattr(args, name)
         if value is None:
             continue
         if name not in accepted:
-            flag = "--" + name.replace("_", "-")
-            takers = [s.name for s in ALGORITHMS.values() if name in {o.name for o in s.options}]
             raise InvalidInputError(
-                f"{flag} does not apply to {spec.name}; it applies to: {', '.join(takers)}"
+                f"{takers[0][1].flag} does not apply to {spec.name}; it applies to: "
+                + ", ".join(algorithm for algorithm, _ in takers)
             )
         kwargs[name] = value
     return kwargs

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import subprocess
 import sys
 import time
@@ -145,6 +146,11 @@ def test_gamma_one_runs_the_average_reward_lp(capsys):
         (["solve", "vi", "nchain", "--gamma", "abc"], 2, "invalid float value: 'abc'"),
         (["solve", "lp", "nchain", "--solver", "NOPE"], 2, "NOPE"),
         (["solve", "vi", "nchain", "--max-iter", "1"], 1, "solver failed"),
+        (["solve", "pi", "nchain", "--max-iter", "1"], 1, "pi did not converge within max_iter"),
+        (["solve", "vi", "nchain", "--backend", "numba"], 2, "it applies to: mpi$"),
+        (["solve", "mpi", "nchain", "--backend", "gpu"], 2, "gpu"),
+        (["solve", "vi", "nchain", "--tol", "-1"], 2, "tol"),
+        (["export", "nchain", "/no/such/folder/x.npz"], 2, "does not exist"),
         (["frobnicate"], 2, "invalid choice: 'frobnicate'"),
         ([], 2, "required"),
     ],
@@ -155,7 +161,7 @@ def test_errors_are_one_line_with_the_right_exit_status(capsys, argv, status, ma
     assert out == ""
     assert err.count("\n") == 1 and err.startswith("exactrl: "), err
     assert "Traceback" not in err
-    assert __import__("re").search(match, err), err
+    assert re.search(match, err.strip()), err
 
 
 def test_console_script_runs_without_traceback():
