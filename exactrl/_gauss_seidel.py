@@ -32,6 +32,19 @@ The order
 the states with the largest reward; states that reach none of them keep their natural order at the
 end. The kernel is relabelled once into that order so that the sweeps stream through memory.
 
+Shallow MDPs and Jacobi sweeps
+------------------------------
+Where the largest BFS distance (the *depth*) is below :math:`1/(1-\gamma)`, Jacobi sweeps run
+instead (see :func:`gauss_seidel_mpi`). A bottom-up BFS probe on the forward graph (level l: the
+unvisited states with a successor at level l - 1) finds the depth of such fast-mixing MDPs in a few
+streaming passes, without building the reverse graph; it gives up when the frontier grows slowly
+(a maze) or after :data:`PROBE_LEVELS` levels, and then the full BFS decides. The Jacobi Bellman
+step is scipy's CSR product :math:`PV` followed by a compiled max over actions; the greedy
+policy's rows :math:`P[sA + \pi(s)]` are extracted (again only when :math:`\pi` changed) and
+applied by scipy's CSR product at most :data:`JACOBI_POLICY_SWEEPS` times, stopping early once
+:math:`\operatorname{span}(T_\pi V - V)` meets the target, which is then
+:math:`\operatorname{span}(TV - V)` too while :math:`\pi` stays greedy.
+
 Stopping and the certificate
 ----------------------------
 The iteration starts from :math:`V_0 = \min_{s,a} r(s,a) / (1-\gamma)`, so :math:`T V_0 \ge V_0`
@@ -67,8 +80,9 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
+import scipy.sparse as sp
 
-from exactrl.dp import certify, greedy_policy
+from exactrl.dp import _row_max, certify, greedy_policy
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
 from exactrl.solution import Solution
@@ -79,9 +93,19 @@ __all__ = ["gauss_seidel_mpi", "sweep_order"]
 #: Bellman sweep A rows; on a 10^6-cell maze 8 was fastest of 0, 2, 4, 8, 16 (bench/bench_dp.py).
 POLICY_SWEEPS = 8
 
-#: Jacobi policy applications after each Jacobi Bellman application (shallow MDPs, see
-#: :func:`gauss_seidel_mpi`); of 5, 10, 20 on random 10^5-state MDPs 5-10 were fastest.
-JACOBI_POLICY_SWEEPS = 8
+#: Most Jacobi policy applications after each Jacobi Bellman application (shallow MDPs, see
+#: :func:`gauss_seidel_mpi`); the evaluation stops earlier once span(T_pi V - V) meets the target.
+#: On random 10^4- and 10^5-state MDPs 10 was fastest of 10, 20, 30, 50 (also with a stop at
+#: 10^-3 times the Bellman span); one application costs about a fifth of a Bellman step there.
+JACOBI_POLICY_SWEEPS = 10
+
+#: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
+PROBE_LEVELS = 12
+
+#: The probe gives up (and the full BFS decides) once a level reaches fewer than this many times
+#: the states of the level before while most states are still unreached: a frontier that grows
+#: that slowly (a maze's grows linearly) will not cover the graph within a few levels.
+_PROBE_GROWTH = 2
 
 #: The span test must pass with this margin before the certificate is computed, so that rounding
 #: differences between the compiled sweeps and the vectorized check do not waste a verification.
@@ -134,13 +158,11 @@ def sweep_order(mdp: TabularMDP) -> np.ndarray:
     return _order_and_depth(mdp)[0]
 
 
-def _order_and_depth(mdp: TabularMDP) -> tuple[np.ndarray, int]:
+def _order_and_depth(mdp: TabularMDP, is_source=None) -> tuple[np.ndarray, int]:
     """:func:`sweep_order` and the largest finite BFS distance (the depth of the MDP's graph)."""
     S, A = mdp.num_states, mdp.num_actions
     P = mdp.P
-    absorbing = _absorbing(P.indptr, P.indices, P.data, A)
-    best = mdp.r.max(axis=1)
-    sources = np.flatnonzero(absorbing | (best == best.max()))
+    sources = np.flatnonzero(_is_source(mdp) if is_source is None else is_source)
     # Rows s*A .. s*A+A-1 are contiguous, so indptr[::A] is the state-level graph's row pointer.
     distance = _reverse_bfs(P.indptr[::A], P.indices, P.data, sources)
     reached = distance >= 0
@@ -148,6 +170,25 @@ def _order_and_depth(mdp: TabularMDP) -> tuple[np.ndarray, int]:
     order = np.argsort(np.where(reached, distance, S + 1), kind="stable").astype(np.int64)
     depth = int(distance.max()) if reached.any() else 0
     return order, depth
+
+
+def _is_source(mdp: TabularMDP) -> np.ndarray:
+    """The BFS sources of :func:`sweep_order`: absorbing states and those of the best reward."""
+    P = mdp.P
+    best = _row_max(mdp.r)
+    return _absorbing(P.indptr, P.indices, P.data, mdp.num_actions) | (best == best.max())
+
+
+def _shallow_depth(mdp: TabularMDP, is_source: np.ndarray) -> int | None:
+    """The depth of :func:`sweep_order` if it is below ``1/(1-gamma)``, found by the cheap
+    bottom-up probe; None when the MDP may be deep (then the full BFS decides)."""
+    levels = min(PROBE_LEVELS, math.ceil(1.0 / (1.0 - mdp.gamma)))
+    P = mdp.P
+    state_ptr = P.indptr[:: mdp.num_actions]
+    depth = int(_probe_depth(state_ptr, P.indices, P.data, is_source, levels))
+    if depth < 0 or depth * (1.0 - mdp.gamma) >= 1.0:
+        return None
+    return depth
 
 
 @numba.njit(cache=True)
@@ -275,11 +316,12 @@ def _bellman_sweep(indptr, indices, data, r, A, V, policy):  # pragma: no cover 
 
 
 @numba.njit(cache=True)
-def _policy_rows(indptr, indices, data, r, A, policy):  # pragma: no cover - compiled
+def _policy_rows(indptr, indices, data, r, A, policy, scale):  # pragma: no cover - compiled
     """The rows ``k*A + policy[k]`` as a compact CSR (one row per state), so that the policy
-    sweeps stream through memory instead of skipping over the other actions' rows."""
+    sweeps stream through memory instead of skipping over the other actions' rows; the
+    probabilities are multiplied by ``scale``. The row pointer has the dtype of ``indptr``."""
     S = policy.size
-    ptr = np.zeros(S + 1, dtype=np.int64)
+    ptr = np.zeros(S + 1, dtype=indptr.dtype)
     for k in range(S):
         row = k * A + policy[k]
         ptr[k + 1] = ptr[k] + indptr[row + 1] - indptr[row]
@@ -292,7 +334,7 @@ def _policy_rows(indptr, indices, data, r, A, policy):  # pragma: no cover - com
         out = ptr[k]
         for j in range(indptr[row], indptr[row + 1]):
             idx[out] = indices[j]
-            dat[out] = data[j]
+            dat[out] = scale * data[j]
             out += 1
     return ptr, idx, dat, rew
 
@@ -309,36 +351,74 @@ def _policy_sweeps(ptr, idx, dat, rew, V, sweeps):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True)
-def _bellman_jacobi(indptr, indices, data, r, A, V, out, policy):  # pragma: no cover
-    """``out = TV`` (Jacobi) and the argmax; returns min, max of TV - V."""
+def _greedy_step(PV, r, A, gamma, V, out, policy):  # pragma: no cover - compiled
+    """From ``PV = P @ V``: ``out = TV``, the greedy ``policy`` (updated in place), min and max
+    of ``TV - V``, and the number of states whose greedy action changed."""
     lo = np.inf
     hi = -np.inf
+    changed = 0
     for k in range(V.size):
         best = -np.inf
         best_a = 0
         for a in range(A):
-            row = k * A + a
-            acc = r[row]
-            for j in range(indptr[row], indptr[row + 1]):
-                acc += data[j] * V[indices[j]]
-            if acc > best:
-                best = acc
+            q = r[k * A + a] + gamma * PV[k * A + a]
+            if q > best:
+                best = q
                 best_a = a
         out[k] = best
-        policy[k] = best_a
+        if policy[k] != best_a:
+            policy[k] = best_a
+            changed += 1
         lo = min(lo, best - V[k])
         hi = max(hi, best - V[k])
-    return lo, hi
+    return lo, hi, changed
 
 
 @numba.njit(cache=True)
-def _policy_jacobi(ptr, idx, dat, rew, V, out):  # pragma: no cover - compiled
-    """``out = T_pi V`` (Jacobi) for a policy given by its compact rows."""
-    for k in range(V.size):
-        acc = rew[k]
-        for j in range(ptr[k], ptr[k + 1]):
-            acc += dat[j] * V[idx[j]]
-        out[k] = acc
+def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no cover
+    """The BFS depth of :func:`sweep_order` where it is below ``max_levels``, else -1.
+
+    A *bottom-up* BFS on the forward graph: level l takes every unvisited state with a successor
+    (P > 0) at level l - 1. No reverse adjacency is built, the kernel is streamed in storage order
+    and a state's scan stops at its first such successor: on fast-mixing graphs, where every state
+    is reached within a few levels, this costs a few passes over the kernel; on deep graphs it
+    gives up after ``max_levels`` levels.
+    """
+    S = state_ptr.size - 1
+    level = np.full(S, -1, dtype=np.int16)  # max_levels < 2**15; a small array stays in cache
+    pending = np.empty(S, dtype=np.int64)
+    n = 0
+    for s in range(S):
+        if is_source[s]:
+            level[s] = 0
+        else:
+            pending[n] = s
+            n += 1
+    previous = S - n  # the sources, level 0
+    for ell in range(1, max_levels + 1):
+        if n == 0:
+            return ell - 1
+        kept = 0
+        for i in range(n):
+            s = pending[i]
+            found = False
+            for j in range(state_ptr[s], state_ptr[s + 1]):
+                if level[indices[j]] == ell - 1 and data[j] > 0.0:
+                    found = True
+                    break
+            if found:
+                level[s] = ell
+            else:
+                pending[kept] = s
+                kept += 1
+        new = n - kept
+        if new == 0:  # nothing new: the states left reach no source
+            return ell - 1
+        if new < _PROBE_GROWTH * previous and 2 * kept > S:
+            return -1  # a slowly growing frontier (a maze): the graph is deep, give up early
+        previous = new
+        n = kept
+    return -1
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,10 +465,13 @@ def gauss_seidel_mpi(
     source of :func:`sweep_order` (fast-mixing MDPs such as random ones), there is no order to
     exploit and the slowest error is the constant vector, which Jacobi sweeps keep constant and
     the midpoint shift removes for free, while Gauss-Seidel sweeps bend it and must wait for it to
-    decay like :math:`\gamma^n`. There the same loop runs with Jacobi applications
-    (:data:`JACOBI_POLICY_SWEEPS` policy applications per iteration) and stops on the exact
-    span test :math:`\operatorname{span}(TV - V) \le 2(1-\gamma)\,\mathrm{tol}`
-    (``extras["sweep"]`` says which ran).
+    decay like :math:`\gamma^n`. There the same loop runs with Jacobi applications (up to
+    :data:`JACOBI_POLICY_SWEEPS` policy applications per iteration, fewer once
+    :math:`\operatorname{span}(T_\pi V - V)` meets the target) and stops on the exact span test
+    :math:`\operatorname{span}(TV - V) \le 2(1-\gamma)\,\mathrm{tol}`, certifying the shifted
+    :math:`V + (\min + \max)(TV - V)/(2(1-\gamma))` (``extras["sweep"]`` says which ran). Such
+    MDPs are recognized by a cheap bottom-up BFS probe before the full ordering is built (module
+    docstring).
 
     Parameters
     ----------
@@ -481,75 +564,20 @@ def _limit(tol: float, max_iter: int, estimate: float) -> SolverError:
 def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> Solution:
     """The solver; ``method`` "auto" | "gauss-seidel" | "jacobi" (the benchmark explores them)."""
     start = time.perf_counter()
-    S, A = mdp.num_states, mdp.num_actions
-    gamma = mdp.gamma
-    order, depth = _order_and_depth(mdp)
+    order = None
+    is_source = _is_source(mdp)
+    depth = None if method == "gauss-seidel" else _shallow_depth(mdp, is_source)
+    if depth is None:  # possibly deep, or Gauss-Seidel asked for: the full BFS and the order
+        order, depth = _order_and_depth(mdp, is_source)
     if method == "auto":
-        method = "gauss-seidel" if depth * (1.0 - gamma) >= 1.0 else "jacobi"
-    gauss_seidel = method == "gauss-seidel"
-    if policy_sweeps is None:
-        policy_sweeps = POLICY_SWEEPS if gauss_seidel else JACOBI_POLICY_SWEEPS
-    P = mdp.P
-    if gauss_seidel:
-        indptr, indices, data, r = _relabel(
-            P.indptr, P.indices, P.data, mdp.r.ravel(), order, gamma, A, True
-        )
-    else:  # Jacobi sweeps gain nothing from an order: the kernel as it is, times gamma
-        order = np.arange(S, dtype=np.int64)
-        indptr, indices, data, r = P.indptr, P.indices, gamma * P.data, mdp.r.ravel()
-    # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
-    V = np.full(S, float(mdp.r.min()) / (1.0 - gamma))
-    policy = np.zeros(S, dtype=np.int64)
-    work = np.empty(S)
-    target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
-    stall = _Stall(tol)
-    certifications = sweeps = iteration = 0
-    next_check, history = 0, []
-    while True:
-        if iteration >= max_iter:
-            raise _limit(tol, max_iter, history[-1] if history else np.inf)
-        iteration += 1
-        if gauss_seidel:
-            estimate = _bellman_sweep(indptr, indices, data, r, A, V, policy)
-            rows = _policy_rows(indptr, indices, data, r, A, policy)
-            _policy_sweeps(*rows, V, policy_sweeps)
-            ready = estimate <= _FIRST_CHECK_FACTOR * target and iteration >= next_check
-        else:
-            lo, hi = _bellman_jacobi(indptr, indices, data, r, A, V, work, policy)
-            estimate = hi - lo
-            ready = estimate <= _SAFETY * target
-            if not ready:  # V <- T_pi^m T V, alternating buffers
-                V, work = work, V
-                rows = _policy_rows(indptr, indices, data, r, A, policy)
-                for _ in range(policy_sweeps):
-                    _policy_jacobi(*rows, V, work)
-                    V, work = work, V
-        sweeps += 1 + (0 if ready and not gauss_seidel else policy_sweeps)
-        history.append(estimate)
-        if progress is not None:
-            progress(iteration, estimate)
-        stall(iteration, estimate, V)
-        if not ready:
-            continue
-        # Verify: one Jacobi backup of the values in natural order, then the midpoint shift.
-        if gauss_seidel:
-            V_natural = np.empty(S)
-            V_natural[order] = V
-        else:
-            V_natural = V.copy()
-        certifications += 1
-        candidate, bound, shift = _verify(mdp, V_natural)
-        if bound["error_bound"] <= tol:
-            break
-        if gauss_seidel:  # schedule the next check from the observed rate of decrease
-            back = min(5, len(history) - 1)
-            rate = (history[-1] / history[-1 - back]) ** (1.0 / back) if back else 0.5
-            rate = min(max(rate, 1e-3), 0.999)
-            needed = math.log(bound["error_bound"] / tol) / -math.log(rate)
-            next_check = iteration + max(1, math.ceil(needed))
-        else:  # a rounding difference between the two residuals: ask for a margin
-            target *= 0.5
-            V, work = work, V
+        method = "gauss-seidel" if depth * (1.0 - mdp.gamma) >= 1.0 else "jacobi"
+    if method == "gauss-seidel":
+        sweeps = POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
+        state = _gauss_seidel_loop(mdp, tol, max_iter, progress, order, sweeps)
+    else:
+        sweeps = JACOBI_POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
+        state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps)
+    candidate, bound, shift, estimate, iteration, total_sweeps, certifications = state
     Q = mdp.backup(candidate)
     certificate = dict(bound)
     certificate["tol"] = tol
@@ -567,10 +595,104 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
         time_s=time.perf_counter() - start,
         extras={
             "sweep": method,
-            "sweeps": sweeps,
-            "policy_sweeps": policy_sweeps,
+            "sweeps": total_sweeps,
+            "policy_sweeps": sweeps,
             "depth": depth,
             "shift": shift,
             "certifications": certifications,
         },
     )
+
+
+def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
+    """Gauss-Seidel MPI in the sweep ``order``; returns the verified state (see :func:`_solve`)."""
+    S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
+    P = mdp.P
+    indptr, indices, data, r = _relabel(
+        P.indptr, P.indices, P.data, mdp.r.ravel(), order, gamma, A, True
+    )
+    # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
+    V = np.full(S, float(mdp.r.min()) / (1.0 - gamma))
+    policy = np.zeros(S, dtype=np.int64)
+    target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
+    stall = _Stall(tol)
+    certifications = sweeps = iteration = 0
+    next_check, history = 0, []
+    while True:
+        if iteration >= max_iter:
+            raise _limit(tol, max_iter, history[-1] if history else np.inf)
+        iteration += 1
+        estimate = _bellman_sweep(indptr, indices, data, r, A, V, policy)
+        rows = _policy_rows(indptr, indices, data, r, A, policy, 1.0)
+        _policy_sweeps(*rows, V, policy_sweeps)
+        sweeps += 1 + policy_sweeps
+        history.append(estimate)
+        if progress is not None:
+            progress(iteration, estimate)
+        stall(iteration, estimate, V)
+        if estimate > _FIRST_CHECK_FACTOR * target or iteration < next_check:
+            continue
+        # Verify: one Jacobi backup of the values in natural order, then the midpoint shift.
+        V_natural = np.empty(S)
+        V_natural[order] = V
+        certifications += 1
+        candidate, bound, shift = _verify(mdp, V_natural)
+        if bound["error_bound"] <= tol:
+            return candidate, bound, shift, estimate, iteration, sweeps, certifications
+        # Schedule the next check from the observed rate of decrease.
+        back = min(5, len(history) - 1)
+        rate = (history[-1] / history[-1 - back]) ** (1.0 / back) if back else 0.5
+        rate = min(max(rate, 1e-3), 0.999)
+        needed = math.log(bound["error_bound"] / tol) / -math.log(rate)
+        next_check = iteration + max(1, math.ceil(needed))
+
+
+def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
+    """Jacobi MPI with early-stopped policy evaluation (see :func:`gauss_seidel_mpi`)."""
+    S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
+    P = mdp.P
+    r = mdp.r.ravel()
+    V = np.full(S, float(mdp.r.min()) / (1.0 - gamma))
+    TV = np.empty(S)
+    policy = np.full(S, -1, dtype=np.int64)  # no action yet: the first step counts as a change
+    target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
+    stall = _Stall(tol)
+    certifications = sweeps = iteration = 0
+    estimate = np.inf
+    P_pi = rew = None
+    while True:
+        if iteration >= max_iter:
+            raise _limit(tol, max_iter, estimate)
+        iteration += 1
+        # The Bellman step by scipy's compiled CSR product, then the compiled max over actions.
+        lo, hi, changed = _greedy_step(P @ V, r, A, gamma, V, TV, policy)
+        estimate = hi - lo
+        sweeps += 1
+        if progress is not None:
+            progress(iteration, estimate)
+        stall(iteration, estimate, V)
+        if estimate <= _SAFETY * target:
+            # TW - W = (TV - V) - (lo + hi)/2 for the shifted W = V + shift: certify W itself.
+            shift = (lo + hi) / (2.0 * (1.0 - gamma))
+            candidate = V + shift
+            certifications += 1
+            bound = certify(mdp, candidate)
+            if bound["error_bound"] <= tol:
+                return candidate, bound, shift, estimate, iteration, sweeps, certifications
+            target *= 0.5  # a rounding difference between the two residuals: ask for a margin
+        # Policy evaluation from TV = T_pi V, stopped early once span(T_pi V - V) is below the
+        # target (then so is span(TV - V) while pi stays greedy). The kernel of pi is extracted
+        # again only when the greedy policy changed.
+        if changed or P_pi is None:
+            ptr, idx, dat, rew = _policy_rows(P.indptr, P.indices, P.data, r, A, policy, gamma)
+            P_pi = sp.csr_matrix((dat, idx, ptr), shape=(S, S))
+        V = TV
+        goal = _SAFETY * target
+        for _ in range(policy_sweeps):
+            W = rew + P_pi @ V
+            sweeps += 1
+            d = W - V
+            V = W
+            if float(d.max() - d.min()) <= goal:
+                break
+        TV = np.empty(S)

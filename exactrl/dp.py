@@ -86,7 +86,8 @@ Modified policy iteration
 Between two greedy steps, MPI applies the fixed policy's operator :math:`T_\pi` ``m`` times
 (``m = 1`` is value iteration; Puterman 1994, §6.5). With the same midpoint shift as value
 iteration — a constant commutes with :math:`T_\pi` up to the factor :math:`\gamma` — it stops on
-the same certified bound.
+the same certified bound. The numba backend (:mod:`exactrl._gauss_seidel`, the default from
+:math:`SA \ge 1000`) runs Gauss-Seidel sweeps on deep MDPs and Jacobi sweeps on shallow ones.
 
 The average-reward case (γ = 1)
 -------------------------------
@@ -154,8 +155,9 @@ _KRYLOV_RTOL_FLOOR = 1e-10
 #: Relative roundoff of a residual or a backup: a few hundred units in the last place.
 _ROUNDOFF = 256 * np.finfo(np.float64).eps
 _MPI_BACKENDS = ("auto", "numpy", "numba")
-#: S*A from which backend="auto" uses the numba Gauss-Seidel MPI (when it is installed).
-_NUMBA_MIN_PAIRS = 10_000
+#: S*A from which backend="auto" uses the numba Gauss-Seidel MPI (when it is installed): from
+#: S*A = 5000 (random 10^3-state MDPs, 5 actions) it was already about 1.5x faster than numpy.
+_NUMBA_MIN_PAIRS = 1_000
 
 Progress = Callable[[int, float], object] | None
 
@@ -188,8 +190,17 @@ def certify(mdp: TabularMDP, V: np.ndarray) -> dict[str, float]:
     {'bellman_residual': 0.25, 'error_bound': 0.5}
     """
     V = np.asarray(V, dtype=np.float64)
-    residual = float(np.max(np.abs(mdp.backup(V).max(axis=1) - V)))
+    residual = float(np.max(np.abs(_row_max(mdp.backup(V)) - V)))
     return {"bellman_residual": residual, "error_bound": residual / (1.0 - mdp.gamma)}
+
+
+def _row_max(Q: np.ndarray) -> np.ndarray:
+    """``Q.max(axis=1)`` of an (S, A) array, by A elementwise maxima over its columns (the same
+    values; numpy's reduction along a short contiguous axis is several times slower)."""
+    best = Q[:, 0].copy()
+    for a in range(1, Q.shape[1]):
+        np.maximum(best, Q[:, a], out=best)
+    return best
 
 
 def _check_tol(tol) -> float:
@@ -496,7 +507,8 @@ def modified_policy_iteration(
         Most improvement steps (numpy) or sweeps (numba).
     backend : {"auto", "numpy", "numba"}
         ``"numba"`` delegates to :func:`exactrl._gauss_seidel.gauss_seidel_mpi` (Gauss-Seidel
-        sweeps; ``m`` is not used); ``"auto"`` does so when ``S*A >= 10**4`` and that module is
+        sweeps, or Jacobi sweeps with early-stopped evaluation on shallow, fast-mixing MDPs;
+        ``m`` is not used); ``"auto"`` does so when ``S*A >= 1000`` and that module is
         installed, and uses numpy otherwise.
     progress : callable(iteration, residual), optional
         Called after every improvement step with the Bellman residual of the shifted iterate.

@@ -190,3 +190,66 @@ def test_iteration_limit_raises_instead_of_returning_uncertified_values():
     mdp = small_maze(15, slip=0.2, seed=1, gamma=0.99)
     with pytest.raises(SolverError, match="max_iter = 2"):
         gauss_seidel_mpi(mdp, tol=1e-10, max_iter=2)
+
+
+# --- the dispatch between Gauss-Seidel and Jacobi sweeps ---------------------------------------
+
+
+def random_sparse(S: int, A: int, k: int, gamma: float, seed: int) -> TabularMDP:
+    """k uniformly drawn successors per row, exponential weights, normal rewards."""
+    rng = np.random.default_rng(seed)
+    rows = np.repeat(np.arange(S * A), k)
+    P = sp.csr_matrix((rng.exponential(size=S * A * k), (rows, rng.integers(S, size=S * A * k))))
+    P = sp.csr_matrix(P, shape=(S * A, S))
+    P = sp.diags(1.0 / np.asarray(P.sum(axis=1)).ravel()) @ P
+    return TabularMDP(P=P.tocsr(), r=rng.normal(size=(S, A)), gamma=gamma)
+
+
+def test_probe_settles_random_mdps_without_the_full_bfs(monkeypatch):
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=2000, A=5, k=5, gamma=0.99, seed=3)
+    depth = gs._order_and_depth(mdp)[1]
+    assert gs._shallow_depth(mdp, gs._is_source(mdp)) == depth  # the probe's depth is exact
+    monkeypatch.setattr(gs, "_order_and_depth", lambda *a: pytest.fail("full BFS not needed"))
+    sol = gauss_seidel_mpi(mdp, tol=TOL)
+    assert sol.extras["sweep"] == "jacobi" and sol.extras["depth"] == depth
+    check(mdp, sol)
+
+
+def test_probe_gives_up_on_mazes_and_the_full_bfs_picks_gauss_seidel():
+    import exactrl._gauss_seidel as gs
+
+    mdp = small_maze(30, slip=0.2, seed=0, gamma=0.9)
+    assert gs._shallow_depth(mdp, gs._is_source(mdp)) is None
+    sol = gauss_seidel_mpi(mdp, tol=TOL)
+    assert sol.extras["sweep"] == "gauss-seidel" and sol.extras["depth"] > 40
+    check(mdp, sol)
+
+
+@pytest.mark.parametrize("gamma", [0.5, 0.9])
+def test_probe_depth_matches_the_bfs_or_defers(gamma):
+    import exactrl._gauss_seidel as gs
+
+    for mdp in (
+        random_sparse(S=500, A=2, k=2, gamma=gamma, seed=1),
+        small_maze(8, slip=0.2, seed=1, gamma=gamma),
+    ):
+        depth = gs._order_and_depth(mdp)[1]
+        probe = gs._shallow_depth(mdp, gs._is_source(mdp))
+        assert probe is None or (probe == depth and depth * (1.0 - gamma) < 1.0)
+        sol = gauss_seidel_mpi(mdp, tol=TOL)
+        assert sol.extras["sweep"] == ("gauss-seidel" if depth * (1.0 - gamma) >= 1.0 else "jacobi")
+        check(mdp, sol)
+
+
+def test_jacobi_reuses_the_policy_kernel_when_the_policy_is_stable(monkeypatch):
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=3000, A=4, k=3, gamma=0.99, seed=4)
+    calls = []
+    real = gs._policy_rows
+    monkeypatch.setattr(gs, "_policy_rows", lambda *a: calls.append(1) or real(*a))
+    sol = gs._solve(mdp, TOL, 100_000, None, "jacobi")
+    check(mdp, sol)
+    assert len(calls) < sol.iterations  # at least one step kept the previous greedy policy
