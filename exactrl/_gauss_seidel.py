@@ -82,7 +82,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from exactrl.dp import _row_max, certify, greedy_policy
+from exactrl.dp import _row_max, certify, finish_solution
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
 from exactrl.solution import Solution
@@ -578,21 +578,16 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
         sweeps = JACOBI_POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
         state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps)
     candidate, bound, shift, estimate, iteration, total_sweeps, certifications = state
-    Q = mdp.backup(candidate)
-    certificate = dict(bound)
-    certificate["tol"] = tol
-    certificate["sweep_estimate"] = estimate
-    return Solution(
-        algorithm="mpi",
-        V=candidate,
-        Q=Q,
-        policy=greedy_policy(Q),
-        objective=float(mdp.nu0 @ candidate),
-        certificate=certificate,
-        solver="numba-gauss-seidel",
-        status="optimal",
+    return finish_solution(
+        "mpi",
+        mdp,
+        candidate,
+        tol=tol,
         iterations=iteration,
-        time_s=time.perf_counter() - start,
+        start=start,
+        solver="numba-gauss-seidel",
+        certificate=bound,  # certify() of `candidate` itself, done by the verification step
+        extra_certificate={"sweep_estimate": estimate},
         extras={
             "sweep": method,
             "sweeps": total_sweeps,

@@ -132,6 +132,7 @@ __all__ = [
     "KRYLOV_BUDGET",
     "POLICY_ATOL",
     "certify",
+    "finish_solution",
     "greedy_policy",
     "modified_policy_iteration",
     "occupancy_measure",
@@ -371,20 +372,28 @@ def _evaluate(
     return _solve(M, r_pi, V0, target, what)
 
 
-def _finish(
+def finish_solution(
     algorithm: str,
     mdp: TabularMDP,
     V: np.ndarray,
+    *,
     tol: float,
-    extra_certificate: dict[str, float],
     iterations: int,
     start: float,
+    solver: str = "numpy",
+    certificate: dict[str, float] | None = None,
+    extra_certificate: dict[str, float] | None = None,
     extras: dict | None = None,
 ) -> Solution:
+    """The :class:`Solution` of a DP solver that returns ``V``: Q, the greedy policy, ⟨ν0, V⟩.
+
+    ``certificate`` is :func:`certify` of ``V``, computed here unless the solver already did it
+    (on the very vector it returns); ``extra_certificate`` adds the solver's own entries.
+    """
     Q = mdp.backup(V)
-    certificate = certify(mdp, V)
+    certificate = dict(certify(mdp, V) if certificate is None else certificate)
     certificate["tol"] = tol
-    certificate.update(extra_certificate)
+    certificate.update(extra_certificate or {})
     return Solution(
         algorithm=algorithm,
         V=V,
@@ -392,7 +401,7 @@ def _finish(
         policy=greedy_policy(Q),
         objective=float(mdp.nu0 @ V),
         certificate=certificate,
-        solver="numpy",
+        solver=solver,
         status="optimal",
         iterations=iterations,
         time_s=time.perf_counter() - start,
@@ -470,7 +479,15 @@ def value_iteration(
     V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, None, "vi")
     delta = mdp.backup(V).max(axis=1) - V
     span = float(delta.max() - delta.min())
-    return _finish("vi", mdp, V, tol, {"span_residual": span}, iterations, start)
+    return finish_solution(
+        "vi",
+        mdp,
+        V,
+        tol=tol,
+        iterations=iterations,
+        start=start,
+        extra_certificate={"span_residual": span},
+    )
 
 
 def modified_policy_iteration(
@@ -564,14 +581,14 @@ def modified_policy_iteration(
     V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, m, "mpi")
     delta = mdp.backup(V).max(axis=1) - V
     span = float(delta.max() - delta.min())
-    return _finish(
+    return finish_solution(
         "mpi",
         mdp,
         V,
-        tol,
-        {"span_residual": span},
-        iterations,
-        start,
+        tol=tol,
+        iterations=iterations,
+        start=start,
+        extra_certificate={"span_residual": span},
         extras={"m": m, "sweeps": (iterations - 1) * m + 1},
     )
 
@@ -733,7 +750,9 @@ def policy_iteration(
         certificate = certify(mdp, V)
         if certificate["error_bound"] <= tol:
             extra = {"evaluation_residual": rho, "improvement_threshold": theta}
-            solution = _finish("pi", mdp, V, tol, extra, iteration, start)
+            solution = finish_solution(
+                "pi", mdp, V, tol=tol, iterations=iteration, start=start, extra_certificate=extra
+            )
             policy = np.zeros((S, mdp.num_actions))
             policy[states, actions] = 1.0
             return dataclasses.replace(solution, policy=policy)
