@@ -397,3 +397,15 @@ def test_benchmark_maze_builds_in_seconds() -> None:
     elapsed = time.perf_counter() - start
     assert 7.5e5 < mdp.num_states < 8.5e5
     assert elapsed < 15.0, elapsed
+
+
+def test_geometry_of_a_gridmaze_spec_matches_its_mdp():
+    from exactrl.envs import geometry
+
+    maze = geometry("gridmaze:size=12,seed=4,slip=0.1")
+    mdp = make("gridmaze:size=12,seed=4,slip=0.1")
+    assert maze is not None and maze.num_states == mdp.num_states
+    assert (maze.to_mdp(mdp.gamma).P != mdp.P).nnz == 0
+    assert geometry("nchain") is None and geometry("x.npz") is None
+    with pytest.raises(InvalidInputError, match="unknown parameter 'sise'"):
+        geometry("gridmaze:sise=3")

@@ -17,6 +17,7 @@ from exactrl.envs.gridmaze import (
     GOAL_REWARD,
     MOVES,
     GridMaze,
+    build_maze,
     builtin_maps,
     generate_maze,
     load_maze,
@@ -26,7 +27,7 @@ from exactrl.envs.gridmaze import (
 from exactrl.envs.lineworld import lineworld_optimal_values
 from exactrl.envs.nchain import nchain_optimal_values
 from exactrl.envs.npz import load_npz, save_npz
-from exactrl.envs.registry import ENVIRONMENTS, SPECIAL_FORMS, make, parse_spec
+from exactrl.envs.registry import ENVIRONMENTS, SPECIAL_FORMS, geometry, make, parse_spec
 
 __all__ = [
     "DEFAULT_GAMMA",
@@ -38,9 +39,11 @@ __all__ = [
     "GridMaze",
     "MDPEnv",
     "Parameter",
+    "build_maze",
     "builtin_maps",
     "from_gym",
     "generate_maze",
+    "geometry",
     "gridmaze",
     "gym_adapter",
     "lineworld",

@@ -493,6 +493,21 @@ def gridmaze(
     exactrl.errors.InvalidInputError: gridmaze: give either map= (a built-in or a file) or \
 size= (a generated maze), not both; got map='umaze', size=10
     """
+    return build_maze(map=map, size=size, seed=seed, walls=walls, slip=slip).to_mdp(gamma)
+
+
+def build_maze(
+    map: str | None = None,
+    size: int | None = None,
+    seed: int | None = None,
+    walls: float | None = None,
+    slip: float = 0.0,
+) -> GridMaze:
+    """The :class:`GridMaze` geometry that :func:`gridmaze` turns into an MDP (same arguments).
+
+    >>> build_maze(size=8, seed=1).layout.shape
+    (8, 8)
+    """
     if size is None:
         if seed is not None or walls is not None:
             given = "seed" if seed is not None else "walls"
@@ -513,4 +528,4 @@ size= (a generated maze), not both; got map='umaze', size=10
             walls=0.2 if walls is None else walls,
             slip=slip,
         )
-    return maze.to_mdp(gamma)
+    return maze

@@ -20,13 +20,13 @@ import difflib
 from typing import Any
 
 from exactrl.envs._base import DEFAULT_GAMMA, EnvSpec, Parameter, check_gamma
-from exactrl.envs.gridmaze import gridmaze
+from exactrl.envs.gridmaze import GridMaze, build_maze, gridmaze
 from exactrl.envs.lineworld import lineworld
 from exactrl.envs.nchain import nchain
 from exactrl.errors import InvalidInputError
 from exactrl.mdp import TabularMDP
 
-__all__ = ["ENVIRONMENTS", "SPECIAL_FORMS", "make", "parse_spec"]
+__all__ = ["ENVIRONMENTS", "SPECIAL_FORMS", "geometry", "make", "parse_spec"]
 
 #: The ENV forms that are not registry names, as printed in messages and by ``exactrl list``.
 SPECIAL_FORMS = ("gym:ID", "PATH.npz")
@@ -223,6 +223,32 @@ Valid: n, slip, small, large, gamma
             gamma = check_gamma(name, spec_gamma)
         return from_gym(name[len("gym:") :], gamma=gamma, **kwargs)
 
+    kwargs = _typed_parameters(name, raw)
+    if gamma is not None:
+        kwargs["gamma"] = gamma
+    return ENVIRONMENTS[name].factory(**kwargs)
+
+
+def geometry(spec: str) -> GridMaze | None:
+    """The :class:`GridMaze` behind a ``gridmaze`` ENV string, or None for any other ENV.
+
+    >>> geometry("gridmaze:map=umaze").start_state
+    0
+    >>> geometry("nchain") is None
+    True
+    """
+    if not isinstance(spec, str) or spec.strip().lower().endswith(".npz"):
+        return None
+    name, raw = parse_spec(spec)
+    if name != "gridmaze":
+        return None
+    kwargs = _typed_parameters(name, raw)
+    kwargs.pop("gamma", None)
+    return build_maze(**kwargs)
+
+
+def _typed_parameters(name: str, raw: dict[str, str]) -> dict[str, Any]:
+    """The spec's key=value pairs converted to the registered environment's parameter types."""
     env = ENVIRONMENTS.get(name)
     if env is None:
         close = difflib.get_close_matches(name, [*ENVIRONMENTS, "gym"], n=1)
@@ -241,6 +267,4 @@ Valid: n, slip, small, large, gamma
                 f"{name}: unknown parameter {key!r}; {hint}Valid: {', '.join(names)}"
             )
         kwargs[key] = _convert(name, parameter, text)
-    if gamma is not None:
-        kwargs["gamma"] = gamma
-    return env.factory(**kwargs)
+    return kwargs
