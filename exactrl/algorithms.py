@@ -10,12 +10,16 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import importlib
+import inspect
 from collections.abc import Callable
 
 from exactrl.errors import InvalidInputError
 from exactrl.mdp import AVERAGE_REWARD_ALGORITHMS
 
-__all__ = ["ALGORITHMS", "AlgorithmSpec", "Option", "get_algorithm"]
+__all__ = ["ALGORITHMS", "FROM_SIGNATURE", "AlgorithmSpec", "Option", "get_algorithm"]
+
+#: An Option default that is read from the implementing function's signature.
+FROM_SIGNATURE = "(the function's default)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +46,10 @@ class AlgorithmSpec:
     target: str
     options: tuple[Option, ...]
     progress: bool = False
+    #: ``"module:function"`` of the CVXPY step that ``--method cvxpy`` passes as ``step=``.
+    cvxpy_step: str | None = None
+    #: The keyword the algorithm takes its linear features by (``--features``): phi or psi.
+    features: str | None = None
 
     @property
     def average_reward(self) -> bool:
@@ -50,12 +58,27 @@ class AlgorithmSpec:
 
     def load(self) -> Callable:
         """Import and return the implementing function."""
-        module_name, function_name = self.target.split(":")
-        return getattr(importlib.import_module(module_name), function_name)
+        return _load(self.target)
+
+    def default(self, option: Option) -> object:
+        """The option's default: its own, or the implementing function's (one source of truth)."""
+        if option.default is not FROM_SIGNATURE:
+            return option.default
+        return inspect.signature(self.load()).parameters[option.name].default
+
+
+def _load(target: str) -> Callable:
+    module_name, function_name = target.split(":")
+    return getattr(importlib.import_module(module_name), function_name)
 
 
 _TOL = Option("tol", float, 1e-8, "certified bound on ||V - V*||_inf")
 _MAX_ITER = Option("max_iter", int, 100_000, "iteration limit (a SolverError beyond it)")
+_ITERATIONS = Option("iterations", int, FROM_SIGNATURE, "policy-update steps K")
+_FEATURES = Option(
+    "features", str, "tabular", "tabular, or coarse:B (B x B blocks of a gridmaze's cells)"
+)
+_METHOD = Option("method", str, "lbfgs", "lbfgs (scipy L-BFGS-B) or cvxpy (Clarabel)")
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     spec.name: spec
@@ -84,6 +107,36 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 Option("backend", str, "auto", "auto, numpy or numba"),
             ),
             progress=True,
+        ),
+        AlgorithmSpec(
+            "reps",
+            "relative entropy policy search: iterated exact (L-BFGS) steps of the REPS dual",
+            "exactrl.reps:reps",
+            (
+                Option("eta", float, FROM_SIGNATURE, "inverse temperature of the KL regularizer"),
+                Option(
+                    "epsilon", float, FROM_SIGNATURE, "KL bound (constrained REPS, eta learned)"
+                ),
+                _ITERATIONS,
+                _FEATURES,
+                _METHOD,
+            ),
+            cvxpy_step="lp_models:reps_step_cvxpy",
+            features="psi",
+        ),
+        AlgorithmSpec(
+            "qreps",
+            "Q-REPS (logistic Q-learning): iterated exact steps on the logistic Bellman error",
+            "exactrl.qreps:qreps",
+            (
+                Option("eta", float, FROM_SIGNATURE, "temperature of the occupancy KL (eta)"),
+                Option("alpha", float, FROM_SIGNATURE, "temperature of the policy KL (alpha)"),
+                _ITERATIONS,
+                _FEATURES,
+                _METHOD,
+            ),
+            cvxpy_step="lp_models:qreps_step_cvxpy",
+            features="phi",
         ),
         AlgorithmSpec(
             "lp",

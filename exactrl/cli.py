@@ -13,6 +13,8 @@ input and 1 for a solver that failed. No traceback reaches the user unless ``EXA
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import math
 import os
@@ -89,6 +91,33 @@ def _build_parser() -> argparse.ArgumentParser:
         )
     solve.add_argument("--json", action="store_true", help="print one JSON object")
     solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+
+    sample = commands.add_parser(
+        "sample",
+        help="run the sampled version of an algorithm and measure its distance to the exact one",
+        description=(
+            "Sample N transitions from p0 (the occupancy of the uniform policy), run the sampled "
+            "algorithm on them and compare with the exact step on the same p0: "
+            "distance_to_exact = max |Q_sampled - Q_exact| over the supported pairs, up to the "
+            "gauge (the duals are flat along Q + c). For qreps: MinMax-Q-REPS (--sampler eg|br) "
+            "and the minimizer of the empirical LBE, and the bias of the empirical LBE itself "
+            "(its population limit against the exact LBE). For reps: sample-based REPS with "
+            "the weighted-NLL policy fit."
+        ),
+    )
+    sample.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(SAMPLED))
+    sample.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
+    sample.add_argument("--gamma", type=float, help="discount in [0, 1) (default: the env's)")
+    sample.add_argument("--transitions", type=int, default=10_000, help="N (default 10000)")
+    sample.add_argument("--sampler", default="eg", help="eg (exponentiated gradient) or br")
+    sample.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sample.add_argument("--eta", type=float, help="eta (default: the exact algorithm's)")
+    sample.add_argument("--alpha", type=float, help="alpha, qreps (default: the exact one's)")
+    sample.add_argument(
+        "--steps", type=int, default=MINMAX_STEPS, help=f"MinMax rounds T (default {MINMAX_STEPS})"
+    )
+    sample.add_argument("--json", action="store_true", help="print one JSON object")
+    sample.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
 
     listing = commands.add_parser("list", help="list algorithms and environments")
     listing.add_argument("--json", action="store_true", help="print one JSON object")
@@ -170,6 +199,43 @@ def _algorithm_kwargs(spec: AlgorithmSpec, args: argparse.Namespace) -> dict[str
                 + ", ".join(algorithm for algorithm, _ in takers)
             )
         kwargs[name] = value
+    return kwargs
+
+
+def _translate(
+    spec: AlgorithmSpec, mdp: TabularMDP, env: str, kwargs: dict[str, Any]
+) -> dict[str, Any]:
+    """Turn the command-line-only options into the solver's arguments.
+
+    ``--features tabular|coarse:B`` becomes ``phi``/``psi`` (coarse: B x B blocks of a gridmaze's
+    cells), ``--method cvxpy`` becomes ``step=`` the CVXPY step from :mod:`lp_models` (imported
+    here, by name: the core never imports it).
+    """
+    kwargs = dict(kwargs)
+    features = kwargs.pop("features", "tabular")
+    if features != "tabular":
+        from exactrl import features as feature_maps
+
+        kind, _, block = features.partition(":")
+        maze = envs.geometry(env)
+        if kind != "coarse" or not block.isdigit() or int(block) < 1:
+            raise InvalidInputError(
+                f"--features must be 'tabular' or 'coarse:B' with a block size B >= 1; "
+                f"got {features!r}"
+            )
+        if maze is None:
+            raise InvalidInputError(
+                f"--features {features} needs a gridmaze ENV (its cells are what is blocked); "
+                f"got {env!r}; use --features tabular"
+            )
+        phi, psi = feature_maps.gridmaze_coarse(maze, int(block))
+        kwargs[spec.features] = phi if spec.features == "phi" else psi
+    method = kwargs.pop("method", "lbfgs")
+    if method == "cvxpy":
+        module_name, function_name = spec.cvxpy_step.split(":")
+        kwargs["step"] = getattr(importlib.import_module(module_name), function_name)
+    elif method != "lbfgs":
+        raise InvalidInputError(f"--method must be lbfgs or cvxpy; got {method!r}")
     return kwargs
 
 
@@ -258,6 +324,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     mdp = envs.make(args.env, gamma=args.gamma)
     if not spec.average_reward:
         require_discounted(mdp.gamma, spec.name)  # before any solver is imported or run
+    kwargs = _translate(spec, mdp, args.env, kwargs)
     solver: Callable[..., Solution] = spec.load()
     with _Progress(f"{spec.name} on {args.env} (S = {mdp.num_states})", stderr) as progress:
         if spec.progress:
@@ -276,6 +343,134 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     return EXIT_OK
 
 
+# --------------------------------------------------------------------------------------- sampling
+
+#: Algorithms with a sampled version (``exactrl sample``).
+SAMPLED = ("qreps", "reps")
+#: MinMax-Q-REPS defaults: rounds, learner step, EG step, gradient draws per round.
+MINMAX_STEPS, MINMAX_BETA, MINMAX_BETA_PRIME, MINMAX_BATCH = 3000, 0.5, 0.1, 32
+
+
+def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    import numpy.random
+
+    from exactrl import dp, sampled, sampling
+
+    if args.algorithm not in SAMPLED:
+        get_algorithm(args.algorithm)  # an unknown name: the registry's message
+        raise InvalidInputError(
+            f"{args.algorithm} has no sampled version; sampled: {', '.join(SAMPLED)}"
+        )
+    if args.transitions < 1:
+        raise InvalidInputError(f"--transitions must be >= 1; got {args.transitions}")
+    if args.sampler not in ("eg", "br"):
+        raise InvalidInputError(f"--sampler must be eg or br; got {args.sampler!r}")
+    spec = get_algorithm(args.algorithm)
+    mdp = envs.make(args.env, gamma=args.gamma)
+    require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
+    rng = numpy.random.default_rng(args.seed)
+    module = importlib.import_module(f"exactrl.{spec.name}")
+    eta = module.DEFAULT_ETA if args.eta is None else args.eta
+    uniform = np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions)
+    p0 = dp.occupancy_measure(mdp, uniform)
+    start = time.perf_counter()
+    with _Progress(f"sample {spec.name} on {args.env}", stderr):
+        batch = sampling.sample_transitions(mdp, p0, args.transitions, rng)
+        if spec.name == "qreps":
+            from exactrl import qreps
+
+            alpha = qreps.DEFAULT_ALPHA if args.alpha is None else args.alpha
+            exact = qreps.qreps_step(mdp, eta=eta, alpha=alpha)
+            result = sampled.minmax_qreps_step(
+                batch,
+                mdp,
+                eta=eta,
+                alpha=alpha,
+                steps=args.steps,
+                beta=MINMAX_BETA,
+                beta_prime=MINMAX_BETA_PRIME,
+                sampler=args.sampler,
+                rng=rng,
+                batch_size=MINMAX_BATCH,
+            )
+            empirical = sampled.empirical_qreps_step(batch, mdp, eta=eta, alpha=alpha)
+            bias = sampled.lbe_bias(mdp, eta=eta, alpha=alpha)
+            extra = {
+                "sampler": args.sampler,
+                "alpha": alpha,
+                "empirical_distance_to_exact": sampled.distance_to_exact(empirical.Q, exact.Q, p0),
+                "objective_bias": dataclasses.asdict(bias),
+            }
+            solver = f"minmax-q-reps/{args.sampler}"
+            Q_exact = exact.Q
+        else:
+            from exactrl import reps
+
+            exact = reps.reps_step(mdp, eta=eta)
+            result = sampled.sampled_reps_step(batch, mdp, eta=eta)
+            extra = {}
+            solver = "sampled-reps/weighted-nll"
+            Q_exact = exact.V  # REPS has state values only: compare V on the sampled states
+        policy_value = dp.policy_value(mdp, result.policy)
+        exact_value = dp.policy_value(mdp, exact.policy)
+    support = p0 if spec.name == "qreps" else p0.sum(axis=1)
+    ours = result.Q if spec.name == "qreps" else result.V
+    record = {
+        "algorithm": spec.name,
+        "env": args.env,
+        "gamma": mdp.gamma,
+        "num_states": mdp.num_states,
+        "num_actions": mdp.num_actions,
+        "V": result.V,
+        "Q": result.Q,
+        "policy": result.policy,
+        "objective": result.objective,
+        "policy_value": policy_value,
+        "certificate": dict(result.certificate),
+        "solver": solver,
+        "status": "sampled",
+        "iterations": result.iterations,
+        "time_s": time.perf_counter() - start,
+        "transitions": args.transitions,
+        "seed": args.seed,
+        "eta": eta,
+        "distance_to_exact": sampled.distance_to_exact(ours, Q_exact, support),
+        "exact": {"objective": exact.objective, "policy_value": exact_value},
+        **extra,
+    }
+    record = _to_json_value(record)
+    text = json.dumps(record)
+    if args.out:
+        with atomic_open(args.out, "w") as handle:
+            handle.write(text + "\n")
+    if args.json:
+        stdout.write(text + "\n")
+        return EXIT_OK
+    lines = [
+        f"sampled {spec.name} on {args.env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
+        f"gamma = {mdp.gamma:g}, N = {args.transitions} transitions from p0 (uniform policy), "
+        f"seed {args.seed}",
+        f"  solver             {solver} ({record['iterations']} iterations, "
+        f"{record['time_s']:.3f} s)",
+        f"  distance_to_exact  {record['distance_to_exact']:.4g}   "
+        "(max |Q_sampled - Q_exact| on the supported pairs, up to a constant)",
+        f"  objective          {record['objective']:.10g}   (exact: {exact.objective:.10g})",
+        f"  policy value       {policy_value:.10g}   (exact step's policy: {exact_value:.10g})",
+    ]
+    if spec.name == "qreps":
+        lines.append(
+            f"  empirical LBE      minimizer's distance_to_exact "
+            f"{record['empirical_distance_to_exact']:.4g}"
+        )
+        b = record["objective_bias"]
+        lines.append(
+            f"  bias of the ELBE   population minimizer: G = {b['G_at_population']:.10g} vs "
+            f"min G = {b['G_at_exact']:.10g}; its Q is {b['Q_distance']:.4g} from Q*"
+        )
+    stdout.write("\n".join(lines) + "\n")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------- list / export
 
 
@@ -284,7 +479,7 @@ def _listing() -> dict[str, Any]:
         spec.name: {
             "summary": spec.summary,
             "average_reward": spec.average_reward,
-            "options": {o.name: {"default": o.default, "help": o.help} for o in spec.options},
+            "options": {o.name: {"default": spec.default(o), "help": o.help} for o in spec.options},
         }
         for spec in ALGORITHMS.values()
     }
@@ -340,6 +535,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
         if args.command == "solve":
             return _solve(args, stdout, stderr)
+        if args.command == "sample":
+            return _sample(args, stdout, stderr)
         if args.command == "list":
             return _list(args, stdout)
         return _export(args, stdout)

@@ -39,7 +39,7 @@ __all__ = [
 PROBABILITY_ATOL = 1e-9
 
 #: Algorithms that implement an average-reward form and so accept γ = 1.
-AVERAGE_REWARD_ALGORITHMS: tuple[str, ...] = ("lp",)
+AVERAGE_REWARD_ALGORITHMS: tuple[str, ...] = ("lp", "reps", "qreps")
 
 
 def require_discounted(gamma: float, algorithm: str) -> None:

@@ -12,11 +12,16 @@ from lp_models.occupancy import (
     SUPPORT_TOL,
     solve_occupancy_lp,
 )
+from lp_models.qreps import qreps_step_cvxpy
+from lp_models.reps import CONIC_TOLERANCES, reps_step_cvxpy
 
 __all__ = [
     "CLARABEL_TOLERANCES",
+    "CONIC_TOLERANCES",
     "DEFAULT_MAX_PAIRS",
     "MULTIPLIER_MASS_TOL",
     "SUPPORT_TOL",
+    "qreps_step_cvxpy",
+    "reps_step_cvxpy",
     "solve_occupancy_lp",
 ]

@@ -17,6 +17,7 @@ from exactrl import TabularMDP
 settings.register_profile(
     "ci",
     derandomize=True,
+    database=None,  # CI tests exactly the derandomized examples, never replays a local database
     deadline=None,
     max_examples=60,
     suppress_health_check=[HealthCheck.too_slow],

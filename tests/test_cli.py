@@ -199,3 +199,76 @@ def test_progress_line_appears_on_slow_solves(monkeypatch):
         pass
     assert quiet.getvalue() == ""
     assert math.isfinite(cli.PROGRESS_AFTER_S)
+
+
+# --- REPS and Q-REPS (issue 3) ------------------------------------------------------------------
+
+#: Iterated REPS/Q-REPS reach V*(nu0) to this relative gap with the default settings.
+ITERATED_RTOL = 1e-3
+
+
+@pytest.mark.parametrize("algorithm", ["qreps", "reps"])
+def test_solve_iterated_duals_reach_the_optimal_policy_of_nchain(capsys, algorithm):
+    from exactrl.envs import nchain_optimal_values
+
+    record = solve_json(capsys, algorithm, "nchain")
+    assert CONTRACT_KEYS <= record.keys()
+    v_star = nchain_optimal_values(gamma=0.99)[0]
+    assert record["policy_value"] == pytest.approx(v_star, rel=ITERATED_RTOL)
+    assert np.argmax(record["policy"], axis=1).tolist() == [0] * 5  # always forward
+    assert record["certificate"]["flow_residual"] < 1e-8
+
+
+def test_solve_qreps_average_reward_and_cvxpy_method(capsys):
+    record = solve_json(capsys, "qreps", "nchain", "--gamma", "1")
+    assert record["policy_value"] == pytest.approx(3.6768, abs=5e-5)
+    lbfgs = solve_json(capsys, "qreps", "nchain", "--iterations", "2", "--gamma", "0.9")
+    conic = solve_json(
+        capsys, "qreps", "nchain", "--iterations", "2", "--gamma", "0.9", "--method", "cvxpy"
+    )
+    assert conic["objective"] == pytest.approx(lbfgs["objective"], rel=1e-7)
+
+
+def test_solve_qreps_with_coarse_gridmaze_features(capsys):
+    record = solve_json(capsys, "qreps", "gridmaze:map=umaze", "--features", "coarse:2")
+    assert record["num_actions"] == 4 and np.isfinite(record["policy_value"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["solve", "qreps", "nchain", "--features", "coarse:2"], "needs a gridmaze ENV"),
+        (["solve", "qreps", "gridmaze", "--features", "fine"], "'tabular' or 'coarse:B'"),
+        (["solve", "qreps", "nchain", "--method", "sgd"], "--method must be lbfgs or cvxpy"),
+        (["solve", "qreps", "nchain", "--tol", "1e-3"], "--tol does not apply to qreps"),
+        (["sample", "vi", "nchain"], "vi has no sampled version"),
+        (["sample", "qreps", "nchain", "--sampler", "sgd"], "--sampler must be eg or br"),
+        (["sample", "qreps", "nchain", "--transitions", "0"], "--transitions must be >= 1"),
+        (["sample", "qreps", "nchain", "--gamma", "1"], "needs gamma < 1"),
+    ],
+)
+def test_dual_cli_errors(capsys, argv, match):
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert re.search(match, err), err
+
+
+@pytest.mark.parametrize("sampler", ["eg", "br"])
+def test_sample_qreps_reports_its_distance_to_the_exact_step(capsys, sampler):
+    argv = ["sample", "qreps", "nchain:slip=0", "--gamma", "0.9", "--eta", "1", "--alpha", "1"]
+    argv += ["--transitions", "3000", "--steps", "400", "--sampler", sampler, "--json"]
+    status, out, err = run(capsys, *argv)
+    assert status == 0, err
+    record = json.loads(out)
+    assert CONTRACT_KEYS <= record.keys()
+    assert record["transitions"] == 3000 and record["sampler"] == sampler
+    # Deterministic chain: the empirical LBE is unbiased, its population minimizer is theta*.
+    assert record["objective_bias"]["Q_distance"] < 1e-6
+    assert 0 <= record["empirical_distance_to_exact"] < 2.0
+    assert np.isfinite(record["distance_to_exact"])
+
+
+def test_sample_reps_runs(capsys):
+    status, out, err = run(capsys, "sample", "reps", "nchain", "--transitions", "2000")
+    assert status == 0, err
+    assert "distance_to_exact" in out

@@ -311,7 +311,7 @@ def test_average_reward_of_a_large_class_uses_krylov(monkeypatch):
 )
 def test_gamma_one_is_rejected_naming_lp(call):
     mdp = TabularMDP(P=np.eye(2)[:, None, :], r=[[1.0], [0.0]], gamma=1.0)
-    with pytest.raises(UnsupportedDiscountError, match=r"needs gamma < 1.*\(lp\)"):
+    with pytest.raises(UnsupportedDiscountError, match=r"needs gamma < 1.*\(lp, reps, qreps\)"):
         call(mdp)
 
 

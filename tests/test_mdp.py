@@ -142,7 +142,7 @@ def test_backup_is_r_plus_gamma_PV():
 
 def test_require_discounted_names_the_average_reward_solvers():
     require_discounted(0.999, "vi")
-    with pytest.raises(UnsupportedDiscountError, match=r"vi needs gamma < 1.*\(lp\)"):
+    with pytest.raises(UnsupportedDiscountError, match=r"vi needs gamma < 1.*\(lp, reps, qreps\)"):
         require_discounted(1.0, "vi")
 
 

@@ -1,0 +1,206 @@
+"""Q-REPS: gradients, known answers on NChain, properties on random MDPs, error paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.optimize
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from exactrl import TabularMDP, dp, envs
+from exactrl._duals import log_occupancy, safe_log
+from exactrl.errors import InvalidInputError
+from exactrl.features import gridmaze_coarse
+from exactrl.qreps import FLOW_TOL, logistic_bellman_error, qreps, qreps_step
+from tests.strategies import mdps
+
+#: Discounts below this make the default p0 (an occupancy measure) underflow to 0 on reachable
+#: states (gamma = 5e-324 is a valid draw), which the support check rightly rejects.
+MIN_GAMMA = 1e-3
+
+
+def _usable(mdp):
+    return mdp.replace(gamma=max(mdp.gamma, MIN_GAMMA))
+
+
+#: check_grad compares with a forward difference of step ~1.5e-8: its error is about
+#: step * curvature, and the curvature of G scales with eta + alpha, so the bound is relative.
+GRAD_RTOL = 1e-5
+#: Two exact routes (Q-REPS step vs dp.occupancy_measure) agree to solver accuracy.
+EXACT_ATOL = 1e-8
+#: Known NChain average reward (always forward, slip 0.2): 0.8 * 0.8^4 ... closed form 3.6768.
+NCHAIN_AVERAGE_REWARD = 3.6768
+
+
+def _random_logs(rng, S, A, low):
+    """Log-distributions with entries down to ``low`` (far below -1000) and one -inf pair."""
+    log_p0 = rng.uniform(low, 0.0, size=(S, A))
+    log_p0[0, 0] = 0.0
+    log_p0 -= np.logaddexp.reduce(log_p0.ravel())
+    log_pi0 = rng.uniform(low, 0.0, size=(S, A))
+    log_pi0 -= np.logaddexp.reduce(log_pi0, axis=1, keepdims=True)
+    return log_p0, log_pi0
+
+
+@pytest.mark.parametrize("eta, alpha", [(0.5, 2.0), (10.0, 1.0), (1e3, 1e3)])
+@pytest.mark.parametrize("low", [-5.0, -1500.0])
+def test_check_grad_logistic_bellman_error(eta, alpha, low):
+    mdp = envs.make("nchain", gamma=0.95)
+    rng = np.random.default_rng(0)
+    log_p0, log_pi0 = _random_logs(rng, 5, 2, low)
+
+    def f(t):
+        return logistic_bellman_error(
+            t, mdp, phi=None, log_p0=log_p0, log_pi0=log_pi0, eta=eta, alpha=alpha
+        )
+
+    for _ in range(3):
+        theta = rng.normal(size=10) * (10.0 / eta)
+        value, grad = f(theta)
+        assert np.isfinite(value) and np.all(np.isfinite(grad))
+        err = scipy.optimize.check_grad(lambda t: f(t)[0], lambda t: f(t)[1], theta)
+        assert err <= GRAD_RTOL * (1.0 + np.linalg.norm(grad)) * max(1.0, (eta + alpha) / 10)
+
+
+def test_check_grad_with_coarse_features_and_gamma_one():
+    maze = envs.load_maze("umaze")
+    mdp = maze.to_mdp(1.0)
+    phi, _ = gridmaze_coarse(maze, 3)
+    log_p0 = log_occupancy(mdp.replace(gamma=0.9), np.full((mdp.num_states, 4), 0.25))
+    log_pi0 = np.full((mdp.num_states, 4), np.log(0.25))
+    theta = np.random.default_rng(1).normal(size=phi.shape[1])
+
+    def f(t):
+        return logistic_bellman_error(
+            t, mdp, phi=phi, log_p0=log_p0, log_pi0=log_pi0, eta=2.0, alpha=3.0
+        )
+
+    err = scipy.optimize.check_grad(lambda t: f(t)[0], lambda t: f(t)[1], theta)
+    assert err <= GRAD_RTOL * (1.0 + np.linalg.norm(f(theta)[1]))
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.99, 1.0])
+def test_nchain_known_answer(gamma):
+    """Iterated Q-REPS reaches the exhaustive-enumeration optimum (gamma < 1) / 3.6768 (gamma 1)."""
+    mdp = envs.make("nchain", gamma=gamma)
+    solution = qreps(mdp, iterations=10)
+    J = solution.extras["history"][-1]
+    if gamma < 1:
+        expected = envs.nchain_optimal_values(gamma=gamma)[0]
+    else:
+        expected = NCHAIN_AVERAGE_REWARD
+    assert J == pytest.approx(expected, rel=1e-9)
+    assert np.array_equal(dp.greedy_policy(solution.policy)[:, 0], np.ones(5))  # always forward
+    assert solution.certificate["flow_residual"] <= FLOW_TOL
+    assert abs(solution.certificate["duality_gap"]) <= 1e-7
+
+
+def test_default_reaches_optimum_on_nchain_quickly():
+    solution = qreps(envs.make("nchain"))
+    assert solution.certificate["policy_gap"] <= 1e-3 * 354.768
+    assert solution.time_s < 5.0
+
+
+def test_gauge_fixed_objective_equals_discounted_value():
+    mdp = envs.make("nchain", gamma=0.9)
+    step = qreps_step(mdp, eta=3.0, alpha=2.0)
+    # gauge: sum p0 exp(eta Delta) = 1, hence G* = (1 - gamma) <nu0, V*>
+    assert step.objective == pytest.approx((1 - mdp.gamma) * mdp.nu0 @ step.V, abs=1e-10)
+    assert step.primal_value == pytest.approx(step.objective, abs=1e-8)
+
+
+def test_extreme_temperatures_are_certified():
+    """eta = alpha = 1e3: pairs of mass e^-5000 are solved in log space, not lost."""
+    mdp = envs.make("nchain", gamma=0.99)
+    step = qreps_step(mdp, eta=1e3, alpha=1e3)
+    assert step.certificate["flow_residual"] <= FLOW_TOL
+    assert np.min(step.log_p) < -1000
+
+
+def test_coarse_features_on_umaze():
+    maze = envs.load_maze("umaze", slip=0.1)
+    mdp = maze.to_mdp(0.9)
+    phi, _ = gridmaze_coarse(maze, 2)
+    step = qreps_step(mdp, eta=2.0, alpha=2.0, phi=phi)
+    assert step.certificate["feature_residual"] <= 1e-7
+    assert abs(step.certificate["duality_gap"]) <= 1e-7
+
+
+@settings(max_examples=25, derandomize=True)
+@given(mdps(max_states=6, max_actions=3, max_gamma=0.95), st.sampled_from([0.5, 2.0, 20.0]))
+def test_property_p_is_occupancy_of_policy(mdp, eta):
+    """Property: tabular stationarity => p* = occupancy of pi* (oracle: dp.occupancy_measure)."""
+    mdp = _usable(mdp)
+    step = qreps_step(mdp, eta=eta, alpha=eta)
+    occupancy = dp.occupancy_measure(mdp, step.policy)
+    assert np.allclose(step.p, occupancy, atol=EXACT_ATOL)
+    assert abs(step.certificate["duality_gap"]) <= 1e-7 * (1 + abs(step.objective))
+
+
+@settings(max_examples=15, derandomize=True)
+@given(mdps(max_states=5, max_actions=3, min_states=2, max_gamma=0.9))
+def test_property_iterates_improve_and_bound_holds(mdp):
+    """Property: J(pi_k) never decreases, approaches J*, and the mirror-descent bound holds."""
+    mdp = _usable(mdp)
+    solution = qreps(mdp, eta=2.0, alpha=2.0, iterations=8)
+    history = solution.extras["history"]
+    scale = 1.0 + np.max(np.abs(mdp.r)) / (1 - mdp.gamma)
+    assert np.all(np.diff(history) >= -1e-9 * scale)
+    assert solution.certificate["policy_gap"] >= -1e-9 * scale
+    assert solution.certificate["policy_gap"] <= solution.certificate["gap_bound"] + 1e-9 * scale
+
+
+@settings(max_examples=15, derandomize=True)
+@given(mdps(max_states=5, max_actions=3, max_gamma=0.9))
+def test_property_larger_eta_is_greedier(mdp):
+    """Property: larger temperatures give a one-step policy at least as good (oracle: dp)."""
+    mdp = _usable(mdp)
+    values = [dp.policy_value(mdp, qreps_step(mdp, eta=e, alpha=e).policy) for e in (0.3, 30.0)]
+    scale = 1.0 + np.max(np.abs(mdp.r)) / (1 - mdp.gamma)
+    assert values[1] >= values[0] - 1e-9 * scale
+
+
+def test_errors():
+    mdp = envs.make("nchain")
+    with pytest.raises(InvalidInputError, match="eta must be a positive finite number"):
+        qreps_step(mdp, eta=0.0, alpha=1.0)
+    with pytest.raises(InvalidInputError, match="alpha must be a positive"):
+        qreps_step(mdp, eta=1.0, alpha=np.inf)
+    with pytest.raises(InvalidInputError, match="log_p0 must have shape"):
+        qreps_step(mdp, eta=1.0, alpha=1.0, log_p0=np.zeros(3))
+    with pytest.raises(InvalidInputError, match="logsumexp = 0"):
+        qreps_step(mdp, eta=1.0, alpha=1.0, log_p0=np.zeros((5, 2)))
+    with pytest.raises(InvalidInputError, match="rows sum to 1"):
+        qreps_step(mdp, eta=1.0, alpha=1.0, log_pi0=np.zeros((5, 2)))
+    with pytest.raises(InvalidInputError, match="theta0 must have shape"):
+        qreps_step(mdp, eta=1.0, alpha=1.0, theta0=np.zeros(3))
+    with pytest.raises(InvalidInputError, match="iterations must be a positive integer"):
+        qreps(mdp, iterations=0)
+    with pytest.raises(InvalidInputError, match="pi0 must be row-stochastic"):
+        qreps(mdp, pi0=np.full((5, 2), 0.7))
+
+
+def test_unsupported_pairs_are_reported():
+    mdp = envs.make("nchain")
+    p0 = dp.occupancy_measure(mdp, np.full((5, 2), 0.5))
+    start_missing = p0.copy()
+    start_missing[0] = 0.0
+    with pytest.raises(
+        InvalidInputError,
+        match=r"\(s, a\) = \(0, 0\) \(it is a start state\).*"
+        "decreases without bound",
+    ):
+        qreps_step(mdp, eta=1.0, alpha=1.0, log_p0=safe_log(start_missing / start_missing.sum()))
+    pair_missing = p0.copy()
+    pair_missing[2, 1] = 0.0
+    with pytest.raises(InvalidInputError, match=r"\(2, 1\).*Q\(s, a\) -> -inf"):
+        qreps_step(mdp, eta=1.0, alpha=1.0, log_p0=safe_log(pair_missing / pair_missing.sum()))
+
+
+def test_one_state_closed_form():
+    """One state, one action: p = 1, V = Q gauge-fixed to r / (1 - gamma) (the flat direction)."""
+    mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[2.0]], gamma=0.9)
+    step = qreps_step(mdp, eta=1.0, alpha=1.0)
+    assert step.V[0] == pytest.approx(20.0, abs=1e-9)
+    assert step.objective == pytest.approx(2.0, abs=1e-12)
