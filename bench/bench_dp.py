@@ -25,12 +25,9 @@ takes against the time to stream its bytes (P.data, P.indices, indptr, r, V) at 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
-import platform
 import sys
 import time
-import traceback
 
 import numpy as np
 
@@ -38,6 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import problems
+from _common import machine, run_capped
 
 from exactrl import _gauss_seidel as gs
 from exactrl import dp
@@ -114,61 +112,9 @@ SOLVERS = [
 ]
 
 
-def _child(conn, func, arg, acc):
-    try:
-        V, seconds = func(arg, acc)
-        conn.send(("ok", V, seconds))
-    except Exception as exc:  # report, never crash the benchmark
-        conn.send(("error", f"{type(exc).__name__}: {str(exc)[:120]}", traceback.format_exc()))
-    conn.close()
-
-
-def run_capped(func, arg, acc, cap):
-    """Run ``func(arg, acc)`` in a forked child; ("ok", V, s) | ("cap",) | ("error", msg, tb)."""
-    ctx = mp.get_context("fork")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(child, func, arg, acc))
-    proc.start()
-    child.close()
-    result = ("cap",)
-    if parent.poll(cap):
-        try:
-            result = parent.recv()
-        except EOFError:
-            result = ("error", "child died", "")
-    proc.kill()
-    proc.join()
-    return result
-
-
 # ------------------------------------------------------------------------------------------
 # Machine and bandwidth
 # ------------------------------------------------------------------------------------------
-
-
-def machine() -> list[str]:
-    model = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import numba
-    import quantecon
-    import scipy
-
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float("nan")
-    return [
-        f"- CPU: {model}, {os.cpu_count()} logical cores, load average at start {load:.2f}",
-        f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
-        f"numba {numba.__version__}, quantecon {quantecon.__version__}, pymdptoolbox 4.0b3",
-    ]
 
 
 def bandwidth() -> float:
@@ -247,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         args.headline_cap = 10.0 if args.quick else 240.0
     acc = 1e-8
     start = time.perf_counter()
-    lines = ["# exactrl DP benchmark", "", *machine()]
+    lines = ["# exactrl DP benchmark", "", *machine("numpy", "scipy", "numba", "quantecon")]
     bw = bandwidth()
     lines.append(f"- STREAM-like copy bandwidth (numpy, 400 MB, 1 core): {bw / 1e9:.1f} GB/s")
     print("\n".join(lines), flush=True)
@@ -291,13 +237,13 @@ def main(argv: list[str] | None = None) -> int:
                     cap = args.cap
                     if name == "QuantEcon MPI" and (kind, size) == largest:
                         cap = args.headline_cap
-                    out = run_capped(func, arg, target, cap)
+                    out = run_capped(func, (arg, target), cap)  # -> (V, seconds)
                     if out[0] == "ok":
-                        V = out[1]
+                        V, seconds = out[1]
                         cert = dp.certify(mdp, V)["error_bound"]
                         err = float(np.max(np.abs(V - V_ref)))
-                        results[(name, target)] = out[2]
-                        entry = (label, S, gamma, target, name, f"{out[2]:.3f}", cert, err)
+                        results[(name, target)] = seconds
+                        entry = (label, S, gamma, target, name, f"{seconds:.3f}", cert, err)
                     elif out[0] == "cap":
                         if not (name == "QuantEcon MPI" and (kind, size) == largest):
                             capped.add((kind, gamma, name))

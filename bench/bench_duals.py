@@ -30,16 +30,16 @@ duality gap), ``|Δobj|`` (|objective_lbfgs - objective_cvxpy| where both succee
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
-import platform
 import sys
 import time
-import traceback
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from _common import machine, run_capped
 
 from exactrl import envs
 
@@ -86,67 +86,6 @@ def _solve(step: str, method: str):
     }
 
 
-def _child(conn, step, method):
-    t = time.perf_counter()
-    try:
-        conn.send(("ok", _solve(step, method)))
-    except Exception as exc:  # the error is the result: report it, never crash the benchmark
-        message = " ".join(f"{type(exc).__name__}: {exc}".split())
-        conn.send(("error", message, time.perf_counter() - t, traceback.format_exc()))
-    conn.close()
-
-
-def run_capped(step: str, method: str, cap: float):
-    """Run one solve in a forked child: ("ok", info) | ("cap",) | ("error", msg, seconds, tb)."""
-    ctx = mp.get_context("fork")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(child, step, method))
-    proc.start()
-    child.close()
-    result = ("cap",)
-    if parent.poll(cap):
-        try:
-            result = parent.recv()
-        except EOFError:
-            result = ("error", "child died (out of memory?)", float("nan"), "")
-    proc.kill()
-    proc.join()
-    return result
-
-
-def machine() -> list[str]:
-    model = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    mem = "unknown"
-    try:
-        with open("/proc/meminfo") as f:
-            kib = int(f.readline().split()[1])
-            mem = f"{kib / 2**20:.1f} GiB"
-    except (OSError, ValueError, IndexError):
-        pass
-    import clarabel
-    import cvxpy
-    import scipy
-
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float("nan")
-    return [
-        f"- CPU: {model}, {os.cpu_count()} logical cores, {mem} RAM, "
-        f"load average at start {load:.2f} (other jobs shared the machine)",
-        f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
-        f"cvxpy {cvxpy.__version__}, clarabel {clarabel.__version__}",
-    ]
-
-
 def _fmt(x: float, spec: str = ".3g") -> str:
     return "-" if x is None or not np.isfinite(x) else format(x, spec)
 
@@ -190,7 +129,7 @@ def main(argv=None) -> int:
     headline_cap = args.headline_cap if args.headline_cap is not None else max(cap, 60.0)
 
     lines = ["# One exact Q-REPS / REPS step: L-BFGS vs CVXPY/Clarabel", ""]
-    lines += machine()
+    lines += machine("numpy", "scipy", "cvxpy", "clarabel")
     lines += [
         f"- mode: {'quick' if args.quick else 'full'}; cap {cap:g} s per solve "
         f"({headline_cap:g} s for the 10^5-state L-BFGS Q-REPS step), each in a forked child",
@@ -225,7 +164,7 @@ def main(argv=None) -> int:
                 this_cap = headline_cap if (S > 50_000 and step == "Q-REPS") else cap
                 if method != "L-BFGS":
                     this_cap = cap
-                res = run_capped(step, method, this_cap)
+                res = run_capped(_solve, (step, method), this_cap)
                 results[(step, method)] = (res, this_cap)
                 if method != "L-BFGS" and res[0] == "cap":
                     dead.add(key)

@@ -1,0 +1,73 @@
+"""What the benchmark scripts share: a capped run in a forked child, and the machine description."""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import os
+import platform
+import time
+import traceback
+from collections.abc import Callable
+
+
+def _child(conn, func: Callable, args: tuple) -> None:
+    start = time.perf_counter()
+    try:
+        conn.send(("ok", func(*args)))
+    except Exception as exc:  # the error is the result: report it, never crash the benchmark
+        message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        conn.send(("error", message, time.perf_counter() - start, traceback.format_exc()))
+    conn.close()
+
+
+def run_capped(func: Callable, args: tuple, cap: float) -> tuple:
+    """``func(*args)`` in a forked child, killed after ``cap`` seconds.
+
+    Returns ``("ok", value)``, ``("cap",)`` or ``("error", message, seconds, traceback)``.
+    """
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(child, func, args))
+    proc.start()
+    child.close()
+    result: tuple = ("cap",)
+    if parent.poll(cap):
+        try:
+            result = parent.recv()
+        except EOFError:
+            result = ("error", "the child died (out of memory?)", float("nan"), "")
+    proc.kill()
+    proc.join()
+    return result
+
+
+def machine(*packages: str) -> list[str]:
+    """Markdown lines: CPU model, cores, memory, load average; Python and package versions."""
+    model = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(
+                (line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
+                model,
+            )
+    except OSError:
+        pass
+    memory = "unknown"
+    try:
+        with open("/proc/meminfo") as f:
+            memory = f"{int(f.readline().split()[1]) / 2**20:.1f} GiB"
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    versions = ", ".join(
+        f"{name} {getattr(importlib.import_module(name), '__version__', '?')}" for name in packages
+    )
+    return [
+        f"- CPU: {model}, {os.cpu_count()} logical cores, {memory} RAM, "
+        f"load average at start {load:.2f}",
+        f"- Python {platform.python_version()}, {versions}",
+    ]
