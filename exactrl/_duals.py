@@ -38,6 +38,7 @@ import scipy.optimize
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from exactrl import dp
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP
 
@@ -576,8 +577,6 @@ def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     >>> round(optimal_reference(envs.make("nchain", gamma=1.0))[0], 10)
     3.6768
     """
-    from exactrl import dp
-
     if mdp.gamma < 1.0:
         solution = dp.policy_iteration(mdp, tol=1e-10)
         return float(mdp.nu0 @ solution.V), np.asarray(solution.policy)
@@ -601,29 +600,12 @@ def check_iterations(iterations) -> int:
 
 def check_policy0(mdp: TabularMDP, pi0) -> np.ndarray:
     """The start policy: uniform by default, else a validated ``(S, A)`` row-stochastic array."""
-    S, A = mdp.num_states, mdp.num_actions
     if pi0 is None:
-        return np.full((S, A), 1.0 / A)
-    policy = np.array(pi0, dtype=np.float64)
-    if policy.shape != (S, A):
-        raise InvalidInputError(f"pi0 must have shape (S, A) = ({S}, {A}); got {policy.shape}")
-    if not np.all(policy >= 0.0) or not np.allclose(policy.sum(axis=1), 1.0, atol=1e-9, rtol=0):
-        s = int(
-            np.flatnonzero(
-                ~np.isclose(policy.sum(axis=1), 1.0, atol=1e-9, rtol=0)
-                | np.any(~(policy >= 0.0), axis=1)
-            )[0]
-        )
-        raise InvalidInputError(
-            f"pi0 must be row-stochastic (nonnegative rows summing to 1): violated at state "
-            f"s = {s}, row = {policy[s].tolist()}"
-        )
-    return policy
+        return np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions)
+    return dp._check_policy(mdp, pi0, "pi0")
 
 
 def log_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
     """``log`` of the occupancy measure of ``policy`` (``-inf`` where it has no mass), (S, A)."""
-    from exactrl import dp
-
     p = dp.occupancy_measure(mdp, policy)
     return safe_log(p) - float(np.log(p.sum()))

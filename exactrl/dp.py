@@ -477,17 +477,7 @@ def value_iteration(
     _check_progress(progress)
     V = _initial_values(mdp, V0)
     V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, None, "vi")
-    delta = mdp.backup(V).max(axis=1) - V
-    span = float(delta.max() - delta.min())
-    return finish_solution(
-        "vi",
-        mdp,
-        V,
-        tol=tol,
-        iterations=iterations,
-        start=start,
-        extra_certificate={"span_residual": span},
-    )
+    return _finish_shifted("vi", mdp, V, tol, iterations, start)
 
 
 def modified_policy_iteration(
@@ -579,17 +569,24 @@ def modified_policy_iteration(
 
     V = np.zeros(mdp.num_states)
     V, iterations = _shifted_iteration(mdp, V, tol, max_iter, progress, m, "mpi")
+    extras = {"m": m, "sweeps": (iterations - 1) * m + 1}
+    return _finish_shifted("mpi", mdp, V, tol, iterations, start, extras)
+
+
+def _finish_shifted(
+    algorithm: str, mdp: TabularMDP, V, tol: float, iterations: int, start: float, extras=None
+) -> Solution:
+    """The Solution of a midpoint-shifted iteration, with the span of its last Bellman residual."""
     delta = mdp.backup(V).max(axis=1) - V
-    span = float(delta.max() - delta.min())
     return finish_solution(
-        "mpi",
+        algorithm,
         mdp,
         V,
         tol=tol,
         iterations=iterations,
         start=start,
-        extra_certificate={"span_residual": span},
-        extras={"m": m, "sweeps": (iterations - 1) * m + 1},
+        extra_certificate={"span_residual": float(delta.max() - delta.min())},
+        extras=extras,
     )
 
 

@@ -105,6 +105,7 @@ from exactrl import dp
 from exactrl._duals import (
     check_log_distribution,
     check_log_policy,
+    check_policy0,
     gauge_direction,
     minimize_dual,
     safe_log,
@@ -991,16 +992,6 @@ def minmax_qreps_step(
     )
 
 
-def _check_pi0(pi0, mdp: TabularMDP) -> np.ndarray:
-    S, A = mdp.num_states, mdp.num_actions
-    if pi0 is None:
-        return np.full((S, A), 1.0 / A)
-    pi0 = np.array(pi0, dtype=np.float64)
-    if pi0.shape != (S, A):
-        raise InvalidInputError(f"pi0 must have shape (S, A) = ({S}, {A}); got {pi0.shape}")
-    return dp._check_policy(mdp, pi0, "pi0")
-
-
 def minmax_qreps(
     mdp: TabularMDP,
     *,
@@ -1065,7 +1056,7 @@ def minmax_qreps(
     rng = _check_rng(rng)
     iterations = _check_count("iterations", iterations)
     transitions = _check_count("transitions", transitions)
-    policy = _check_pi0(pi0, mdp)
+    policy = check_policy0(mdp, pi0)
     phi = _phi(phi, mdp)
     theta = None
     values = [dp.policy_value(mdp, policy)]
@@ -1228,7 +1219,7 @@ def sampled_reps_step(
     eta = _check_positive("eta", eta)
     psi = _psi(psi, mdp)
     S, A = mdp.num_states, mdp.num_actions
-    previous = _check_pi0(policy, mdp)
+    previous = check_policy0(mdp, policy)
     theta0 = _theta0(theta0, _num_features(psi))
 
     def fun(theta):
@@ -1302,7 +1293,7 @@ def sampled_reps(
     rng = _check_rng(rng)
     iterations = _check_count("iterations", iterations)
     transitions = _check_count("transitions", transitions)
-    policy = _check_pi0(pi0, mdp)
+    policy = check_policy0(mdp, pi0)
     psi = _psi(psi, mdp)
     values = [dp.policy_value(mdp, policy)]
     theta = None

@@ -153,33 +153,59 @@ def _resolve_solver(solver: str) -> str:
     return name
 
 
-def _solve(problem, solver: str, options: dict[str, Any], given: list[str], what: str) -> int:
-    """Solve ``problem``; SolverError unless its status is "optimal"; return the iterations."""
+#: What to use instead when the LP fails.
+POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration)"
+
+
+def _solve_lp(problem, solver: str, options: dict[str, Any], what: str) -> int:
+    """One LP solve with the given options; its iterations (SolverError unless "optimal")."""
+    return solve_ladder(problem, solver, [options], what, POLICY_ITERATION)[0]
+
+
+def solve_ladder(
+    problem, solver: str, ladder: list[dict[str, Any]], what: str, fallback: str
+) -> tuple[int, float]:
+    """Solve ``problem`` with the first option set of ``ladder`` that reaches "optimal".
+
+    Moves to the next set on "optimal_inaccurate" (Clarabel's AlmostSolved: the tight gap target
+    stalled on roundoff) or a numerical failure; any other status (infeasible, unbounded, an
+    iteration limit), or a failure of the last set, raises SolverError naming the status and the
+    solver. Returns the iterations (summed over the attempts) and the gap tolerance that was met
+    (NaN for a solver's own default).
+    """
     import cvxpy as cp
 
-    try:
-        with warnings.catch_warnings():
-            # CVXPY warns "Solution may be inaccurate" for inaccurate statuses; we raise instead.
-            warnings.simplefilter("ignore", UserWarning)
-            problem.solve(solver=solver, **options)
-    except cp.error.SolverError as error:
-        raise SolverError(
-            f"{what}: CVXPY solver {solver} failed ({error}); try another solver "
-            f"(installed: {', '.join(cp.installed_solvers())}) or policy iteration (exactrl.dp)"
-        ) from error
-    except TypeError as error:  # an option the solver does not know
-        raise InvalidInputError(
-            f"{what}: solver {solver} rejected an option of {given}: {error}; "
-            "check the option names in the solver's documentation"
-        ) from error
-    if problem.status != cp.OPTIMAL:
-        raise SolverError(
-            f"{what}: CVXPY status {problem.status!r} from solver {solver}, expected 'optimal'; "
-            "raise max_iter or loosen the tolerances, try another solver, or use policy iteration"
-        )
-    stats = problem.solver_stats
-    iterations = getattr(stats, "num_iters", None) if stats is not None else None
-    return int(iterations) if iterations is not None else 0
+    iterations = 0
+    for attempt, options in enumerate(ladder):
+        last = attempt == len(ladder) - 1
+        try:
+            with warnings.catch_warnings():
+                # CVXPY warns "Solution may be inaccurate" for inaccurate statuses; we decide.
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=solver, **options)
+        except cp.error.SolverError as error:
+            if not last:
+                continue
+            raise SolverError(
+                f"{what}: CVXPY solver {solver} failed ({error}); try another solver "
+                f"(installed: {', '.join(cp.installed_solvers())}) or {fallback}"
+            ) from error
+        except TypeError as error:  # an option the solver does not know
+            raise InvalidInputError(
+                f"{what}: solver {solver} rejected an option of {sorted(options)}: {error}; "
+                "check the option names in the solver's documentation"
+            ) from error
+        stats = problem.solver_stats
+        count = getattr(stats, "num_iters", None) if stats is not None else None
+        iterations += int(count) if count is not None else 0
+        if problem.status == cp.OPTIMAL:
+            return iterations, float(options.get("tol_gap_rel", np.nan))
+        if problem.status != cp.OPTIMAL_INACCURATE:
+            break
+    raise SolverError(
+        f"{what}: CVXPY status {problem.status!r} from solver {solver}, expected 'optimal'; "
+        f"raise max_iter or loosen the tolerances, try another solver, or use {fallback}"
+    )
 
 
 def _policy_from_occupancy(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -278,7 +304,6 @@ def solve_occupancy_lp(
         )
     options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
     options.update(solver_options)
-    given = sorted(solver_options)
     solver_label = f"cvxpy/{name}"
     start = time.perf_counter()
 
@@ -298,7 +323,7 @@ def solve_occupancy_lp(
     if average:
         constraints.append(cp.sum(p_var) == 1.0)
     primal = cp.Problem(cp.Maximize(r_flat @ p_var), constraints)
-    iterations = _solve(primal, name, options, given, "occupancy LP (primal)")
+    iterations = _solve_lp(primal, name, options, "occupancy LP (primal)")
     p_flat = np.asarray(p_var.value, dtype=np.float64)
     multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
     p = p_flat.reshape(S, A)
@@ -313,7 +338,7 @@ def solve_occupancy_lp(
         # --- Dual: the Bellman inequalities, a separate problem. ---
         V_var = cp.Variable(S)
         dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= r_flat])
-        iterations += _solve(dual, name, options, given, "occupancy LP (dual)")
+        iterations += _solve_lp(dual, name, options, "occupancy LP (dual)")
         V = np.asarray(V_var.value, dtype=np.float64)
         dual_value = float((1.0 - gamma) * (mdp.nu0 @ V))
         Q = mdp.backup(V)
@@ -326,7 +351,7 @@ def solve_occupancy_lp(
         g_var = cp.Variable()
         h_var = cp.Variable(S)
         dual = cp.Problem(cp.Minimize(g_var), [g_var + bellman @ h_var >= r_flat])
-        iterations += _solve(dual, name, options, given, "average-reward LP (dual, gain)")
+        iterations += _solve_lp(dual, name, options, "average-reward LP (dual, gain)")
         gain = float(g_var.value)
         dual_value = gain
         reference = int(np.argmax(p.sum(axis=1)))
@@ -334,7 +359,7 @@ def solve_occupancy_lp(
         h_feasible = h_feasible - h_feasible[reference]
         # --- Dual, stage 2: the least bias with h(reference) = 0. ---
         V, extras["bias"], more = _least_bias(
-            mdp, h_feasible, gain, reference, weight, name, options, given
+            mdp, h_feasible, gain, reference, weight, name, options
         )
         iterations += more
         Q = mdp.r - gain + (mdp.P @ V).reshape(S, A)
@@ -393,7 +418,6 @@ def _least_bias(
     weight: np.ndarray,
     solver: str,
     options: dict[str, Any],
-    given: list[str],
 ) -> tuple[np.ndarray, str, int]:
     """Second γ = 1 dual stage (module docstring): the least h with h(reference) = 0."""
     import cvxpy as cp
@@ -413,7 +437,7 @@ def _least_bias(
     x = cp.Variable(others.size)
     problem = cp.Problem(cp.Minimize(weight[others] @ x), [lhs @ x >= rhs])
     try:
-        iterations = _solve(problem, solver, options, given, "average-reward LP (dual, bias)")
+        iterations = _solve_lp(problem, solver, options, "average-reward LP (dual, bias)")
     except SolverError:
         if problem.status not in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE):
             raise

@@ -126,13 +126,12 @@ from exactrl._duals import (
 from exactrl.errors import SolverError
 from exactrl.features import check_phi, is_identity
 from exactrl.mdp import TabularMDP
-from lp_models.occupancy import _resolve_solver
+from lp_models.occupancy import _resolve_solver, solve_ladder
 from lp_models.reps import (
     _row_mean,
     check_temperature,
     default_log_p0,
     default_log_pi0,
-    solve_conic,
     solver_options,
 )
 
@@ -312,7 +311,7 @@ def qreps_step_cvxpy(
     primal = cp.Problem(
         cp.Maximize(r_flat[p_support] @ p_var - kl / eta - conditional_kl / alpha), constraints
     )
-    iterations, primal_tol = solve_conic(primal, name, opts, "Q-REPS primal", fallback)
+    iterations, primal_tol = solve_ladder(primal, name, opts, "Q-REPS primal", fallback)
     p_primal = np.zeros(SA)
     p_primal[p_support] = np.maximum(np.asarray(p_var.value, dtype=np.float64), 0.0)
     d_primal = np.zeros(SA)
@@ -336,14 +335,14 @@ def qreps_step_cvxpy(
         gauge,
     )
     try:
-        more, dual_tol = solve_conic(dual, name, opts, "Q-REPS dual (LBE)", fallback)
+        more, dual_tol = solve_ladder(dual, name, opts, "Q-REPS dual (LBE)", fallback)
     except SolverError:
         if w is None or gamma == 1.0:
             raise
         # Module docstring, "Dual forms": the same minimum without the outer log-sum-exp.
         exp_sum = cp.sum(cp.multiply(p0_supp, cp.exp(eta * Delta_supp)))
         dual = cp.Problem(cp.Minimize((exp_sum - 1.0) / eta + nu_term))
-        more, dual_tol = solve_conic(dual, name, opts, "Q-REPS dual (exp-sum form)", fallback)
+        more, dual_tol = solve_ladder(dual, name, opts, "Q-REPS dual (exp-sum form)", fallback)
     iterations += more
     theta = np.asarray(theta_var.value, dtype=np.float64).reshape(-1)
 

@@ -98,7 +98,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import warnings
 from typing import Any
 
 import numpy as np
@@ -115,7 +114,7 @@ from exactrl._duals import (
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.features import check_psi
 from exactrl.mdp import TabularMDP
-from lp_models.occupancy import _resolve_solver
+from lp_models.occupancy import _resolve_solver, solve_ladder
 
 __all__ = [
     "CONIC_TOLERANCES",
@@ -198,7 +197,7 @@ def default_log_p0(mdp: TabularMDP, log_pi0: np.ndarray) -> np.ndarray:
 def solver_options(
     name: str, options: dict[str, Any], max_iter: int | None, *, static_first: bool = False
 ) -> list[dict[str, Any]]:
-    """The option sets to try in turn (see :func:`solve_conic`); the user's options win.
+    """The option sets to try in turn (see :func:`solve_ladder`); the user's options win.
 
     Clarabel gets :data:`CONIC_TOLERANCES` with its default static regularization and with
     :data:`STATIC_REGULARIZATION` (in that order, or the reverse with ``static_first``), then
@@ -216,52 +215,6 @@ def solver_options(
     if static_first:
         tight.reverse()
     return [{**tolerances, **user} for tolerances in [*tight, FALLBACK_TOLERANCES]]
-
-
-def solve_conic(
-    problem, solver: str, ladder: list[dict[str, Any]], what: str, fallback: str
-) -> tuple[int, float]:
-    """Solve ``problem`` with the first option set of ``ladder`` that reaches "optimal".
-
-    Moves to the next set on "optimal_inaccurate" (Clarabel's AlmostSolved: the tight gap target
-    stalled on roundoff) or a numerical failure; any other status (infeasible, unbounded, an
-    iteration limit), or a failure of the last set, raises SolverError naming the status and the
-    solver. Returns the iterations (summed over the attempts) and the gap tolerance that was met
-    (NaN for a solver's own default).
-    """
-    import cvxpy as cp
-
-    iterations = 0
-    for attempt, options in enumerate(ladder):
-        last = attempt == len(ladder) - 1
-        try:
-            with warnings.catch_warnings():
-                # CVXPY warns "Solution may be inaccurate" for inaccurate statuses; we decide.
-                warnings.simplefilter("ignore", UserWarning)
-                problem.solve(solver=solver, **options)
-        except cp.error.SolverError as error:
-            if not last:
-                continue
-            raise SolverError(
-                f"{what}: CVXPY solver {solver} failed ({error}); try another solver "
-                f"(installed: {', '.join(cp.installed_solvers())}) or {fallback}"
-            ) from error
-        except TypeError as error:  # an option the solver does not know
-            raise InvalidInputError(
-                f"{what}: solver {solver} rejected an option of {sorted(options)}: {error}; "
-                "check the option names in the solver's documentation"
-            ) from error
-        stats = problem.solver_stats
-        count = getattr(stats, "num_iters", None) if stats is not None else None
-        iterations += int(count) if count is not None else 0
-        if problem.status == cp.OPTIMAL:
-            return iterations, float(options.get("tol_gap_rel", np.nan))
-        if problem.status != cp.OPTIMAL_INACCURATE:
-            break
-    raise SolverError(
-        f"{what}: CVXPY status {problem.status!r} from solver {solver}, expected 'optimal'; "
-        f"raise max_iter or loosen the tolerances, try another solver, or use {fallback}"
-    )
 
 
 def _row_mean(features: sp.csr_matrix | np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -445,7 +398,7 @@ def reps_step_cvxpy(
     else:
         kl_constraint = kl <= bound
         primal = cp.Problem(cp.Maximize(r_supp @ p_var), [*constraints, kl_constraint])
-    iterations, primal_tol = solve_conic(primal, name, opts, f"REPS ({label}) primal", fallback)
+    iterations, primal_tol = solve_ladder(primal, name, opts, f"REPS ({label}) primal", fallback)
     p = np.zeros(S * A)
     p[support] = np.maximum(np.asarray(p_var.value, dtype=np.float64), 0.0)
     kl_value = kl_divergence(p, safe_log(p), flat_log_p0)
@@ -479,7 +432,7 @@ def reps_step_cvxpy(
             p0_supp @ u_var <= eta_var,
         ]
         dual = cp.Problem(cp.Minimize(bound * eta_var + t_var + linear), [*cones, *gauge])
-    more, dual_tol = solve_conic(dual, name, opts, f"REPS ({label}) dual", fallback)
+    more, dual_tol = solve_ladder(dual, name, opts, f"REPS ({label}) dual", fallback)
     iterations += more
     theta = np.asarray(theta_var.value, dtype=np.float64).reshape(-1)
     if not regularized:

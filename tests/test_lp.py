@@ -303,6 +303,6 @@ def test_iteration_limit_raises_solver_error(two_state_mdp):
 
 def test_unknown_solver_option(two_state_mdp):
     with pytest.raises(
-        InvalidInputError, match=r"solver CLARABEL rejected an option of \['bogus'\]"
+        InvalidInputError, match=r"solver CLARABEL rejected an option of \[.*'bogus'"
     ):
         solve_occupancy_lp(two_state_mdp, bogus=1)

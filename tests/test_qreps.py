@@ -177,7 +177,7 @@ def test_errors():
         qreps_step(mdp, eta=1.0, alpha=1.0, theta0=np.zeros(3))
     with pytest.raises(InvalidInputError, match="iterations must be a positive integer"):
         qreps(mdp, iterations=0)
-    with pytest.raises(InvalidInputError, match="pi0 must be row-stochastic"):
+    with pytest.raises(InvalidInputError, match=r"pi0 rows must sum to 1.*s = 0"):
         qreps(mdp, pi0=np.full((5, 2), 0.7))
 
 
