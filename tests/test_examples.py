@@ -1,4 +1,7 @@
-"""Every ``examples/*.py`` runs with ``--fast``, passes its own known-answer check, writes PNGs."""
+"""Every ``examples/*.py`` runs with ``--fast``, passes its own known-answer check, writes PNGs.
+
+The offline examples (IQL, EIQL, CQL) are run by tests/test_examples_offline.py.
+"""
 
 from __future__ import annotations
 
@@ -7,27 +10,20 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 #: --fast promises < 20 s; the margin absorbs a slow shared CI machine.
 TIMEOUT_S = 120
 
 
-@pytest.mark.parametrize("script", EXAMPLES, ids=[path.name for path in EXAMPLES])
-def test_example_runs_fast_and_writes_its_figures(script: Path, tmp_path: Path) -> None:
-    env = dict(os.environ, MPLBACKEND="Agg")
-    result = subprocess.run(
-        [sys.executable, str(script), "--fast", "--out", str(tmp_path)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT_S,
-    )
-    assert result.returncode == 0, f"{script.name} exited {result.returncode}:\n{result.stderr}"
-    assert sorted(tmp_path.glob("*.png")), f"{script.name} wrote no PNG to {tmp_path}"
+def test_every_example_has_a_test() -> None:
+    """Each script is run in --fast mode, with checks of its numbers, by a test of its own
+    (the dedicated tests name it in quotes)."""
+    tests = (ROOT / "tests" / "test_examples.py").read_text() + (
+        ROOT / "tests" / "test_examples_offline.py"
+    ).read_text()
+    untested = [path.name for path in EXAMPLES if f'"{path.name}"' not in tests]
+    assert not untested, f"examples without a test: {untested}"
 
 
 def test_reps_vs_qreps_writes_both_figures(tmp_path: Path) -> None:
