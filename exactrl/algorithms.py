@@ -50,6 +50,9 @@ class AlgorithmSpec:
     cvxpy_step: str | None = None
     #: The keyword the algorithm takes its linear features by (``--features``): phi or psi.
     features: str | None = None
+    #: An offline algorithm: called as ``fn(mdp, pi_b, ...)`` on the true MDP with a known
+    #: behaviour policy (``--behavior``) or on a dataset's empirical MDP (``--dataset``).
+    offline: bool = False
 
     @property
     def average_reward(self) -> bool:
@@ -78,6 +81,9 @@ _ITERATIONS = Option("iterations", int, FROM_SIGNATURE, "policy-update steps K")
 _FEATURES = Option(
     "features", str, "tabular", "tabular, or coarse:B (B x B blocks of a gridmaze's cells)"
 )
+_TAU = Option("tau", float, FROM_SIGNATURE, "expectile level in (0, 1)")
+_BETA = Option("beta", float, FROM_SIGNATURE, "inverse temperature of the extracted policy")
+_CQL_ALPHA = Option("alpha", float, FROM_SIGNATURE, "weight of the conservative penalty")
 _METHOD = Option("method", str, "lbfgs", "lbfgs (scipy L-BFGS-B) or cvxpy (Clarabel)")
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -113,7 +119,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             "relative entropy policy search: iterated exact (L-BFGS) steps of the REPS dual",
             "exactrl.reps:reps",
             (
-                Option("eta", float, FROM_SIGNATURE, "inverse temperature of the KL regularizer"),
+                Option(
+                    "eta",
+                    float,
+                    10.0,  # exactrl.reps.DEFAULT_ETA (tests/test_cli.py checks they agree)
+                    "inverse temperature of the KL regularizer (not used with --epsilon)",
+                ),
                 Option(
                     "epsilon", float, FROM_SIGNATURE, "KL bound (constrained REPS, eta learned)"
                 ),
@@ -137,6 +148,62 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             ),
             cvxpy_step="lp_models:qreps_step_cvxpy",
             features="phi",
+        ),
+        AlgorithmSpec(
+            "iql",
+            "IQL: the exact expectile fixed point V = expectile_tau(Q | pi_b), AWR policy",
+            "exactrl.iql:iql",
+            (
+                _TAU,
+                _BETA,
+                Option("weight_clip", float, None, "clip of the AWR weights exp(beta (Q - V))"),
+            ),
+            offline=True,
+        ),
+        AlgorithmSpec(
+            "eiql",
+            "EIQL: the exact minimizer of the Bernoulli-mixed expectile value loss",
+            "exactrl.eiql:eiql",
+            (
+                Option("p", float, FROM_SIGNATURE, "probability of the out-of-sample term"),
+                _TAU,
+                Option("tau_out", float, None, "expectile level of the out-of-sample term"),
+                Option("form", str, FROM_SIGNATURE, "minimizer (what SGD finds) or paper"),
+                Option("policy", str, FROM_SIGNATURE, "out-of-sample policy: greedy or softmax"),
+                _BETA,
+                Option(
+                    "unseen",
+                    str,
+                    FROM_SIGNATURE,
+                    "Q outside the data's support: model (the true MDP), support, initial",
+                ),
+                Option("q_init", float, FROM_SIGNATURE, "Q outside the support (unseen=initial)"),
+            ),
+            offline=True,
+        ),
+        AlgorithmSpec(
+            "cql",
+            "CQL(H): the exact fixed point of the conservative per-state problem (damped Newton)",
+            "exactrl.cql:cql",
+            (_CQL_ALPHA,),
+            offline=True,
+        ),
+        AlgorithmSpec(
+            "cql-bohn",
+            "CQL with Boehning's quadratic bound of the log-sum-exp (closed-form steps)",
+            "exactrl.cql:cql_bohn",
+            (
+                _CQL_ALPHA,
+                Option("anchor", str, FROM_SIGNATURE, "previous (the last iterate) or fixed"),
+            ),
+            offline=True,
+        ),
+        AlgorithmSpec(
+            "cql-im",
+            "CQL-IM: CQL(H) with the behaviour-cloning reward temp * log pi_b",
+            "exactrl.cql:cql_im",
+            (_CQL_ALPHA, Option("temp", float, FROM_SIGNATURE, "weight of log pi_b")),
+            offline=True,
         ),
         AlgorithmSpec(
             "lp",

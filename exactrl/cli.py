@@ -89,6 +89,19 @@ def _build_parser() -> argparse.ArgumentParser:
             default=None,
             help=f"{first.help} (default {defaults})",
         )
+    solve.add_argument(
+        "--behavior",
+        metavar="SPEC",
+        help="offline algorithms: the true MDP with this behaviour policy: uniform, optimal, "
+        "epsilon:E ((1-E) optimal + E uniform) or always:A (default: always:0 on lineworld, "
+        "else uniform)",
+    )
+    solve.add_argument(
+        "--dataset",
+        metavar="SPEC",
+        help="offline algorithms: the empirical MDP of a dataset: umaze-iql (1 optimal + 99 "
+        "uniform episodes), POLICY[,episodes=N][,horizon=H][,seed=S] or a saved PATH.npz",
+    )
     solve.add_argument("--json", action="store_true", help="print one JSON object")
     solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
 
@@ -318,20 +331,88 @@ def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: f
     return "\n".join(lines)
 
 
+def default_behavior(env: str) -> str:
+    """The behaviour policy an offline algorithm gets without ``--behavior``/``--dataset``.
+
+    Lineworld's is always left (``DESIGN.md``, cql-value-optimization.txt §5.1); every other
+    environment's is uniform.
+    """
+    name = env.strip().partition(":")[0]
+    return "always:0" if name == "lineworld" else "uniform"
+
+
+def _offline_problem(
+    spec: AlgorithmSpec, args: argparse.Namespace, mdp: TabularMDP, kwargs: dict[str, Any]
+) -> tuple[TabularMDP, np.ndarray, dict[str, Any], dict[str, Any]]:
+    r"""``(mdp to solve, pi_b, kwargs, record entries)`` of an offline algorithm.
+
+    ``--behavior SPEC``: the true MDP and the behaviour policy SPEC. ``--dataset SPEC``: the
+    empirical MDP of the dataset (:func:`exactrl.datasets.empirical_mdp`) and its count-based
+    :math:`\hat\pi_b`; for EIQL's ``--unseen model`` the model of the pairs the data miss is the
+    true MDP (the "true model on toy domains" option).
+    """
+    from exactrl import datasets
+
+    if args.behavior is not None and args.dataset is not None:
+        raise InvalidInputError(
+            "--behavior and --dataset exclude each other: --behavior SPEC solves the true MDP "
+            "with a known behaviour policy, --dataset SPEC the empirical MDP of a dataset"
+        )
+    if args.dataset is None:
+        behavior = args.behavior or default_behavior(args.env)
+        return mdp, datasets.behavior_policy(mdp, behavior), kwargs, {"behavior": behavior}
+    data = datasets.dataset_from_spec(mdp, args.dataset)
+    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0)
+    kwargs = dict(kwargs)
+    if spec.name == "eiql" and kwargs.get("unseen", "model") == "model":
+        kwargs["model"] = mdp
+    entries = {
+        "dataset": args.dataset,
+        "transitions": len(data),
+        "episodes": data.num_episodes,
+        "unseen_pairs": int(empirical.unseen.sum()),
+        "never_left_states": int(empirical.never_left.sum()),
+    }
+    return empirical.mdp, empirical.pi_b, kwargs, entries
+
+
+def _optimal_value(mdp: TabularMDP) -> float:
+    r""":math:`J^* = \langle\nu_0, V^*\rangle` of the true MDP (policy iteration)."""
+    from exactrl import dp
+
+    return float(mdp.nu0 @ dp.policy_iteration(mdp, tol=1e-10).V)
+
+
 def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     spec = get_algorithm(args.algorithm)
     kwargs = _algorithm_kwargs(spec, args)
+    if not spec.offline and (args.behavior is not None or args.dataset is not None):
+        offline = ", ".join(s.name for s in ALGORITHMS.values() if s.offline)
+        flag = "--behavior" if args.behavior is not None else "--dataset"
+        raise InvalidInputError(
+            f"{flag} applies only to the offline algorithms ({offline}); {spec.name} solves the "
+            "MDP itself"
+        )
     mdp = envs.make(args.env, gamma=args.gamma)
     if not spec.average_reward:
         require_discounted(mdp.gamma, spec.name)  # before any solver is imported or run
     kwargs = _translate(spec, mdp, args.env, kwargs)
+    entries: dict[str, Any] = {}
+    if spec.offline:
+        problem, pi_b, kwargs, entries = _offline_problem(spec, args, mdp, kwargs)
+        arguments: tuple[Any, ...] = (problem, pi_b)
+    else:
+        arguments = (mdp,)
     solver: Callable[..., Solution] = spec.load()
     with _Progress(f"{spec.name} on {args.env} (S = {mdp.num_states})", stderr) as progress:
         if spec.progress:
             kwargs["progress"] = progress.update
-        solution = solver(mdp, **kwargs)
+        solution = solver(*arguments, **kwargs)
         policy_value = _policy_value(mdp, solution.policy)
+        if spec.offline:
+            entries["optimal_value"] = _optimal_value(mdp)
     record = solution_record(solution, mdp, args.env, policy_value)
+    record.update(_to_json_value(entries))
     text = json.dumps(record)
     if args.out:
         with atomic_open(args.out, "w") as handle:
@@ -339,8 +420,27 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     if args.json:
         stdout.write(text + "\n")
     else:
-        stdout.write(_format_table(solution, mdp, args.env, policy_value) + "\n")
+        table = _format_table(solution, mdp, args.env, policy_value)
+        if spec.offline:
+            table = _offline_lines(table, entries)
+        stdout.write(table + "\n")
     return EXIT_OK
+
+
+def _offline_lines(table: str, entries: dict[str, Any]) -> str:
+    """The offline algorithms' extra lines, after the policy value: the data and J*."""
+    if "dataset" in entries:
+        data = (
+            f"  data         empirical MDP of {entries['dataset']}: {entries['transitions']} "
+            f"transitions in {entries['episodes']} episodes; {entries['unseen_pairs']} unseen "
+            f"pairs, {entries['never_left_states']} states never left (treated as terminal)"
+        )
+    else:
+        data = f"  data         true MDP, behaviour policy {entries['behavior']}"
+    optimal = f"  optimal      {entries['optimal_value']:.10g}   (<nu0, V*> of the true MDP)"
+    lines = table.split("\n")
+    at = next(i for i, line in enumerate(lines) if line.startswith("  policy value")) + 1
+    return "\n".join([*lines[:at], optimal, data, *lines[at:]])
 
 
 # --------------------------------------------------------------------------------------- sampling
@@ -479,6 +579,7 @@ def _listing() -> dict[str, Any]:
         spec.name: {
             "summary": spec.summary,
             "average_reward": spec.average_reward,
+            "offline": spec.offline,
             "options": {o.name: {"default": spec.default(o), "help": o.help} for o in spec.options},
         }
         for spec in ALGORITHMS.values()
@@ -502,12 +603,14 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
         stdout.write(json.dumps(_to_json_value(listing)) + "\n")
         return EXIT_OK
     lines = ["Algorithms (exactrl solve ALGORITHM ENV):"]
+    width = max(map(len, listing["algorithms"]))
     for name, entry in listing["algorithms"].items():
         gamma_one = "  [gamma = 1 allowed]" if entry["average_reward"] else ""
-        lines.append(f"  {name:<6} {entry['summary']}{gamma_one}")
+        offline = "  [offline: --behavior SPEC or --dataset SPEC]" if entry["offline"] else ""
+        lines.append(f"  {name:<{width}} {entry['summary']}{gamma_one}{offline}")
         for option, meta in entry["options"].items():
             flag = "--" + option.replace("_", "-")
-            lines.append(f"         {flag} (default {meta['default']}): {meta['help']}")
+            lines.append(f"  {'':<{width}} {flag} (default {meta['default']}): {meta['help']}")
     lines += ["", "Environments (ENV = name[:key=value,...], gym:ID or PATH.npz):"]
     for name, entry in listing["environments"].items():
         lines.append(f"  {name:<10} {entry['summary']}")

@@ -185,6 +185,19 @@ def _unknown_policy(spec: str, extra: tuple[str, ...] = ()) -> InvalidInputError
     return InvalidInputError(f"unknown behaviour policy {spec!r}; {hint}valid: {', '.join(forms)}")
 
 
+def _terminal_uniform(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
+    """``policy`` with a uniform row at the terminal state (all its actions are the same).
+
+    A tie-broken one-hot row there would make offline penalties tell the actions apart: CQL's
+    fixed point on an absorbing zero-reward state with a non-uniform behaviour row lies above 0.
+    """
+    terminal = terminal_state(mdp)
+    if terminal is not None:
+        policy = policy.copy()
+        policy[terminal] = 1.0 / mdp.num_actions
+    return policy
+
+
 def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
     r"""The behaviour policy :math:`\pi_b` (S, A) named by ``spec``.
 
@@ -196,7 +209,9 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
         :math:`Q^*` from :func:`exactrl.dp.policy_iteration`; actions whose :math:`Q^*` lies
         within the certified error of the maximum count as tied, and ties go to the lowest
         action); ``"epsilon:E"`` with E in [0, 1] (:math:`(1-E)\,\pi^* + E/A`); ``"always:A"``
-        (one-hot on action A in every state).
+        (one-hot on action A in every state). ``optimal`` and ``epsilon:E`` are uniform at the
+        terminal state, where every action is the same (a tie-broken one-hot row would let an
+        offline penalty such as CQL's lift the terminal value above 0).
 
     Returns
     -------
@@ -240,7 +255,9 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
             raise InvalidInputError(
                 f"behaviour policy {name!r} takes no argument; got {spec!r} (write {name!r})"
             )
-        return np.full((S, A), 1.0 / A) if name == "uniform" else _optimal_policy(mdp)
+        return np.full((S, A), 1.0 / A) if name == "uniform" else _terminal_uniform(
+            mdp, _optimal_policy(mdp)
+        )
     if name == "epsilon":
         try:
             epsilon = float(argument)
@@ -251,7 +268,7 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
                 f"epsilon:E needs a number E in [0, 1] (the weight of the uniform policy); "
                 f"got {spec!r}, e.g. write epsilon:0.1"
             )
-        return (1.0 - epsilon) * _optimal_policy(mdp) + epsilon / A
+        return _terminal_uniform(mdp, (1.0 - epsilon) * _optimal_policy(mdp) + epsilon / A)
     if name == "always":
         try:
             action = int(argument)

@@ -5,6 +5,7 @@ numpy/scipy only. Each model solves its problem *and* its dual as separate CVXPY
 returns an :class:`exactrl.Solution` with the certificate that ties the two together.
 """
 
+from lp_models.cql import cql_state_cvxpy, cql_states_cvxpy
 from lp_models.occupancy import (
     CLARABEL_TOLERANCES,
     DEFAULT_MAX_PAIRS,
@@ -21,6 +22,8 @@ __all__ = [
     "DEFAULT_MAX_PAIRS",
     "MULTIPLIER_MASS_TOL",
     "SUPPORT_TOL",
+    "cql_state_cvxpy",
+    "cql_states_cvxpy",
     "qreps_step_cvxpy",
     "reps_step_cvxpy",
     "solve_occupancy_lp",

@@ -528,3 +528,13 @@ def test_dataset_from_spec():
 def test_dataset_from_spec_errors(spec, match):
     with pytest.raises(InvalidInputError, match=match):
         dataset_from_spec(envs.make("nchain"), spec)
+
+
+def test_optimal_and_epsilon_are_uniform_at_the_terminal_state():
+    """Every action of the terminal state is the same; a one-hot row there would let CQL lift
+    its value above 0 (the CQL check lives in tests/test_cli_offline.py)."""
+    mdp = envs.make("lineworld:n=4")
+    for spec in ("optimal", "epsilon:0.3"):
+        policy = behavior_policy(mdp, spec)
+        np.testing.assert_array_equal(policy[-1], [0.5, 0.5])
+    np.testing.assert_array_equal(behavior_policy(mdp, "optimal")[:-1], [[0.0, 1.0]] * 4)
