@@ -54,8 +54,8 @@ def certified_atol(conic, atol: float, gamma: float) -> float:
 
     ε = max(dual_flow_residual, p_gap) is how far Clarabel's answer is from satisfying the flow
     constraint. With one action the flow pins p, and a violation ε moves p by at most
-    ε / (1 - γ) (the 1-norm of (I - γPᵀ)⁻¹); measured on 320 random draws with any A, the p
-    error stayed below 0.84 of that bound. Clarabel's interior-point duals are accurate only to
+    ε / (1 - γ) (the 1-norm of (I - γPᵀ)⁻¹); measured on 518 random draws with any A, the p
+    error stayed below 0.86 of that bound. Clarabel's interior-point duals are accurate only to
     about sqrt(gap tolerance / curvature): on about one random MDP in ten (A = 1 MDPs among them)
     it stalls at the 1e-12 gap target and falls back to 1e-10 (``solver_tol``), or meets 1e-12
     with ε ~ 1e-6 — then the routes are compared at the accuracy the certificate states. At
