@@ -565,6 +565,25 @@ class DualStep:
 BLACKWELL_GAMMA = 1.0 - 1e-6
 
 
+def reference_tol(mdp: TabularMDP) -> float:
+    r"""The certified accuracy asked of the reference :math:`V^*`: 1e-10, or what float64 allows.
+
+    Policy iteration certifies :math:`\|V - V^*\|_\infty \le \|TV - V\|_\infty/(1-\gamma)`, and
+    the evaluation residual cannot go below about :math:`10^{-16}\,\|V\|_\infty \approx
+    10^{-16} r_{\max}/(1-\gamma)`; so near γ = 1 the bound cannot beat
+    :math:`\sim 10^{-16} r_{\max}/(1-\gamma)^2` (γ = 0.9999, r up to 10: 1e-7). The reference asks
+    for 10 times that when it exceeds 1e-10 (a relative accuracy of about 1e-11 of V).
+
+    >>> from exactrl import envs
+    >>> reference_tol(envs.make("nchain"))
+    1e-10
+    >>> print(f"{reference_tol(envs.make('nchain', gamma=0.9999)):.3g}")
+    8.4e-07
+    """
+    r_max = max(1.0, float(np.max(np.abs(mdp.r), initial=0.0)))
+    return max(1e-10, 1e-15 * r_max / (1.0 - mdp.gamma) ** 2)
+
+
 def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     r"""``(J*, pi*)``: the optimal value from :math:`\nu_0` and a deterministic optimal policy.
 
@@ -578,7 +597,7 @@ def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     3.6768
     """
     if mdp.gamma < 1.0:
-        solution = dp.policy_iteration(mdp, tol=1e-10)
+        solution = dp.policy_iteration(mdp, tol=reference_tol(mdp))
         return float(mdp.nu0 @ solution.V), np.asarray(solution.policy)
     solution = dp.policy_iteration(mdp.replace(gamma=BLACKWELL_GAMMA), tol=1.0)  # the policy
     policy = np.asarray(solution.policy)
