@@ -109,13 +109,16 @@ def _build_parser() -> argparse.ArgumentParser:
         "sample",
         help="run the sampled version of an algorithm and measure its distance to the exact one",
         description=(
-            "Sample N transitions from p0 (the occupancy of the uniform policy), run the sampled "
-            "algorithm on them and compare with the exact step on the same p0: "
+            "qreps/reps: sample N transitions from p0 (the occupancy of the uniform policy), run "
+            "the sampled algorithm on them and compare with the exact step on the same p0: "
             "distance_to_exact = max |Q_sampled - Q_exact| over the supported pairs, up to the "
             "gauge (the duals are flat along Q + c). For qreps: MinMax-Q-REPS (--sampler eg|br) "
             "and the minimizer of the empirical LBE, and the bias of the empirical LBE itself "
             "(its population limit against the exact LBE). For reps: sample-based REPS with "
-            "the weighted-NLL policy fit."
+            "the weighted-NLL policy fit. iql/eiql/cql: minibatch SGD on a dataset's "
+            "transitions (--dataset, --steps), compared with the exact fixed point of the "
+            "dataset's empirical MDP (distance_to_exact = max |Q_sampled - Q_exact| and |V - "
+            "V_exact| on the data's support; EIQL's pairs outside it keep Q = 0)."
         ),
     )
     sample.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(SAMPLED))
@@ -127,7 +130,18 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--eta", type=float, help="eta (default: the exact algorithm's)")
     sample.add_argument("--alpha", type=float, help="alpha, qreps (default: the exact one's)")
     sample.add_argument(
-        "--steps", type=int, default=MINMAX_STEPS, help=f"MinMax rounds T (default {MINMAX_STEPS})"
+        "--steps",
+        type=int,
+        help=f"MinMax rounds T (default {MINMAX_STEPS}) or SGD steps of the offline algorithms "
+        f"(default {OFFLINE_STEPS})",
+    )
+    sample.add_argument("--tau", type=float, help="iql/eiql: expectile level (default: exact's)")
+    sample.add_argument("--p", type=float, help="eiql: out-of-sample probability (default 0.1)")
+    sample.add_argument(
+        "--dataset",
+        metavar="SPEC",
+        help="iql/eiql/cql: the dataset, as for solve (default: 100 episodes of the default "
+        "behaviour policy, always:0 on lineworld, else uniform)",
     )
     sample.add_argument("--json", action="store_true", help="print one JSON object")
     sample.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
@@ -446,7 +460,10 @@ def _offline_lines(table: str, entries: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------- sampling
 
 #: Algorithms with a sampled version (``exactrl sample``).
-SAMPLED = ("qreps", "reps")
+SAMPLED = ("qreps", "reps", "iql", "eiql", "cql")
+#: Offline algorithms with an SGD version, and the default number of SGD steps.
+SAMPLED_OFFLINE = ("iql", "eiql", "cql")
+OFFLINE_STEPS = 20_000
 #: MinMax-Q-REPS defaults: rounds, learner step, EG step, gradient draws per round.
 MINMAX_STEPS, MINMAX_BETA, MINMAX_BETA_PRIME, MINMAX_BATCH = 3000, 0.5, 0.1, 32
 
@@ -461,6 +478,15 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         raise InvalidInputError(
             f"{args.algorithm} has no sampled version; sampled: {', '.join(SAMPLED)}"
         )
+    if args.algorithm in SAMPLED_OFFLINE:
+        return _sample_offline(args, stdout, stderr)
+    for flag in ("dataset", "tau", "p"):
+        if getattr(args, flag) is not None:
+            raise InvalidInputError(
+                f"--{flag} applies to sample {', '.join(SAMPLED_OFFLINE)}, not {args.algorithm}"
+            )
+    if args.steps is None:
+        args.steps = MINMAX_STEPS
     if args.transitions < 1:
         raise InvalidInputError(f"--transitions must be >= 1; got {args.transitions}")
     if args.sampler not in ("eg", "br"):
@@ -567,6 +593,82 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             f"  bias of the ELBE   population minimizer: G = {b['G_at_population']:.10g} vs "
             f"min G = {b['G_at_exact']:.10g}; its Q is {b['Q_distance']:.4g} from Q*"
         )
+    stdout.write("\n".join(lines) + "\n")
+    return EXIT_OK
+
+
+def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    """``exactrl sample iql|eiql|cql``: SGD on a dataset against the empirical MDP's fixed point."""
+    from exactrl import datasets, dp, sampled_offline
+
+    spec = get_algorithm(args.algorithm)
+    for flag, applies in (("tau", ("iql", "eiql")), ("p", ("eiql",)), ("alpha", ("cql",))):
+        if getattr(args, flag) is not None and spec.name not in applies:
+            raise InvalidInputError(f"--{flag} applies to sample {', '.join(applies)} only")
+    if args.eta is not None:
+        raise InvalidInputError("--eta applies to sample qreps and reps only")
+    steps = OFFLINE_STEPS if args.steps is None else args.steps
+    mdp = envs.make(args.env, gamma=args.gamma)
+    require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
+    dataset_spec = args.dataset or default_behavior(args.env)
+    data = datasets.dataset_from_spec(mdp, dataset_spec)
+    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0)
+    options: dict[str, Any] = {}
+    if args.tau is not None:
+        options["tau"] = args.tau
+    if args.p is not None:
+        options["p"] = args.p
+    if args.alpha is not None:
+        options["alpha"] = args.alpha
+    if spec.name == "eiql":
+        options["unseen"] = "initial"  # the data alone: unseen pairs keep their initial Q = 0
+    start = time.perf_counter()
+    with _Progress(f"sample {spec.name} on {args.env}", stderr):
+        exact = spec.load()(empirical.mdp, empirical.pi_b, **options)
+        run = getattr(sampled_offline, f"sampled_{spec.name}")
+        result = run(data, gamma=mdp.gamma, steps=steps, seed=args.seed, **options)
+        policy_value = dp.policy_value(mdp, result.policy)
+        exact_value = dp.policy_value(mdp, exact.policy)
+    record = {
+        "algorithm": spec.name,
+        "env": args.env,
+        "gamma": mdp.gamma,
+        "num_states": mdp.num_states,
+        "num_actions": mdp.num_actions,
+        "V": result.V,
+        "Q": result.Q,
+        "policy": result.policy,
+        "objective": float(mdp.nu0 @ result.V),
+        "policy_value": policy_value,
+        "certificate": {},
+        "solver": f"sgd/{spec.name}",
+        "status": "sampled",
+        "iterations": result.steps,
+        "time_s": time.perf_counter() - start,
+        "dataset": dataset_spec,
+        "transitions": len(data),
+        "seed": args.seed,
+        "distance_to_exact": sampled_offline.fixed_point_distance(result, exact),
+        "exact": {"objective": exact.objective, "policy_value": exact_value},
+    }
+    text = json.dumps(_to_json_value(record))
+    if args.out:
+        with atomic_open(args.out, "w") as handle:
+            handle.write(text + "\n")
+    if args.json:
+        stdout.write(text + "\n")
+        return EXIT_OK
+    lines = [
+        f"sampled {spec.name} on {args.env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
+        f"gamma = {mdp.gamma:g}, dataset {dataset_spec} ({len(data)} transitions), seed "
+        f"{args.seed}",
+        f"  solver             SGD, {result.steps} steps ({record['time_s']:.3f} s)",
+        f"  distance_to_exact  {record['distance_to_exact']:.4g}   (max |Q - Q_exact|, |V - "
+        "V_exact| on the data's support; exact = the empirical MDP's fixed point)",
+        f"  objective          {record['objective']:.10g}   (exact: {exact.objective:.10g})",
+        f"  policy value       {policy_value:.10g}   (exact fixed point's policy: "
+        f"{exact_value:.10g})",
+    ]
     stdout.write("\n".join(lines) + "\n")
     return EXIT_OK
 

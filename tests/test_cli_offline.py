@@ -161,3 +161,46 @@ def test_cql_bohn_anchored_at_the_last_iterate_shares_the_cql_fixed_point(capsys
         "fixed",
     )
     assert np.max(np.abs(np.array(fixed["V"]) - cql["V"])) > 1e-3
+
+
+def test_sample_iql_converges_to_the_empirical_fixed_point(capsys):
+    """SGD on the data lands near the dataset's exact fixed point (band: the 8-seed study of
+    tests/test_sampled_offline.py, max 0.275 after 8000 steps at gamma = 0.8, shrinking ~T^-1/2)."""
+    spec = "uniform,episodes=20,horizon=20"
+    status, out, err = run(
+        capsys,
+        "sample",
+        "iql",
+        "nchain",
+        "--gamma",
+        "0.8",
+        "--dataset",
+        spec,
+        "--steps",
+        "32000",
+        "--json",
+    )
+    assert status == 0, err
+    record = json.loads(out)
+    assert record["distance_to_exact"] < 0.2 and record["status"] == "sampled"
+    mdp = envs.make("nchain", gamma=0.8)
+    empirical = datasets.empirical_mdp(
+        datasets.dataset_from_spec(mdp, spec), gamma=0.8, nu0=mdp.nu0
+    )
+    exact = iql(empirical.mdp, empirical.pi_b)
+    assert record["exact"]["objective"] == pytest.approx(exact.objective, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["qreps", "nchain", "--tau", "0.9"], "--tau applies to sample iql, eiql, cql"),
+        (["iql", "nchain", "--eta", "1"], "--eta applies to sample qreps and reps only"),
+        (["cql", "nchain", "--p", "0.1"], "--p applies to sample eiql only"),
+        (["iql", "nchain", "--dataset", "nope"], "nope"),
+    ],
+)
+def test_sample_offline_errors_are_one_line(capsys, argv, message):
+    status, out, err = run(capsys, "sample", *argv)
+    assert status == 2 and out == ""
+    assert message in err and err.count("\n") == 1
