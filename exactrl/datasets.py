@@ -255,8 +255,10 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
             raise InvalidInputError(
                 f"behaviour policy {name!r} takes no argument; got {spec!r} (write {name!r})"
             )
-        return np.full((S, A), 1.0 / A) if name == "uniform" else _terminal_uniform(
-            mdp, _optimal_policy(mdp)
+        return (
+            np.full((S, A), 1.0 / A)
+            if name == "uniform"
+            else _terminal_uniform(mdp, _optimal_policy(mdp))
         )
     if name == "epsilon":
         try:

@@ -71,6 +71,63 @@ Gauge and γ = 1
 fixes :math:`\langle\nu_0, V\rangle = 0` and :math:`G^* = \frac1\eta\operatorname{lse}` is the
 regularized average reward.
 
+Tabular steps with γ < 1: Newton on 2 unknowns per state
+---------------------------------------------------------
+With tabular features the stationarity conditions can be reduced to the states (derived here;
+used by :func:`qreps_step` as its primary route). Write :math:`q = r + \gamma P V`,
+:math:`\mu = \gamma P^\top p + (1-\gamma)\nu_0` (the demand), :math:`\ell = \log\mu`,
+:math:`b = \log p_0 - \log\pi_0` and :math:`\kappa = \eta\alpha/(\eta+\alpha)`. At the gauge
+:math:`\operatorname{lse} = 0` a stationary point has :math:`\log p = \log p_0 + \eta(q - Q)`,
+:math:`\log\pi = \log\pi_0 + \alpha(Q - V)` and :math:`p = d = \pi\mu`, i.e.
+:math:`\log p_0 + \eta(q - Q) = \log\pi_0 + \alpha(Q - V) + \ell`. Solved for Q:
+
+.. math::
+
+    Q = \frac{b + \eta q + \alpha V - \ell}{\eta + \alpha},\qquad
+    \alpha(Q - V) = \kappa\Big(\frac b\eta + q - \frac\ell\eta - V\Big).
+
+Normalizing :math:`\pi` (:math:`\sum_a \pi = 1`) gives a soft Bellman equation, and the demand
+its flow equation, both per state:
+
+.. math::
+
+    \text{(E1)}\quad V(s) = -\frac{\ell(s)}\eta + \frac1\kappa\log\sum_a w_0(s,a)\,
+        e^{\kappa q(s,a)},\qquad
+    \text{(E2)}\quad \ell(s) = \log\Big(\gamma\sum_{s',a'} P(s|s',a')\,\pi(a'|s')\,
+        e^{\ell(s')} + (1-\gamma)\nu_0(s)\Big),
+
+with :math:`\log w_0 = \log\pi_0 + \kappa b/\eta = (\eta\log\pi_0 + \alpha\log p_0)/(\eta+\alpha)`
+(a geometric mean of the two references: a pair with :math:`p_0 = 0` or :math:`\pi_0 = 0` drops
+out, and no :math:`\infty - \infty` arises) and :math:`\pi(\cdot|s) =
+\operatorname{softmax}(\log w_0 + \kappa q)(s, \cdot)`, in which :math:`\ell` cancels.
+Conversely, let :math:`(V, \ell)` solve (E1)-(E2) and define Q by the formula above. Then
+:math:`\alpha(Q - V) = \log\pi - \log\pi_0` with :math:`\sum_a\pi = 1`, so
+:math:`V_Q = V`; :math:`\log p_0 + \eta\Delta_Q = \log\pi + \ell`; and summing (E2) over s gives
+:math:`\sum\mu = \gamma\sum\mu + (1-\gamma)`, i.e. :math:`\sum\mu = 1`, so
+:math:`\operatorname{lse}(\log p_0 + \eta\Delta_Q) = 0` and :math:`p_Q = \pi\mu = d_Q`: Q is the
+gauge-fixed minimizer and :math:`G^* = (1-\gamma)\langle\nu_0, V\rangle`. The unknowns live on the
+demanded states :math:`\mathcal D` (a start state, or a successor of a pair with :math:`p_0`
+mass); elsewhere :math:`\mu = 0` and G does not depend on Q (nor on V), and the step keeps
+``theta0`` there.
+
+Interpretation: for :math:`p = \pi\mu`, :math:`D(p\|p_0) = \sum_s\mu\log\mu +
+\mathbb E_\mu D(\pi\|\pi_0) - \langle p, b\rangle` and :math:`1/\eta + 1/\alpha = 1/\kappa`, so
+with :math:`d = p` the step maximizes :math:`\langle p, r + b/\eta\rangle -
+\frac1\eta\sum_s\mu\log\mu - \frac1\kappa\,\mathbb E_\mu D(\pi\|\pi_0)`: an entropy-regularized MDP
+at temperature :math:`1/\kappa` with a state-occupancy bonus :math:`-\frac1\eta\log\mu`. (E1) is
+its soft Bellman equation and (E2) the flow of its policy.
+
+The system has 2|D| unknowns instead of S·A, and its Jacobian couples a state only to its
+predecessors, its successors and the states it shares a predecessor with (:func:`_reduced_newton`
+derives it and its Schur complement in V: one sparse LU of a state-by-state matrix per Newton
+step; on a 10^5-state maze about 10 nonzeros per row against about 150 per row of the
+(S·A)-square Hessian). Both equations are solved in
+log space, so flows of :math:`e^{-5000}` are resolved like any other. The answer is certified
+exactly as the L-BFGS route's: by the flow residual of Q computed from G's own definitions
+(``_LBE.parts`` and :func:`_flow_residual`), not from (E1)-(E2). Where the route does not
+apply (features, γ = 1, or :math:`p_0` mass that no flow can meet) or fails to certify,
+:func:`qreps_step` falls back to L-BFGS.
+
 When the dual has no minimizer
 ------------------------------
 With tabular features, a pair :math:`(s,a)` with :math:`\pi_0(a|s) > 0` and :math:`p_0(s,a) = 0`
@@ -154,8 +211,10 @@ DEFAULT_ITERATIONS = 20
 #: limits the flow of pairs with mass below ~1e-9 to about this accuracy).
 FLOW_TOL = 1e-7
 
-#: Steps with at most this many parameters are polished by Newton's method after L-BFGS-B (one
-#: sparse LU per step); larger ones keep the L-BFGS-B answer and its certificate.
+#: On the L-BFGS route, steps with at most this many parameters are polished by Newton's method
+#: after L-BFGS-B (one sparse LU of the (S·A)-square Jacobian per step, ~150 nonzeros per row on
+#: mazes); larger ones keep the L-BFGS-B answer. Tabular steps with γ < 1 take the reduced Newton
+#: route first, which has no such limit.
 POLISH_MAX_VARIABLES = 50_000
 
 #: Halvings of the temperatures tried by the continuation when a step fails to certify.
@@ -163,6 +222,23 @@ CONTINUATION_STEPS = 6
 
 #: Up to this many pairs the log-space Newton step is a dense least-squares solve.
 DENSE_NEWTON_MAX = 1500
+
+#: The reduced Newton route (tabular, γ < 1) stops when every residual of the reduced equations
+#: is at most this, relative to the size of the unknowns (a few float64 roundoffs).
+NEWTON_TOL = 1e-13
+
+#: Its start solves the soft Bellman equation for the start ``ell`` to this relative accuracy
+#: only: the joint Newton steps finish it, and each start step costs an LU (measured on a
+#: 31k-state maze, eta = 10: 1e-8 takes 7 start + 7 joint steps, 1e-2 takes 2 + 8, 25% less).
+NEWTON_START_TOL = 1e-2
+
+#: At most this many steps in each of the two Newton phases.
+NEWTON_MAX_STEPS = 50
+
+#: Which way :func:`qreps_step` solves a step: ``"auto"`` (the reduced Newton route where it
+#: applies, tabular with γ < 1, and L-BFGS where it does not or fails), ``"newton"`` (that
+#: route only; a failure raises) or ``"lbfgs"`` (L-BFGS-B + log-space Newton polish only).
+ROUTES = ("auto", "newton", "lbfgs")
 
 
 class _LBE:
@@ -514,6 +590,257 @@ def _log_newton(
     return theta, steps
 
 
+def _segment_logsumexp(z: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    r""":math:`\log\sum e^{z}` over the consecutive segments of ``z`` that begin at ``starts``."""
+    peak = np.maximum.reduceat(z, starts)
+    shift = np.where(np.isfinite(peak), peak, 0.0)
+    counts = np.diff(np.append(starts, z.size))
+    with np.errstate(divide="ignore"):
+        return np.log(np.add.reduceat(np.exp(z - np.repeat(shift, counts)), starts)) + shift
+
+
+class _Reduced:
+    r"""The reduced stationarity equations of a tabular step with γ < 1 (module docstring).
+
+    Unknowns :math:`x = (V, \ell)` on the demanded states :math:`\mathcal D`; the pairs are the
+    supported ones, :math:`\mathcal K = \{(s,a): p_0(s,a) > 0\}`, sorted by state (each
+    demanded state has at least one: :func:`_check_support`). With
+    :math:`q = r + \gamma P V` on :math:`\mathcal K`, :math:`z = \log w_0 + \kappa q` and
+    :math:`L(s) = \log\sum_a e^{z(s,a)}`:
+
+    .. math::
+
+        F_1 = V + \ell/\eta - L/\kappa,\qquad
+        F_2 = \ell - \log\big(\gamma P^\top(\pi e^{\ell}) + (1-\gamma)\nu_0\big),\qquad
+        \log\pi = z - L,
+
+    all in log space (the inflow is a segment log-sum-exp, :class:`~exactrl._duals.LogKernel`),
+    so states of mass :math:`e^{-5000}` are resolved like any other.
+    """
+
+    def __init__(self, mdp: TabularMDP, log_p0, log_pi0, eta: float, alpha: float) -> None:
+        S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
+        active = np.isfinite(log_p0)
+        demanded = demanded_states(mdp, active.ravel())
+        self.applicable = bool(
+            np.all(np.isfinite(log_pi0[active])) and not (active & ~demanded[:, None]).any()
+        )
+        if not self.applicable:
+            # p0 mass where pi0 has none, or at a state no flow reaches: the dual then has no
+            # minimizer (Q -> +inf there); the L-BFGS route reports it.
+            return
+        self.S, self.A, self.gamma = S, A, gamma
+        self.eta, self.alpha = eta, alpha
+        self.kappa = eta * alpha / (eta + alpha)
+        self.states = np.flatnonzero(demanded)
+        n = self.n = self.states.size
+        position = np.full(S, -1)
+        position[self.states] = np.arange(n)
+        self.pairs = np.flatnonzero(active.ravel())
+        self.at = position[self.pairs // A]  # the demanded state of each pair, nondecreasing
+        self.starts = np.flatnonzero(np.r_[True, self.at[1:] != self.at[:-1]])
+        if self.starts.size != n:  # a demanded state without p0 mass (_check_support rejects it)
+            self.applicable = False
+            return
+        log_p0_k = log_p0.ravel()[self.pairs]
+        log_pi0_k = log_pi0.ravel()[self.pairs]
+        self.b = log_p0_k - log_pi0_k
+        self.log_w0 = (eta * log_pi0_k + alpha * log_p0_k) / (eta + alpha)
+        self.r = mdp.r.ravel()[self.pairs]
+        P = mdp.P[self.pairs]
+        if n < S:
+            P = P[:, self.states]  # supported pairs only lead to demanded states
+        self.P = sp.csr_matrix(P)
+        PT = sp.csr_matrix(self.P.T)
+        self.PT, self.PT_rows = PT, np.repeat(np.arange(n), np.diff(PT.indptr))
+        self.kernel = LogKernel(self.P)
+        K = self.pairs.size
+        self.E = sp.csr_matrix((np.ones(K), (np.arange(K), self.at)), shape=(K, n))
+        self.eye = sp.identity(n, format="csr")
+        with np.errstate(divide="ignore"):
+            self.nu_term = (1.0 - gamma) * mdp.nu0[self.states]
+            self.log_nu = np.log(self.nu_term)
+            self.log_gamma = np.log(gamma) if gamma > 0.0 else -np.inf
+        self.mu0_log = _segment_logsumexp(log_p0_k, self.starts)
+
+    def residual(self, V: np.ndarray, ell: np.ndarray):
+        """``(F1, F2, aux)`` with aux = (q, log_pi, log_flow, log_inflow) for the Jacobian."""
+        q = self.r + self.gamma * (self.P @ V) if self.gamma > 0.0 else self.r
+        z = self.log_w0 + self.kappa * q
+        L = _segment_logsumexp(z, self.starts)
+        F1 = V + ell / self.eta - L / self.kappa
+        log_pi = z - L[self.at]
+        log_flow = log_pi + ell[self.at]
+        if self.gamma > 0.0:
+            log_in = np.logaddexp(
+                self.log_gamma + self.kernel.transpose_logmatvec(log_flow), self.log_nu
+            )
+        else:
+            log_in = self.log_nu
+        return F1, ell - log_in, (q, log_pi, log_flow, log_in)
+
+    def policy_matrix(self, log_pi: np.ndarray) -> sp.csr_matrix:
+        r""":math:`\Pi P` (n, n): row s is :math:`\sum_a \pi(a|s) P(\cdot|s,a)`."""
+        K = self.pairs.size
+        Pi = sp.csr_matrix((np.exp(log_pi), (self.at, np.arange(K))), shape=(self.n, K))
+        return sp.csr_matrix(Pi @ self.P)
+
+    def schur(self, aux) -> tuple[sp.csc_matrix, sp.csr_matrix, sp.csr_matrix]:
+        r"""``(J21 - eta J22 J11, J11, J22)``, the blocks of :func:`_reduced_newton`."""
+        _, log_pi, log_flow, log_in = aux
+        gamma, PT = self.gamma, self.PT
+        PiP = self.policy_matrix(log_pi)
+        J11 = self.eye - gamma * PiP
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_x = self.log_gamma + np.log(PT.data) + log_flow[PT.indices] - log_in[self.PT_rows]
+        x = np.where(np.isfinite(log_x), np.exp(np.minimum(log_x, 0.0)), 0.0)
+        X = sp.csr_matrix((x, PT.indices, PT.indptr), shape=PT.shape)
+        XE = sp.csr_matrix(X @ self.E)
+        J21 = -self.kappa * gamma * (X @ self.P - XE @ PiP)
+        J22 = self.eye - XE
+        return sp.csc_matrix(J21 - self.eta * (J22 @ J11)), J11, J22
+
+    def Q(self, V: np.ndarray, ell: np.ndarray, q: np.ndarray) -> np.ndarray:
+        r""":math:`Q = (b + \eta q + \alpha V - \ell)/(\eta + \alpha)` on the supported pairs."""
+        return (self.b + self.eta * q + self.alpha * V[self.at] - ell[self.at]) / (
+            self.eta + self.alpha
+        )
+
+
+def _lu(matrix: sp.csc_matrix, *, symmetric: bool):
+    r"""Sparse LU (SuperLU) for the systems of :func:`_reduced_newton`.
+
+    ``symmetric``: the pattern is symmetric (the Schur complement); then minimum degree on
+    :math:`A + A^\top` with a preference for diagonal pivots (threshold 0.1) halves the fill
+    of COLAMD's column ordering (10^5-state maze: 6.6e6 entries against 1.5e7, 0.8 s against
+    1.2 s). :math:`I - \gamma\Pi P` keeps SuperLU's default (COLAMD, faster there).
+    """
+    import scipy.sparse.linalg as spla
+
+    if not symmetric:
+        return spla.splu(matrix)
+    return spla.splu(
+        matrix,
+        permc_spec="MMD_AT_PLUS_A",
+        diag_pivot_thresh=0.1,
+        options={"SymmetricMode": True},
+    )
+
+
+def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
+    r"""Newton's method on the reduced equations :math:`F(V, \ell) = 0` of :class:`_Reduced`.
+
+    Jacobian (derived; :math:`\Pi P` the state-to-state kernel of :math:`\pi`, :math:`E` the
+    pair-to-state indicator, :math:`X[s,(s',a')] = \gamma P(s|s',a')\,p(s',a')/\mu_{\rm in}(s)`
+    the share of the inflow of s that comes from :math:`(s',a')`, formed in log space, so at
+    most 1):
+
+    .. math::
+
+        J = \begin{pmatrix} J_{11} & I/\eta \\ J_{21} & J_{22}\end{pmatrix},\qquad
+        J_{11} = I - \gamma\Pi P,\quad
+        J_{21} = -\kappa\gamma\, X (P - E\,\Pi P),\quad
+        J_{22} = I - X E,
+
+    from :math:`\partial L/\partial V = \kappa\gamma\Pi P`,
+    :math:`\partial\log\pi/\partial V = \kappa\gamma(P - E\Pi P)` and
+    :math:`\partial\log\mu_{\rm in}/\partial(\log\pi + E\ell) = X`. The (1,2) block is
+    diagonal, so :math:`\delta\ell = -\eta(F_1 + J_{11}\delta V)` and
+
+    .. math::
+
+        (J_{21} - \eta J_{22} J_{11})\,\delta V = -F_2 + \eta J_{22} F_1,
+
+    an n x n system whose pattern (states that share a predecessor, plus predecessors and
+    successors) is symmetric: one sparse LU per step (:func:`_lu`). Steps are halved until
+    :math:`\|F\|_2^2` falls by the Armijo factor :math:`1 - 10^{-4} t`.
+
+    Start: :math:`\ell_0 = \log\sum_a p_0(s,a)` (the state distribution of :math:`p_0`) and
+    :math:`V_0` solving :math:`F_1(V; \ell_0) = 0` to :data:`NEWTON_START_TOL`, by soft policy
+    iteration (Newton on :math:`F_1` in V alone, one LU of :math:`J_{11}` per step; globally
+    convergent, :math:`F_1` being a γ-contraction's fixed-point equation). Second candidate:
+    :math:`\ell` the log occupancy of the soft policy of :math:`V_0` (a solve with
+    :math:`J_{11}^\top`, :math:`\mu = (I - \gamma(\Pi P)^\top)^{-1}(1-\gamma)\nu_0`) and V
+    corrected for it by one more step; the one with the smaller :math:`\|F\|_2` is used. (When
+    :math:`p_0` is an occupancy measure, as in :func:`qreps`, the two are close; for an arbitrary
+    :math:`p_0` the first can be so far off that the Jacobian is singular to float64 there.)
+
+    Returns ``(V, ell, aux, steps, start_steps, factorizations, residual)``, ``residual`` the
+    largest scaled entry of F (:math:`|F_1|/(1 + \|V\|_\infty + \|\ell\|_\infty/\eta)`,
+    :math:`|F_2|/(1 + \|\ell\|_\infty)`), or None when a factorization fails or a value is not
+    finite.
+    """
+    n, eta = reduced.n, reduced.eta
+
+    def scaled(F1, F2, V, ell):
+        big = float(np.max(np.abs(ell)))
+        s1 = 1.0 + float(np.max(np.abs(V))) + big / eta
+        return max(float(np.max(np.abs(F1))) / s1, float(np.max(np.abs(F2))) / (1.0 + big))
+
+    ell = reduced.mu0_log.copy()
+    V = np.zeros(n)
+    start_steps = 0
+    factorizations = 0
+    try:
+        for _ in range(max_steps):
+            F1, _, aux = reduced.residual(V, ell)
+            if not np.all(np.isfinite(F1)):
+                return None
+            J11 = reduced.eye - reduced.gamma * reduced.policy_matrix(aux[1])
+            lu = _lu(sp.csc_matrix(J11), symmetric=False)
+            factorizations += 1
+            if np.max(np.abs(F1)) <= NEWTON_START_TOL * (1.0 + np.max(np.abs(V))):
+                break  # with the factorization at this V, for the occupancy below
+            V = V - lu.solve(F1)
+            start_steps += 1
+    except RuntimeError:  # a singular factorization
+        return None
+    F1, F2, aux = reduced.residual(V, ell)
+    F = np.concatenate([F1, F2])
+    merit = float(F @ F)
+    # A second candidate: ell from the occupancy of the soft policy of V (a linear solve with
+    # the factorization at hand), V corrected for it by one more step. The state distribution
+    # of an arbitrary p0 can be far from any occupancy measure (e^-200 on the start state), and
+    # there the joint Jacobian is nearly singular; the occupancy of a policy never is.
+    occupancy = lu.solve(reduced.nu_term, trans="T")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ell_b = np.log(np.maximum(occupancy, np.finfo(np.float64).tiny))
+        V_b = V - lu.solve(F1 + (ell_b - ell) / eta)
+        F1_b, F2_b, aux_b = reduced.residual(V_b, ell_b)
+        F_b = np.concatenate([F1_b, F2_b])
+        merit_b = float(F_b @ F_b)
+    if np.isfinite(merit_b) and merit_b < merit:
+        V, ell, F1, F2, aux, merit = V_b, ell_b, F1_b, F2_b, aux_b, merit_b
+    residual = scaled(F1, F2, V, ell)
+    steps = 0
+    while residual > NEWTON_TOL and steps < max_steps and np.isfinite(merit):
+        S_matrix, J11, J22 = reduced.schur(aux)
+        try:
+            lu = _lu(S_matrix, symmetric=True)
+        except RuntimeError:
+            return None
+        factorizations += 1
+        dV = lu.solve(-F2 + eta * (J22 @ F1))
+        dell = -eta * (F1 + J11 @ dV)
+        if not (np.all(np.isfinite(dV)) and np.all(np.isfinite(dell))):
+            return None
+        t = 1.0
+        for _ in range(40):
+            V_new, ell_new = V + t * dV, ell + t * dell
+            F1_new, F2_new, aux_new = reduced.residual(V_new, ell_new)
+            F_new = np.concatenate([F1_new, F2_new])
+            merit_new = float(F_new @ F_new)
+            if np.isfinite(merit_new) and merit_new <= (1.0 - 1e-4 * t) * merit:
+                break
+            t /= 2
+        else:
+            break  # no decrease: the roundoff floor (or a failure, judged by the caller)
+        V, ell, F1, F2, aux, merit = V_new, ell_new, F1_new, F2_new, aux_new, merit_new
+        residual = scaled(F1, F2, V, ell)
+        steps += 1
+    return V, ell, aux, steps, start_steps, factorizations, residual
+
+
 def _flow_residual(problem: _LBE, parts: dict, kernel: LogKernel) -> float:
     r""":math:`\max|\log d_\theta - \log p_\theta|` over the pairs where either has mass."""
     gamma, mdp = problem.gamma, problem.mdp
@@ -546,11 +873,19 @@ def qreps_step(
     tol: float = 1e-10,
     max_iter: int = 10_000,
 ) -> DualStep:
-    r"""One exact Q-REPS step: minimize the logistic Bellman error with L-BFGS-B.
+    r"""One exact Q-REPS step: the minimizer of the logistic Bellman error, certified.
 
     Returns the gauge-fixed minimizer :math:`\theta^*`, :math:`Q^* = \phi\theta^*`,
     :math:`V^* = V_{\theta^*}`, :math:`p^* \propto p_0 e^{\eta\Delta_{\theta^*}}` and
     :math:`\pi^* = \pi_0 e^{\alpha(Q^* - V^*)}` (module docstring).
+
+    Two routes (``extras["route"]``). Tabular features with γ < 1: Newton's method on the
+    reduced equations in :math:`(V, \log\mu)`, 2 unknowns per demanded state, one sparse LU of
+    a state-by-state matrix per step (module docstring, "Tabular steps"). Otherwise, or if that
+    fails to certify: L-BFGS-B on G, then a Newton polish (tabular: in log space, up to
+    :data:`POLISH_MAX_VARIABLES` parameters) and, for large temperatures, a continuation. Either
+    way the answer is certified by the same independent check: the flow residual of
+    :math:`\theta^*` computed from G's own definitions.
 
     Parameters
     ----------
@@ -566,7 +901,9 @@ def qreps_step(
     log_pi0 : ndarray, shape (S, A), optional
         Log of the reference policy; default uniform.
     theta0 : ndarray, shape (m,), optional
-        Starting point (default 0).
+        Starting point of L-BFGS-B (default 0). The reduced Newton route does not need one; it
+        keeps ``theta0`` on the coordinates G does not depend on (pairs without :math:`p_0`
+        mass), as L-BFGS-B does (its gradient there is exactly 0).
     tol : float
         L-BFGS-B's ``gtol``: the largest entry of :math:`\nabla G` at the end. With tabular
         features the run must also reach a flow residual of at most :data:`FLOW_TOL`.
@@ -580,6 +917,13 @@ def qreps_step(
         (:math:`\|\phi^\top(d-p)\|_\infty`, the gradient), ``grad_norm`` (its 2-norm),
         ``duality_gap`` (dual minus primal value), ``gauge`` (the shift c applied to Q), ``kl``
         (:math:`D(p^*\|p_0)`), ``conditional_kl`` (:math:`H(d^*\|\pi_0)`).
+        ``iterations``: the Newton steps of the reduced route (start and joint phases), or the
+        L-BFGS-B iterations. ``extras``: ``route`` (``"newton"`` or ``"lbfgs"``),
+        ``newton_steps`` (joint reduced-Newton steps, or log-space polish steps),
+        ``start_steps`` (soft policy iteration steps of the reduced route's start),
+        ``factorizations`` (its sparse LUs), ``lbfgs_iterations``, ``reduced_residual`` (the
+        reduced equations' largest relative residual; NaN on the L-BFGS route),
+        ``newton_failure`` (why the reduced route was not used, "" if it was).
 
     Raises
     ------
@@ -595,9 +939,41 @@ def qreps_step(
     >>> step = qreps_step(envs.make("nchain"), eta=5.0, alpha=5.0)
     >>> step.certificate["flow_residual"] < FLOW_TOL, abs(step.certificate["duality_gap"]) < 1e-8
     (True, True)
+    >>> step.extras["route"]
+    'newton'
     >>> bool(np.allclose(step.p, dp.occupancy_measure(envs.make("nchain"), step.policy)))
     True
     """
+    return _qreps_step(
+        mdp,
+        eta=eta,
+        alpha=alpha,
+        phi=phi,
+        log_p0=log_p0,
+        log_pi0=log_pi0,
+        theta0=theta0,
+        tol=tol,
+        max_iter=max_iter,
+        route="auto",
+    )
+
+
+def _qreps_step(
+    mdp: TabularMDP,
+    *,
+    eta: float,
+    alpha: float,
+    phi=None,
+    log_p0=None,
+    log_pi0=None,
+    theta0=None,
+    tol: float = 1e-10,
+    max_iter: int = 10_000,
+    route: str = "auto",
+) -> DualStep:
+    """:func:`qreps_step` with the route chosen: one of :data:`ROUTES` (tests, benchmarks)."""
+    if route not in ROUTES:
+        raise InvalidInputError(f"route must be one of {ROUTES}; got {route!r}")
     S, A = mdp.num_states, mdp.num_actions
     phi, log_p0, log_pi0 = _prepare(mdp, phi, log_p0, log_pi0, eta, alpha)
     tabular = phi is None or is_identity(phi)
@@ -617,46 +993,27 @@ def qreps_step(
 
     w = gauge_direction(problem.phi, S * A)
     target = FLOW_TOL * 1e-3 if tabular else tol
-
-    def solve(problem: _LBE, start: np.ndarray):
-        def merit(theta: np.ndarray) -> float:
-            if tabular:
-                return _flow_residual(problem, problem.parts(theta), kernel)
-            return float(np.max(np.abs(problem(theta)[1]), initial=0.0))
-
-        theta, result = minimize_dual(
-            problem, start, tol=tol, max_iter=max_iter, what="the logistic Bellman error"
-        )
-        steps = 0
-        if m <= POLISH_MAX_VARIABLES and tabular:
-            theta, steps = _log_newton(problem, theta, kernel, target)
-        elif m <= POLISH_MAX_VARIABLES:
-            theta, steps = newton_polish(
-                lambda x: problem(x)[1],
-                lambda x: _hessian(problem, problem.parts(x), w),
-                merit,
-                theta,
-                target=target,
-            )
-        return theta, result, steps, merit(theta)
-
-    theta, result, polish_steps, final = solve(problem, theta0)
     accept = FLOW_TOL if tabular else max(tol, FLOW_TOL)
-    if not final <= accept and m <= POLISH_MAX_VARIABLES:
-        # Continuation: with large temperatures the flows of rare pairs (e^-60 and below) are far
-        # from an L-BFGS point in log space; solve at eta/2^j, alpha/2^j and warm-start upwards.
-        theta = theta0
-        for j in range(CONTINUATION_STEPS, -1, -1):
-            easier = _LBE(mdp, problem.phi, log_p0, log_pi0, eta / 2**j, alpha / 2**j)
-            theta, result, more, final = solve(easier, theta)
-            polish_steps += more
-    if not final <= accept:
-        measure = "flow residual max|log d - log p|" if tabular else "largest gradient entry"
-        raise SolverError(
-            f"Q-REPS step did not converge: {measure} = {final:.3g} > {accept:g} after "
-            f"{result.nit} L-BFGS-B iterations ({result.message}) and {polish_steps} Newton "
-            "steps. Pairs with very little mass limit float64 here: try a smaller eta/alpha, or "
-            "a reference p0 with more mass where the flow goes"
+    info = {
+        "route": "lbfgs",
+        "newton_steps": 0,
+        "start_steps": 0,
+        "lbfgs_iterations": 0,
+        "factorizations": 0,
+        "reduced_residual": float("nan"),
+        "newton_failure": "",
+    }
+
+    theta = None
+    if route != "lbfgs":
+        theta, info["newton_failure"] = _newton_route(
+            problem, kernel, theta0, accept, tabular, info
+        )
+        if theta is None and route == "newton":
+            raise SolverError(f"the reduced Newton route failed: {info['newton_failure']}")
+    if theta is None:
+        theta, info = _lbfgs_route(
+            problem, kernel, theta0, w, tol, max_iter, target, accept, tabular, info
         )
 
     # Fix the gauge (module docstring) along w with phi w = 1.
@@ -688,6 +1045,7 @@ def qreps_step(
         "kl": kl,
         "conditional_kl": conditional_kl,
     }
+    newton = info["route"] == "newton"
     return DualStep(
         theta=theta,
         Q=parts["Q"],
@@ -697,11 +1055,105 @@ def qreps_step(
         objective=value,
         primal_value=primal,
         certificate=certificate,
-        iterations=int(result.nit),
+        iterations=(info["newton_steps"] + info["start_steps"])
+        if newton
+        else info["lbfgs_iterations"],
         eta=eta,
         log_p=log_p,
         log_policy=parts["log_pi"],
+        extras=info,
     )
+
+
+def _newton_route(problem: _LBE, kernel: LogKernel, theta0, accept, tabular, info):
+    """``(theta, "")`` from the reduced Newton route, certified, or ``(None, why not)``."""
+    if not tabular:
+        return None, "features are not tabular"
+    if problem.gamma >= 1.0:
+        return None, "gamma = 1 (the average-reward form)"
+    reduced = _Reduced(
+        problem.mdp,
+        problem.log_p0.reshape(problem.S, problem.A),
+        problem.log_pi0,
+        problem.eta,
+        problem.alpha,
+    )
+    if not reduced.applicable:
+        return None, "p0 has mass where pi0 has none or where no flow goes (no minimizer)"
+    out = _reduced_newton(reduced)
+    if out is None:
+        return None, "a sparse factorization failed or a value overflowed"
+    V, ell, aux, steps, start_steps, factorizations, residual = out
+    theta = np.array(theta0, dtype=np.float64)
+    theta[reduced.pairs] = reduced.Q(V, ell, aux[0])
+    flow = _flow_residual(problem, problem.parts(theta), kernel)
+    if not flow <= accept:
+        return None, (
+            f"flow residual {flow:.3g} > {accept:g} after {steps} Newton steps (reduced "
+            f"residual {residual:.3g})"
+        )
+    info.update(
+        route="newton",
+        newton_steps=steps,
+        start_steps=start_steps,
+        factorizations=factorizations,
+        reduced_residual=residual,
+    )
+    return theta, ""
+
+
+def _lbfgs_route(problem: _LBE, kernel, theta0, w, tol, max_iter, target, accept, tabular, info):
+    """L-BFGS-B + Newton polish (+ continuation); returns ``(theta, info)`` or raises."""
+    mdp, m = problem.mdp, problem.m
+    eta, alpha = problem.eta, problem.alpha
+
+    def solve(problem: _LBE, start: np.ndarray):
+        def merit(theta: np.ndarray) -> float:
+            if tabular:
+                return _flow_residual(problem, problem.parts(theta), kernel)
+            return float(np.max(np.abs(problem(theta)[1]), initial=0.0))
+
+        theta, result = minimize_dual(
+            problem, start, tol=tol, max_iter=max_iter, what="the logistic Bellman error"
+        )
+        steps = 0
+        if m <= POLISH_MAX_VARIABLES and tabular:
+            theta, steps = _log_newton(problem, theta, kernel, target)
+        elif m <= POLISH_MAX_VARIABLES:
+            theta, steps = newton_polish(
+                lambda x: problem(x)[1],
+                lambda x: _hessian(problem, problem.parts(x), w),
+                merit,
+                theta,
+                target=target,
+            )
+        return theta, result, steps, merit(theta)
+
+    theta, result, polish_steps, final = solve(problem, theta0)
+    nit = int(result.nit)
+    if not final <= accept and m <= POLISH_MAX_VARIABLES:
+        # Continuation: with large temperatures the flows of rare pairs (e^-60 and below) are far
+        # from an L-BFGS point in log space; solve at eta/2^j, alpha/2^j and warm-start upwards.
+        theta = theta0
+        for j in range(CONTINUATION_STEPS, -1, -1):
+            easier = _LBE(
+                mdp, problem.phi, problem.log_p0, problem.log_pi0, eta / 2**j, alpha / 2**j
+            )
+            theta, result, more, final = solve(easier, theta)
+            polish_steps += more
+            nit += int(result.nit)
+    if not final <= accept:
+        measure = "flow residual max|log d - log p|" if tabular else "largest gradient entry"
+        why = info["newton_failure"]
+        tried = f" (the reduced Newton route: {why})" if tabular and why else ""
+        raise SolverError(
+            f"Q-REPS step did not converge: {measure} = {final:.3g} > {accept:g} after "
+            f"{nit} L-BFGS-B iterations ({result.message}) and {polish_steps} Newton "
+            f"steps{tried}. Pairs with very little mass limit float64 here: try a smaller "
+            "eta/alpha, or a reference p0 with more mass where the flow goes"
+        )
+    info.update(route="lbfgs", newton_steps=polish_steps, lbfgs_iterations=nit)
+    return theta, info
 
 
 def qreps(
@@ -754,7 +1206,8 @@ def qreps(
         :math:`= [D(p^\star\|p_0)/\eta + H(p^\star\|p_0)/\alpha]/K` in the same units (divided by
         :math:`1-\gamma` for γ < 1, since :math:`\langle p, r\rangle = (1-\gamma)J`);
         ``extras``: ``history`` (:math:`J(\pi_k)`, k = 0..K), ``eta``, ``alpha``, ``steps`` (K),
-        ``p`` (the last :math:`p^*`), ``lbfgs_iterations``.
+        ``p`` (the last :math:`p^*`), ``lbfgs_iterations`` and ``newton_steps`` (summed over
+        the steps), ``routes`` (the routes of :func:`qreps_step` the steps took).
 
     Examples
     --------
@@ -772,7 +1225,8 @@ def qreps(
     J_star, pi_star = optimal_reference(mdp)
     history = [dp.policy_value(mdp, policy0)]
     theta = None
-    total = 0
+    total = newton_steps = 0
+    routes: set[str] = set()
     last = None
     for _ in range(K):
         last = step(
@@ -788,7 +1242,9 @@ def qreps(
         log_p = last.log_p if last.log_p is not None else safe_log(last.p)
         log_pi = last.log_policy if last.log_policy is not None else safe_log(last.policy)
         theta = np.asarray(last.theta)
-        total += int(last.iterations)
+        total += int(last.extras.get("lbfgs_iterations", last.iterations))
+        newton_steps += int(last.extras.get("newton_steps", 0))
+        routes.add(last.extras.get("route", "custom"))
         history.append(dp.policy_value(mdp, last.policy))
     p_star = dp.occupancy_measure(mdp, pi_star)
     D = kl_divergence(p_star.ravel(), safe_log(p_star).ravel(), log_p_start.ravel())
@@ -805,7 +1261,9 @@ def qreps(
         policy=last.policy,
         objective=last.objective,
         certificate=certificate,
-        solver="scipy/L-BFGS-B" if step is qreps_step else getattr(step, "__module__", "custom"),
+        solver=_solver_name(routes)
+        if step is qreps_step
+        else getattr(step, "__module__", "custom"),
         status=last.status,
         iterations=K,
         time_s=time.perf_counter() - t0,
@@ -816,5 +1274,13 @@ def qreps(
             "steps": K,
             "p": np.asarray(last.p),
             "lbfgs_iterations": total,
+            "newton_steps": newton_steps,
+            "routes": sorted(routes),
         },
     )
+
+
+def _solver_name(routes: set[str]) -> str:
+    """The ``solver`` of :func:`qreps`: which routes of :func:`qreps_step` its steps took."""
+    names = {"newton": "exactrl/reduced-Newton (SuperLU)", "lbfgs": "scipy/L-BFGS-B"}
+    return " + ".join(names.get(route, route) for route in sorted(routes))

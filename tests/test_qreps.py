@@ -9,11 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exactrl import TabularMDP, dp, envs
+from exactrl import qreps as qreps_module
 from exactrl._duals import log_occupancy, safe_log
-from exactrl.errors import InvalidInputError
+from exactrl.errors import InvalidInputError, SolverError
 from exactrl.features import gridmaze_coarse
 from exactrl.qreps import FLOW_TOL, logistic_bellman_error, qreps, qreps_step
-from tests.strategies import mdps
+from tests.strategies import mdps, policies
 
 #: Discounts below this make the default p0 (an occupancy measure) underflow to 0 on reachable
 #: states (gamma = 5e-324 is a valid draw), which the support check rightly rejects.
@@ -204,3 +205,141 @@ def test_one_state_closed_form():
     step = qreps_step(mdp, eta=1.0, alpha=1.0)
     assert step.V[0] == pytest.approx(20.0, abs=1e-9)
     assert step.objective == pytest.approx(2.0, abs=1e-12)
+
+
+# ------------------------------------------------------------ the reduced Newton route
+
+#: The reduced Newton route and the L-BFGS route (+ log-space Newton polish) are two independent
+#: solvers of the same stationarity conditions; both reach float64 accuracy, so they agree far
+#: below the 1e-6 of DESIGN.md ("Exactness standard"): 1e-9 relative to the size of Q.
+ROUTES_RTOL = 1e-9
+
+
+def _both_routes(mdp, **kwargs):
+    newton = qreps_module._qreps_step(mdp, route="newton", **kwargs)
+    lbfgs = qreps_module._qreps_step(mdp, route="lbfgs", **kwargs)
+    return newton, lbfgs
+
+
+def _assert_routes_agree(newton, lbfgs):
+    assert newton.extras["route"] == "newton" and lbfgs.extras["route"] == "lbfgs"
+    on = np.isfinite(lbfgs.log_p)  # the support: where p0 has mass
+    scale = 1.0 + float(np.max(np.abs(lbfgs.Q[on])))
+    # Both are gauge-fixed (sum p0 exp(eta Delta) = 1), so Q itself is comparable.
+    assert np.max(np.abs(newton.Q[on] - lbfgs.Q[on])) <= ROUTES_RTOL * scale
+    states = on.any(axis=1)  # V elsewhere does not enter G (no flow goes there)
+    assert np.max(np.abs(newton.V[states] - lbfgs.V[states])) <= ROUTES_RTOL * scale
+    assert np.max(np.abs(newton.p - lbfgs.p)) <= ROUTES_RTOL
+    assert newton.objective == pytest.approx(lbfgs.objective, abs=ROUTES_RTOL * scale)
+    assert newton.certificate["flow_residual"] <= FLOW_TOL
+    assert abs(newton.certificate["duality_gap"]) <= 1e-8 * scale
+
+
+@pytest.mark.parametrize(
+    "gamma, eta, alpha", [(0.9, 0.5, 2.0), (0.99, 5.0, 5.0), (0.99, 1e3, 1e3), (0.0, 1.0, 3.0)]
+)
+def test_newton_route_equals_lbfgs_route_on_nchain(gamma, eta, alpha):
+    """Oracle: the L-BFGS route. eta = alpha = 1e3 puts pairs at e^-5000 (log space)."""
+    newton, lbfgs = _both_routes(envs.make("nchain", gamma=gamma), eta=eta, alpha=alpha)
+    _assert_routes_agree(newton, lbfgs)
+
+
+@settings(max_examples=30, derandomize=True, deadline=None)
+@given(
+    mdps(max_states=8, max_actions=4, max_gamma=0.99),
+    st.sampled_from([0.3, 1.0, 10.0]),
+    st.sampled_from([0.3, 1.0, 10.0]),
+    st.data(),
+)
+def test_property_newton_route_equals_lbfgs_route(mdp, eta, alpha, data):
+    """Property: on random MDPs, with p0 the occupancy of a random full-support pi0, the reduced
+    Newton route and the L-BFGS route return the same Q (on the support), V, p and objective
+    (oracle: the L-BFGS route, which shares only the LBE's definitions with the Newton route)."""
+    mdp = _usable(mdp)
+    pi0 = data.draw(policies(mdp.num_states, mdp.num_actions))
+    pi0 = 0.9 * pi0 + 0.1 / mdp.num_actions  # full support: every pair keeps p0 mass
+    newton, lbfgs = _both_routes(
+        mdp, eta=eta, alpha=alpha, log_p0=log_occupancy(mdp, pi0), log_pi0=np.log(pi0)
+    )
+    _assert_routes_agree(newton, lbfgs)
+
+
+def _reduced_residual(mdp, step, log_p0, log_pi0, eta, alpha):
+    """The reduced equations F(V, ell) evaluated at a step's V and ell = log sum_a p."""
+    reduced = qreps_module._Reduced(mdp, log_p0, log_pi0, eta, alpha)
+    ell = np.logaddexp.reduce(np.asarray(step.log_p), axis=1)[reduced.states]
+    F1, F2, _ = reduced.residual(np.asarray(step.V)[reduced.states], ell)
+    return max(float(np.max(np.abs(F1))), float(np.max(np.abs(F2))))
+
+
+@pytest.mark.parametrize("route", ["newton", "lbfgs"])
+def test_reduced_equations_hold_at_the_minimizer(route):
+    """The reduced equations (module docstring) hold at the certified minimizer of either route:
+    the stationarity of G implies them, whichever solver found it (and the flow residual,
+    computed from G's own definitions, certifies that point independently)."""
+    mdp = envs.make("nchain", gamma=0.95)
+    pi0 = np.array([[0.7, 0.3]] * 5)
+    log_p0, log_pi0 = log_occupancy(mdp, pi0), np.log(pi0)
+    step = qreps_module._qreps_step(
+        mdp, eta=3.0, alpha=2.0, log_p0=log_p0, log_pi0=log_pi0, route=route
+    )
+    assert step.certificate["flow_residual"] <= 1e-10
+    assert _reduced_residual(mdp, step, log_p0, log_pi0, 3.0, 2.0) <= 1e-10
+    if route == "newton":
+        assert step.extras["reduced_residual"] <= qreps_module.NEWTON_TOL
+        assert step.iterations == step.extras["newton_steps"] + step.extras["start_steps"]
+
+
+def test_maze_of_ten_thousand_states_is_certified():
+    """gridmaze:size=114 (9,990 states, 39,960 pairs), uniform nu0, eta = alpha = 1: the reduced
+    route certifies it to roundoff (the L-BFGS route needs ~460 iterations for the same)."""
+    base = envs.make("gridmaze:size=114,slip=0.1")
+    S = base.num_states
+    mdp = base.replace(nu0=np.full(S, 1.0 / S))
+    step = qreps_step(mdp, eta=1.0, alpha=1.0)
+    assert S == 9990 and step.extras["route"] == "newton"
+    assert step.certificate["flow_residual"] <= 1e-12
+    assert abs(step.certificate["duality_gap"]) <= 1e-12
+    assert step.objective == pytest.approx((1 - mdp.gamma) * mdp.nu0 @ step.V, abs=1e-15)
+    assert np.allclose(step.p, dp.occupancy_measure(mdp, step.policy), atol=1e-12)
+
+
+def test_pairs_without_p0_mass_keep_theta0():
+    """G does not depend on Q where p0 = pi0 = 0; the Newton route leaves theta0 there (plus the
+    gauge shift, ~0 here), and gives the same answer as L-BFGS on the support."""
+    mdp = envs.make("nchain", gamma=0.9)
+    pi0 = np.full((5, 2), 0.5)
+    pi0[2] = [1.0, 0.0]  # never backward in state 2: p0(2, 1) = 0
+    log_p0, log_pi0 = log_occupancy(mdp, pi0), safe_log(pi0)
+    theta0 = np.arange(10.0)
+    newton, lbfgs = _both_routes(
+        mdp, eta=2.0, alpha=2.0, log_p0=log_p0, log_pi0=log_pi0, theta0=theta0
+    )
+    _assert_routes_agree(newton, lbfgs)
+    assert newton.Q[2, 1] == pytest.approx(theta0[5], abs=1e-12)
+
+
+def test_routes_where_newton_does_not_apply_or_fails(monkeypatch):
+    """gamma = 1 and features go to L-BFGS; a failing Newton run hands over to L-BFGS (auto) or
+    raises (forced); an unknown route is an input error."""
+    chain = envs.make("nchain", gamma=1.0)
+    step = qreps_step(chain, eta=1.0, alpha=1.0)
+    assert step.extras["route"] == "lbfgs" and "gamma = 1" in step.extras["newton_failure"]
+    step = qreps_step(envs.make("nchain", gamma=0.9), eta=2.0, alpha=2.0, phi=2.0 * np.eye(10))
+    assert step.extras["route"] == "lbfgs" and "tabular" in step.extras["newton_failure"]
+
+    monkeypatch.setattr(qreps_module, "_reduced_newton", lambda reduced: None)
+    mdp = envs.make("nchain", gamma=0.9)
+    step = qreps_step(mdp, eta=1.0, alpha=1.0)
+    assert step.extras["route"] == "lbfgs" and "factorization" in step.extras["newton_failure"]
+    assert step.certificate["flow_residual"] <= FLOW_TOL
+    with pytest.raises(SolverError, match="reduced Newton route failed: a sparse factorization"):
+        qreps_module._qreps_step(mdp, eta=1.0, alpha=1.0, route="newton")
+    with pytest.raises(InvalidInputError, match="route must be one of"):
+        qreps_module._qreps_step(mdp, eta=1.0, alpha=1.0, route="bfgs")
+
+
+def test_iterated_qreps_reports_its_routes():
+    solution = qreps(envs.make("nchain"), iterations=3)
+    assert solution.extras["routes"] == ["newton"] and solution.extras["lbfgs_iterations"] == 0
+    assert solution.extras["newton_steps"] > 0 and solution.solver.startswith("exactrl/reduced")

@@ -7,7 +7,7 @@ import pytest
 import scipy.optimize
 from hypothesis import given, settings
 
-from exactrl import dp, envs
+from exactrl import TabularMDP, dp, envs
 from exactrl._duals import log_occupancy, safe_log
 from exactrl.errors import InvalidInputError
 from exactrl.features import gridmaze_coarse
@@ -155,3 +155,28 @@ def test_errors():
     p0[0] = 0.0
     with pytest.raises(InvalidInputError, match=r"state s = 0 \(a start state\).*without bound"):
         reps_step(mdp, eta=1.0, log_p0=safe_log(p0 / p0.sum()))
+
+
+def test_large_sparse_steps_are_polished(monkeypatch):
+    """Above POLISH_MAX_VARIABLES the Newton polish still runs when the Hessian is sparse (its LU
+    is cheap there), and certifies what L-BFGS alone leaves at a flow residual of ~5e-7. The
+    1034-state maze stands in for the 10^5-state one (same 2-hop pattern, ~10 entries per row)
+    by lowering the limit; a dense kernel is not polished."""
+    from exactrl import reps as reps_module
+
+    base = envs.make("gridmaze:size=38,slip=0.1")
+    S = base.num_states
+    mdp = base.replace(nu0=np.full(S, 1.0 / S))
+    monkeypatch.setattr(reps_module, "POLISH_MAX_VARIABLES", 10)
+    assert reps_module._polish_affordable(mdp, None, S)
+    step = reps_step(mdp, eta=1.0)
+    assert step.status == "optimal" and step.certificate["flow_residual"] <= 1e-11
+    assert abs(step.certificate["duality_gap"]) <= 1e-12
+    monkeypatch.setattr(reps_module, "POLISH_MAX_SPARSE_VARIABLES", 10)
+    assert not reps_module._polish_affordable(mdp, None, S)
+    step = reps_step(mdp, eta=1.0)
+    assert step.certificate["flow_residual"] > 1e-11  # L-BFGS-B alone, for contrast
+
+    monkeypatch.setattr(reps_module, "POLISH_MAX_SPARSE_VARIABLES", 10**6)
+    dense = TabularMDP(P=np.full((40, 2, 40), 1 / 40), r=np.zeros((40, 2)), gamma=0.9)
+    assert not reps_module._polish_affordable(dense, None, 40)  # 40 entries per row
