@@ -437,8 +437,37 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         table = _format_table(solution, mdp, args.env, policy_value)
         if spec.offline:
             table = _offline_lines(table, entries)
+        elif "history" in solution.extras and "policy_gap" in solution.certificate:
+            table = _iterated_lines(table, solution)
         stdout.write(table + "\n")
     return EXIT_OK
+
+
+#: Steps of J(pi_k) shown by the readable table of an iterated algorithm (first and last ones).
+HISTORY_SHOWN = 4
+
+
+def _insert_after_policy_value(table: str, extra: list[str]) -> str:
+    lines = table.split("\n")
+    at = next(i for i, line in enumerate(lines) if line.startswith("  policy value")) + 1
+    return "\n".join([*lines[:at], *extra, *lines[at:]])
+
+
+def _iterated_lines(table: str, solution: Solution) -> str:
+    """REPS/Q-REPS: J(pi_k) along the steps and J* (= J(pi_K) + the certified policy gap)."""
+    history = [float(v) for v in solution.extras["history"]]
+    shown = [f"{v:.10g}" for v in history[:HISTORY_SHOWN]]
+    if len(history) > HISTORY_SHOWN:
+        shown += ["...", f"{history[-1]:.10g}"]
+    optimal = history[-1] + solution.certificate["policy_gap"]
+    return _insert_after_policy_value(
+        table,
+        [
+            f"  J(pi_k)      {' -> '.join(shown)}   (k = 0..{len(history) - 1})",
+            f"  optimal      {optimal:.10g}   (J* of the MDP, exact; gap "
+            f"{solution.certificate['policy_gap']:.3g})",
+        ],
+    )
 
 
 def _offline_lines(table: str, entries: dict[str, Any]) -> str:
@@ -452,9 +481,7 @@ def _offline_lines(table: str, entries: dict[str, Any]) -> str:
     else:
         data = f"  data         true MDP, behaviour policy {entries['behavior']}"
     optimal = f"  optimal      {entries['optimal_value']:.10g}   (<nu0, V*> of the true MDP)"
-    lines = table.split("\n")
-    at = next(i for i, line in enumerate(lines) if line.startswith("  policy value")) + 1
-    return "\n".join([*lines[:at], optimal, data, *lines[at:]])
+    return _insert_after_policy_value(table, [optimal, data])
 
 
 # --------------------------------------------------------------------------------------- sampling

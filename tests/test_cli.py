@@ -15,6 +15,7 @@ import pytest
 
 from exactrl import cli, envs
 from exactrl.envs.lineworld import lineworld_optimal_values
+from exactrl.envs.nchain import nchain_optimal_values
 
 #: LP answers are certified by a duality gap below ~1e-8; values agree with closed forms to this.
 LP_ATOL = 1e-6
@@ -272,3 +273,13 @@ def test_sample_reps_runs(capsys):
     status, out, err = run(capsys, "sample", "reps", "nchain", "--transitions", "2000")
     assert status == 0, err
     assert "distance_to_exact" in out
+
+
+def test_main_command_table_shows_the_steps_against_v_star(capsys):
+    """`exactrl solve qreps nchain`: J(pi_k) along the steps, then J* = V*(s0) (closed form)."""
+    status, out, _ = run(capsys, "solve", "qreps", "nchain")
+    assert status == 0
+    line = next(x for x in out.splitlines() if x.startswith("  optimal"))
+    assert float(line.split()[1]) == pytest.approx(nchain_optimal_values(gamma=0.99)[0], abs=1e-6)
+    steps = next(x for x in out.splitlines() if x.startswith("  J(pi_k)"))
+    assert steps.endswith("(k = 0..20)") and " -> " in steps
