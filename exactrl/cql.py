@@ -266,7 +266,13 @@ from typing import Any
 import numpy as np
 from scipy.special import wrightomega
 
-from exactrl.dp import POLICY_ATOL, _check_count, _check_policy, _check_tol, policy_evaluation
+from exactrl.dp import (
+    _check_count,
+    _check_policy,
+    _check_tol,
+    check_stochastic_rows,
+    policy_evaluation,
+)
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
 from exactrl.solution import Solution
@@ -365,21 +371,7 @@ def _as_rows(name: str, value: Any) -> tuple[np.ndarray, bool]:
 
 def _check_rows_stochastic(pi_b: np.ndarray) -> np.ndarray:
     """The support mask of a (S, A) row-stochastic pi_b (InvalidInputError otherwise)."""
-    bad = np.argwhere(~(pi_b >= 0.0) | ~np.isfinite(pi_b))
-    if bad.size:
-        s, a = bad[0]
-        raise InvalidInputError(
-            f"pi_b must be nonnegative and finite: violated for (s, a) = ({s}, {a}), "
-            f"value = {pi_b[s, a]!r}"
-        )
-    sums = pi_b.sum(axis=1)
-    off = np.flatnonzero(np.abs(sums - 1.0) > POLICY_ATOL)
-    if off.size:
-        s = int(off[0])
-        raise InvalidInputError(
-            f"pi_b rows must sum to 1 (within {POLICY_ATOL:g}): violated for s = {s}, "
-            f"sum = {float(sums[s])!r}; normalize each row"
-        )
+    check_stochastic_rows(pi_b, "pi_b")
     return pi_b > 0.0
 
 

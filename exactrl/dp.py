@@ -132,6 +132,7 @@ __all__ = [
     "KRYLOV_BUDGET",
     "POLICY_ATOL",
     "certify",
+    "check_stochastic_rows",
     "finish_solution",
     "greedy_policy",
     "modified_policy_iteration",
@@ -231,6 +232,12 @@ def _check_policy(mdp: TabularMDP, policy, name: str = "policy") -> np.ndarray:
     policy = np.array(policy, dtype=np.float64)
     if policy.shape != (S, A):
         raise InvalidInputError(f"{name} must have shape (S, A) = ({S}, {A}); got {policy.shape}")
+    check_stochastic_rows(policy, name)
+    return policy
+
+
+def check_stochastic_rows(policy: np.ndarray, name: str = "policy") -> None:
+    """Raise InvalidInputError unless every row of the 2-D ``policy`` is a distribution."""
     bad = np.argwhere(~(policy >= 0.0) | ~np.isfinite(policy))
     if bad.size:
         s, a = bad[0]
@@ -246,7 +253,6 @@ def _check_policy(mdp: TabularMDP, policy, name: str = "policy") -> np.ndarray:
             f"{name} rows must sum to 1 (within {POLICY_ATOL:g}): violated for s = {s}, "
             f"sum = {float(sums[s])!r}; normalize each row"
         )
-    return policy
 
 
 def _is_deterministic(policy: np.ndarray) -> bool:
