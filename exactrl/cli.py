@@ -427,20 +427,47 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             entries["optimal_value"] = _optimal_value(mdp)
     record = solution_record(solution, mdp, args.env, policy_value)
     record.update(_to_json_value(entries))
-    text = json.dumps(record)
+
+    def table() -> str:
+        text = _format_table(solution, mdp, args.env, policy_value)
+        if spec.offline:
+            return _offline_lines(text, entries)
+        if "history" in solution.extras and "policy_gap" in solution.certificate:
+            return _iterated_lines(text, solution)
+        return text
+
+    return _emit(args, record, stdout, table)
+
+
+def _emit(
+    args: argparse.Namespace, record: dict[str, Any], stdout: TextIO, text: Callable[[], str]
+) -> int:
+    """Write the JSON record to ``--out`` (atomically), then print it (``--json``) or ``text()``."""
+    line = json.dumps(_to_json_value(record))
     if args.out:
         with atomic_open(args.out, "w") as handle:
-            handle.write(text + "\n")
-    if args.json:
-        stdout.write(text + "\n")
-    else:
-        table = _format_table(solution, mdp, args.env, policy_value)
-        if spec.offline:
-            table = _offline_lines(table, entries)
-        elif "history" in solution.extras and "policy_gap" in solution.certificate:
-            table = _iterated_lines(table, solution)
-        stdout.write(table + "\n")
+            handle.write(line + "\n")
+    stdout.write((line if args.json else text()) + "\n")
     return EXIT_OK
+
+
+def _sampled_record(
+    spec: AlgorithmSpec, args: argparse.Namespace, mdp: TabularMDP, result: Any, **fields: Any
+) -> dict[str, Any]:
+    """The contract's keys of a sampled run (``status`` "sampled"), then ``fields``."""
+    return {
+        "algorithm": spec.name,
+        "env": args.env,
+        "gamma": mdp.gamma,
+        "num_states": mdp.num_states,
+        "num_actions": mdp.num_actions,
+        "V": result.V,
+        "Q": result.Q,
+        "policy": result.policy,
+        "status": "sampled",
+        "seed": args.seed,
+        **fields,
+    }
 
 
 #: Steps of J(pi_k) shown by the readable table of an iterated algorithm (first and last ones).
@@ -568,37 +595,37 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         exact_value = dp.policy_value(mdp, exact.policy)
     support = p0 if spec.name == "qreps" else p0.sum(axis=1)
     ours = result.Q if spec.name == "qreps" else result.V
-    record = {
-        "algorithm": spec.name,
-        "env": args.env,
-        "gamma": mdp.gamma,
-        "num_states": mdp.num_states,
-        "num_actions": mdp.num_actions,
-        "V": result.V,
-        "Q": result.Q,
-        "policy": result.policy,
-        "objective": result.objective,
-        "policy_value": policy_value,
-        "certificate": dict(result.certificate),
-        "solver": solver,
-        "status": "sampled",
-        "iterations": result.iterations,
-        "time_s": time.perf_counter() - start,
-        "transitions": args.transitions,
-        "seed": args.seed,
-        "eta": eta,
-        "distance_to_exact": sampled.distance_to_exact(ours, Q_exact, support),
-        "exact": {"objective": exact.objective, "policy_value": exact_value},
+    record = _sampled_record(
+        spec,
+        args,
+        mdp,
+        result,
+        objective=result.objective,
+        policy_value=policy_value,
+        certificate=dict(result.certificate),
+        solver=solver,
+        iterations=result.iterations,
+        time_s=time.perf_counter() - start,
+        transitions=args.transitions,
+        eta=eta,
+        distance_to_exact=sampled.distance_to_exact(ours, Q_exact, support),
+        exact={"objective": exact.objective, "policy_value": exact_value},
         **extra,
-    }
+    )
     record = _to_json_value(record)
-    text = json.dumps(record)
-    if args.out:
-        with atomic_open(args.out, "w") as handle:
-            handle.write(text + "\n")
-    if args.json:
-        stdout.write(text + "\n")
-        return EXIT_OK
+    return _emit(args, record, stdout, lambda: _sampled_lines(spec, args, mdp, record, exact))
+
+
+def _sampled_lines(
+    spec: AlgorithmSpec,
+    args: argparse.Namespace,
+    mdp: TabularMDP,
+    record: dict[str, Any],
+    exact: Any,
+) -> str:
+    """The readable report of ``exactrl sample qreps|reps``."""
+    solver, policy_value = record["solver"], record["policy_value"]
+    exact_value = record["exact"]["policy_value"]
     lines = [
         f"sampled {spec.name} on {args.env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
         f"gamma = {mdp.gamma:g}, N = {args.transitions} transitions from p0 (uniform policy), "
@@ -620,8 +647,7 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             f"  bias of the ELBE   population minimizer: G = {b['G_at_population']:.10g} vs "
             f"min G = {b['G_at_exact']:.10g}; its Q is {b['Q_distance']:.4g} from Q*"
         )
-    stdout.write("\n".join(lines) + "\n")
-    return EXIT_OK
+    return "\n".join(lines)
 
 
 def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
@@ -656,35 +682,22 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
         result = run(data, gamma=mdp.gamma, steps=steps, seed=args.seed, **options)
         policy_value = dp.policy_value(mdp, result.policy)
         exact_value = dp.policy_value(mdp, exact.policy)
-    record = {
-        "algorithm": spec.name,
-        "env": args.env,
-        "gamma": mdp.gamma,
-        "num_states": mdp.num_states,
-        "num_actions": mdp.num_actions,
-        "V": result.V,
-        "Q": result.Q,
-        "policy": result.policy,
-        "objective": float(mdp.nu0 @ result.V),
-        "policy_value": policy_value,
-        "certificate": {},
-        "solver": f"sgd/{spec.name}",
-        "status": "sampled",
-        "iterations": result.steps,
-        "time_s": time.perf_counter() - start,
-        "dataset": dataset_spec,
-        "transitions": len(data),
-        "seed": args.seed,
-        "distance_to_exact": sampled_offline.fixed_point_distance(result, exact),
-        "exact": {"objective": exact.objective, "policy_value": exact_value},
-    }
-    text = json.dumps(_to_json_value(record))
-    if args.out:
-        with atomic_open(args.out, "w") as handle:
-            handle.write(text + "\n")
-    if args.json:
-        stdout.write(text + "\n")
-        return EXIT_OK
+    record = _sampled_record(
+        spec,
+        args,
+        mdp,
+        result,
+        objective=float(mdp.nu0 @ result.V),
+        policy_value=policy_value,
+        certificate={},
+        solver=f"sgd/{spec.name}",
+        iterations=result.steps,
+        time_s=time.perf_counter() - start,
+        dataset=dataset_spec,
+        transitions=len(data),
+        distance_to_exact=sampled_offline.fixed_point_distance(result, exact),
+        exact={"objective": exact.objective, "policy_value": exact_value},
+    )
     lines = [
         f"sampled {spec.name} on {args.env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
         f"gamma = {mdp.gamma:g}, dataset {dataset_spec} ({len(data)} transitions), seed "
@@ -696,8 +709,7 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
         f"  policy value       {policy_value:.10g}   (exact fixed point's policy: "
         f"{exact_value:.10g})",
     ]
-    stdout.write("\n".join(lines) + "\n")
-    return EXIT_OK
+    return _emit(args, record, stdout, lambda: "\n".join(lines))
 
 
 # ---------------------------------------------------------------------------------- list / export
