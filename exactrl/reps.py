@@ -62,6 +62,42 @@ At γ = 1 on NChain, REPS does **not** fail: with exact steps the iterated algor
 optimal average reward 3.6768 (see :func:`reps` and ``tests/test_reps.py``); the failure reported
 in ``validating-logistic-q-learning.txt`` §V-B (Fig. 5) comes from the sampled implementation.
 
+Tabular steps with γ < 1: Newton on the flow equations
+--------------------------------------------------------
+With tabular :math:`\psi` the stationarity conditions of the regularized dual are S equations
+in the S unknowns V (derived here; the primary route of :func:`reps_step`, and so of the
+regularized steps inside the constrained step's root-finding on η). At the gauge
+:math:`\operatorname{lse} = 0` the tilted distribution needs no normalization,
+:math:`p(s,a) = p_0(s,a)\,e^{\eta\delta(s,a)}` with :math:`\delta = r + \gamma PV - V`, and
+:math:`\nabla g = 0` is the flow constraint :math:`\sum_a p(s,a) = \gamma\sum_{s',a'}
+P(s|s',a')\,p(s',a') + (1-\gamma)\nu_0(s)`. Taken in log space on the demanded states
+:math:`\mathcal D` (a start state, or a successor of a pair with :math:`p_0` mass):
+
+.. math::
+
+    F(s) = \log\sum_a p_0(s,a)\,e^{\eta\delta(s,a)}
+    - \log\Big(\gamma\sum_{s',a'} P(s|s',a')\,p(s',a') + (1-\gamma)\nu_0(s)\Big) = 0 .
+
+Conversely, a root of F has :math:`\sum p = 1` (sum the flow equation over s:
+:math:`\sum p = \gamma\sum p + (1-\gamma)`), so :math:`\operatorname{lse} = 0`, the normalized
+:math:`p_\theta` equals p, and :math:`\nabla g = 0`: it is the gauge-fixed minimizer, with
+:math:`g^* = (1-\gamma)\langle\nu_0, V\rangle`. The :math:`(1-\gamma)\nu_0` term fixes the
+gauge, which is why the route needs γ < 1. States outside :math:`\mathcal D` carry no
+:math:`p_0` mass (else there is no minimizer: V → +∞ there; such steps go to L-BFGS) and g does
+not depend on V there: the step keeps ``theta0``. Pairs without :math:`p_0` mass drop out.
+
+Writing :math:`z = \log p_0 + \eta(r + \gamma PV)` and :math:`L(s) = \log\sum_a e^{z(s,a)}`,
+:math:`F = L - \eta V - \log\mu_{\rm in}`; its Jacobian (:func:`_reduced_newton`) couples a state to
+its successors, its predecessors and the states it shares a predecessor with (the 2-hop pattern of
+the dual's Hessian): one sparse LU per Newton step, with an Armijo line search on :math:`\|F\|_2^2`,
+from the soft-Bellman start of :mod:`exactrl.qreps`, and a continuation in η where that start is too
+far (large η: the Jacobian can be singular to float64 far from the root). Everything is in log
+space, so states of tiny mass are resolved like any other: L-BFGS-B on g stalls there (a 1034-state
+maze with one start state: :math:`10^4` iterations, gradient 4e-8) or certifies only in total
+variation (status "inaccurate"). The answer is certified as on the L-BFGS route, by the log flow
+residual computed from g's own definitions; where the route does not apply (features, γ = 1,
+:math:`p_0` mass no flow meets) or fails to certify, :func:`reps_step` falls back to L-BFGS-B.
+
 References
 ----------
 J. Peters, K. Mülling, Y. Altün, "Relative entropy policy search", AAAI 2010.
@@ -99,6 +135,7 @@ from exactrl._duals import (
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.features import check_psi, is_identity
 from exactrl.mdp import TabularMDP
+from exactrl.qreps import _lu, _segment_logsumexp
 from exactrl.solution import Solution
 
 __all__ = [
@@ -132,6 +169,29 @@ POLISH_MAX_VARIABLES = 50_000
 #: 1.4e-5 to 4e-15), while a dense kernel (S entries per row) would not.
 POLISH_MAX_ROW_NONZEROS = 30
 POLISH_MAX_SPARSE_VARIABLES = 1_000_000
+
+#: The Newton route (tabular, γ < 1, fixed η) stops when the largest residual of the flow
+#: equations is at most this, relative to the size of the logs it is a difference of.
+NEWTON_TOL = 1e-13
+
+#: Its start solves the soft Bellman equation for the state distribution of p0 to this relative
+#: accuracy only (as in :mod:`exactrl.qreps`): the Newton steps on the flow equations finish it.
+NEWTON_START_TOL = 1e-2
+
+#: At most this many steps in each of the two Newton phases.
+NEWTON_MAX_STEPS = 50
+
+#: The Newton route's continuation, when a step fails to certify: it starts at eta / 2^this,
+#: accepts a level whose relative residual is at most CONTINUATION_TOL, and gives up after
+#: CONTINUATION_MAX_SOLVES Newton solves.
+CONTINUATION_STEPS = 6
+CONTINUATION_TOL = 1e-10
+CONTINUATION_MAX_SOLVES = 40
+
+#: Which way :func:`reps_step` solves a regularized step: ``"auto"`` (the Newton route where it
+#: applies, tabular ψ with γ < 1, and L-BFGS where it does not or fails to certify),
+#: ``"newton"`` (that route only; a failure raises) or ``"lbfgs"`` (L-BFGS-B + Newton polish).
+ROUTES = ("auto", "newton", "lbfgs")
 
 
 class InactiveConstraintError(SolverError):
@@ -266,6 +326,270 @@ def _hessian(mdp, psi, p, eta, w):
     return B, np.stack(columns, axis=1), np.array(c)
 
 
+class _Reduced:
+    r"""The log-space flow equations of a tabular regularized step with γ < 1 (module docstring).
+
+    Unknowns V on the demanded states :math:`\mathcal D`; pairs the supported ones,
+    :math:`\mathcal K = \{(s,a): p_0(s,a) > 0\}`, sorted by state. With
+    :math:`q = r + \gamma P V` and :math:`z = \log p_0 + \eta q` on :math:`\mathcal K`,
+    :math:`L(s) = \log\sum_a e^{z(s,a)}` and :math:`\log p = z - \eta V(s)`:
+
+    .. math::
+
+        F = L - \eta V - \log\big(\gamma P^\top p + (1-\gamma)\nu_0\big),
+
+    the inflow a segment log-sum-exp (:class:`~exactrl._duals.LogKernel`).
+    """
+
+    def __init__(self, mdp: TabularMDP, log_p0: np.ndarray, eta: float) -> None:
+        S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
+        active = np.isfinite(log_p0)
+        demanded = demanded_states(mdp, active.ravel())
+        self.applicable = not (active & ~demanded[:, None]).any()
+        if not self.applicable:
+            # p0 mass at a state no flow reaches: V -> +inf there, no minimizer (L-BFGS reports)
+            return
+        self.gamma, self.eta = gamma, eta
+        self.states = np.flatnonzero(demanded)
+        n = self.n = self.states.size
+        position = np.full(S, -1)
+        position[self.states] = np.arange(n)
+        self.pairs = np.flatnonzero(active.ravel())
+        self.at = position[self.pairs // A]  # the demanded state of each pair, nondecreasing
+        self.starts = np.flatnonzero(np.r_[True, self.at[1:] != self.at[:-1]])
+        if self.starts.size != n:  # a demanded state without p0 mass (rejected before)
+            self.applicable = False
+            return
+        self.log_p0 = log_p0.ravel()[self.pairs]
+        self.r = mdp.r.ravel()[self.pairs]
+        P = mdp.P[self.pairs]
+        if n < S:
+            P = P[:, self.states]  # supported pairs only lead to demanded states
+        self.P = sp.csr_matrix(P)
+        PT = sp.csr_matrix(self.P.T)
+        self.PT, self.PT_rows = PT, np.repeat(np.arange(n), np.diff(PT.indptr))
+        self.kernel = LogKernel(self.P)
+        K = self.pairs.size
+        self.E = sp.csr_matrix((np.ones(K), (np.arange(K), self.at)), shape=(K, n))
+        self.eye = sp.identity(n, format="csr")
+        with np.errstate(divide="ignore"):
+            self.nu_term = (1.0 - gamma) * mdp.nu0[self.states]
+            self.log_nu = np.log(self.nu_term)
+            self.log_gamma = np.log(gamma) if gamma > 0.0 else -np.inf
+        self.mu0_log = _segment_logsumexp(self.log_p0, self.starts)
+
+    def residual(self, V: np.ndarray, ell: np.ndarray | None = None):
+        r"""``(F, aux)``, aux = (L, log_pi, log_p, log_in); with ``ell``, the start's
+        :math:`F_1 = L - \eta V - \ell` (the soft Bellman equation for that state flow)."""
+        q = self.r + self.gamma * (self.P @ V) if self.gamma > 0.0 else self.r
+        z = self.log_p0 + self.eta * q
+        L = _segment_logsumexp(z, self.starts)
+        log_pi = z - L[self.at]
+        if ell is not None:
+            return L - self.eta * V - ell, (L, log_pi, None, None)
+        log_p = z - self.eta * V[self.at]
+        log_in = self.log_nu
+        if self.gamma > 0.0:
+            log_in = np.logaddexp(
+                self.log_gamma + self.kernel.transpose_logmatvec(log_p), self.log_nu
+            )
+        return L - self.eta * V - log_in, (L, log_pi, log_p, log_in)
+
+    def policy_matrix(self, log_pi: np.ndarray) -> sp.csr_matrix:
+        r""":math:`\Pi P` (n, n): row s is :math:`\sum_a \pi(a|s) P(\cdot|s,a)`."""
+        K = self.pairs.size
+        Pi = sp.csr_matrix((np.exp(log_pi), (self.at, np.arange(K))), shape=(self.n, K))
+        return sp.csr_matrix(Pi @ self.P)
+
+    def jacobian(self, aux) -> sp.csc_matrix:
+        r""":math:`-\frac1\eta\,\partial F/\partial V = I - \gamma\Pi P + X(\gamma P - E)`
+        (:func:`_reduced_newton`)."""
+        _, log_pi, log_p, log_in = aux
+        gamma, PT = self.gamma, self.PT
+        J = self.eye - gamma * self.policy_matrix(log_pi)
+        if gamma > 0.0:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                log_x = self.log_gamma + np.log(PT.data) + log_p[PT.indices] - log_in[self.PT_rows]
+            x = np.where(np.isfinite(log_x), np.exp(np.minimum(log_x, 0.0)), 0.0)
+            X = sp.csr_matrix((x, PT.indices, PT.indptr), shape=PT.shape)
+            J = J + gamma * (X @ self.P) - X @ self.E
+        return sp.csc_matrix(J)
+
+
+def _reduced_newton(
+    reduced: _Reduced, V0: np.ndarray | None = None, max_steps: int = NEWTON_MAX_STEPS
+):
+    r"""Newton's method on the flow equations :math:`F(V) = 0` of :class:`_Reduced`.
+
+    Jacobian (derived; :math:`\Pi P` the state-to-state kernel of
+    :math:`\pi = \operatorname{softmax}(z)`, :math:`E` the pair-to-state indicator,
+    :math:`X[s,(s',a')] = \gamma P(s|s',a')\,p(s',a')/\mu_{\rm in}(s)` the share of the inflow of
+    s that comes from :math:`(s',a')`, formed in log space, so at most 1): from
+    :math:`\partial L/\partial V = \eta\gamma\Pi P`, :math:`\partial\log p/\partial V =
+    \eta(\gamma P - E)` and :math:`\partial\log\mu_{\rm in}/\partial\log p = X`,
+
+    .. math::
+
+        \frac{\partial F}{\partial V} = -\eta\,\big(I - \gamma\Pi P + X(\gamma P - E)\big),
+
+    whose pattern (successors, predecessors, states that share a predecessor) is symmetric: one
+    sparse LU per step (:func:`exactrl.qreps._lu`). Steps are halved until
+    :math:`\|F\|_2^2` falls by the Armijo factor :math:`1 - 10^{-4} t`.
+
+    Start: ``V0`` if given (the warm start of :func:`_continuation`); else, as in
+    :func:`exactrl.qreps._reduced_newton`, V solving the soft Bellman equation
+    :math:`\eta V = L(V) - \ell_0` for the state distribution :math:`\ell_0 = \log\sum_a p_0` of
+    :math:`p_0` to :data:`NEWTON_START_TOL` by soft policy iteration (Newton in V, one LU of
+    :math:`I - \gamma\Pi P` per step; globally convergent: a γ-contraction); second candidate:
+    :math:`\ell` the log occupancy of its soft policy :math:`\pi` (a transposed solve with that
+    LU) and V corrected for it by one more step. For that pair the outflow
+    :math:`p = \pi e^\ell` meets the inflow exactly up to the change of :math:`\pi` with V; the
+    candidate with the smaller :math:`\|F\|_2` is used.
+
+    Returns ``(V, steps, start_steps, factorizations, residual)``, ``residual`` the largest
+    :math:`|F|` (log space: a relative error of the flows) relative to
+    :math:`1 + \eta\|V\|_\infty + \|\log\mu_{\rm in}\|_\infty` (the size of the terms it
+    is a difference of), or None when a factorization fails or a value is not finite.
+    """
+    eta, gamma = reduced.eta, reduced.gamma
+    start_steps = factorizations = 0
+    if V0 is not None:
+        V = V0
+        F, aux = reduced.residual(V)
+        merit = float(F @ F)
+    else:
+        ell = reduced.mu0_log
+        V = np.zeros(reduced.n)
+        try:
+            for _ in range(max_steps):
+                F1, aux = reduced.residual(V, ell)
+                if not np.all(np.isfinite(F1)):
+                    return None
+                J11 = reduced.eye - gamma * reduced.policy_matrix(aux[1])
+                lu = _lu(sp.csc_matrix(J11), symmetric=False)
+                factorizations += 1
+                if np.max(np.abs(F1)) <= NEWTON_START_TOL * eta * (1.0 + np.max(np.abs(V))):
+                    break  # with the factorization at this V, for the occupancy below
+                V = V + lu.solve(F1) / eta
+                start_steps += 1
+        except RuntimeError:  # a singular factorization
+            return None
+        F, aux = reduced.residual(V)
+        merit = float(F @ F)
+        occupancy = lu.solve(reduced.nu_term, trans="T")
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            ell_b = np.log(np.maximum(occupancy, np.finfo(np.float64).tiny))
+            V_b = V + lu.solve(F1 - (ell_b - ell)) / eta
+            F_b, aux_b = reduced.residual(V_b)
+            merit_b = float(F_b @ F_b)
+        if np.isfinite(merit_b) and merit_b < merit:
+            V, F, aux, merit = V_b, F_b, aux_b, merit_b
+    residual = _scaled(F, V, aux, eta)
+    steps = 0
+    while residual > NEWTON_TOL and steps < max_steps and np.isfinite(merit):
+        try:
+            lu = _lu(reduced.jacobian(aux), symmetric=True)
+        except RuntimeError:
+            return None
+        factorizations += 1
+        dV = lu.solve(F) / eta
+        if not np.all(np.isfinite(dV)):
+            return None
+        t = 1.0
+        for _ in range(40):
+            V_new = V + t * dV
+            with np.errstate(over="ignore", invalid="ignore"):
+                F_new, aux_new = reduced.residual(V_new)
+                merit_new = float(F_new @ F_new)
+            if np.isfinite(merit_new) and merit_new <= (1.0 - 1e-4 * t) * merit:
+                break
+            t /= 2
+        else:
+            break  # no decrease: the roundoff floor (or a failure, judged by the caller)
+        V, F, aux, merit = V_new, F_new, aux_new, merit_new
+        residual = _scaled(F, V, aux, eta)
+        steps += 1
+    return V, steps, start_steps, factorizations, residual
+
+
+def _scaled(F, V, aux, eta):
+    """max |F| relative to the size of the logs it is a difference of (a few roundoffs)."""
+    size = 1.0 + eta * float(np.max(np.abs(V))) + float(np.max(np.abs(aux[3])))
+    return float(np.max(np.abs(F))) / size
+
+
+def _certify(mdp, log_p0, eta, theta0, reduced, V, kernel):
+    """theta (V on the demanded states, ``theta0`` elsewhere) and its log flow residual, from the
+    dual's own definitions (:func:`_parts`), not from the flow equations solved."""
+    theta = np.array(theta0, dtype=np.float64)
+    theta[reduced.states] = V
+    _, _, logits, _, lse = _parts(theta, mdp, None, log_p0, eta)
+    return theta, _log_flow_residual(mdp, logits - lse, kernel)
+
+
+def _continuation(mdp, log_p0, eta):
+    r"""The Newton route at :math:`\eta / 2^j`, :math:`j =` :data:`CONTINUATION_STEPS`, then at
+    larger η warm-started from the last solved one, doubling η while that works and taking
+    smaller ratios (square roots) where it does not; at most :data:`CONTINUATION_MAX_SOLVES`
+    solves. Returns the output of :func:`_reduced_newton` at ``eta`` (its counts summed over
+    the solves), or None."""
+    level, V, ratio = eta / 2**CONTINUATION_STEPS, None, 2.0
+    totals, target = np.zeros(3, dtype=int), level
+    for _ in range(CONTINUATION_MAX_SOLVES):
+        out = _reduced_newton(_Reduced(mdp, log_p0, target), V0=V)
+        if out is not None:
+            totals += out[1:4]
+        if out is not None and out[4] <= CONTINUATION_TOL:
+            V, level = out[0], target
+            if level >= eta:
+                return (V, *(int(x) for x in totals), out[4])
+            ratio = min(2.0, ratio * ratio)
+        elif V is None:
+            return None  # the first level has no warm start to fall back on
+        else:
+            ratio = np.sqrt(ratio)
+        target = min(eta, level * ratio)
+    return None
+
+
+def _newton_route(mdp, log_p0, eta, theta0, tabular, kernel, info):
+    """``(theta, "")`` from the Newton route on the flow equations, certified, or
+    ``(None, why not)``."""
+    if not tabular:
+        return None, "features are not tabular"
+    if mdp.gamma >= 1.0:
+        return None, "gamma = 1 (the average-reward form)"
+    reduced = _Reduced(mdp, log_p0, eta)
+    if not reduced.applicable:
+        return None, "p0 has mass at a state no flow reaches (no minimizer)"
+    out = _reduced_newton(reduced)
+    flow, theta = float("inf"), None
+    if out is not None:
+        theta, flow = _certify(mdp, log_p0, eta, theta0, reduced, out[0], kernel)
+    if not flow <= FLOW_TOL:
+        # Continuation: far from the answer at large eta the Jacobian can be singular to
+        # float64 (flows e^-100 apart); solve at smaller eta and warm-start upwards.
+        info["continuation"] = True
+        out = _continuation(mdp, log_p0, eta)
+        if out is None:
+            return None, "no certified point, also with a continuation in eta"
+        theta, flow = _certify(mdp, log_p0, eta, theta0, reduced, out[0], kernel)
+    _, steps, start_steps, factorizations, residual = out
+    if not flow <= FLOW_TOL:
+        return None, (
+            f"flow residual {flow:.3g} > {FLOW_TOL:g} after {steps} Newton steps (reduced "
+            f"residual {residual:.3g}, with a continuation in eta)"
+        )
+    info.update(
+        route="newton",
+        newton_steps=steps,
+        start_steps=start_steps,
+        factorizations=factorizations,
+        reduced_residual=residual,
+    )
+    return theta, ""
+
+
 def _polish_affordable(mdp, psi, k: int) -> bool:
     r"""Whether the Newton polish's sparse LU is cheap: :math:`k \le` :data:`POLISH_MAX_VARIABLES`,
     or up to :data:`POLISH_MAX_SPARSE_VARIABLES` with a Hessian pattern
@@ -307,6 +631,13 @@ def reps_step(
 ) -> DualStep:
     r"""One exact REPS step, regularized (``eta``) or constrained (``epsilon``): give exactly one.
 
+    Two routes for each regularized step (``extras["route"]``; a constrained step solves
+    regularized steps inside its root-finding on η). Tabular ψ with γ < 1: Newton's method on
+    the log-space flow equations in V, one sparse LU per step (module docstring, "Tabular
+    steps"). Otherwise, or if that fails to certify: L-BFGS-B on the dual, then a Newton polish.
+    Either way the answer is certified by the same check, the flow residual computed from the
+    dual's own definitions.
+
     Parameters
     ----------
     mdp : TabularMDP
@@ -322,8 +653,8 @@ def reps_step(
     theta0 : ndarray, shape (k,), optional
         Start (default 0).
     tol, max_iter
-        L-BFGS-B's gtol and iteration limit. The L-BFGS-B point is then polished by Newton's
-        method (one sparse LU of the Hessian per step) up to :data:`POLISH_MAX_VARIABLES`
+        L-BFGS-B's gtol and iteration limit (L-BFGS route). The L-BFGS-B point is then polished by
+        Newton's method (one sparse LU of the Hessian per step) up to :data:`POLISH_MAX_VARIABLES`
         parameters, and up to :data:`POLISH_MAX_SPARSE_VARIABLES` where the Hessian is sparse
         (:data:`POLISH_MAX_ROW_NONZEROS`; a 10^5-state maze: two steps, flow residual 4e-15).
 
@@ -333,6 +664,13 @@ def reps_step(
         ``Q`` is None; ``certificate``: ``flow_residual`` (log space, tabular ψ; otherwise the
         largest feature residual), ``feature_residual``, ``grad_norm``, ``duality_gap``,
         ``gauge``, ``kl`` and, constrained, ``kl_slack`` :math:`= \varepsilon - D(p^*\|p_0)`.
+        ``iterations``: the Newton steps of the Newton route (start and joint phases), or the
+        L-BFGS-B iterations. ``extras``: ``route`` (``"newton"`` or ``"lbfgs"``),
+        ``newton_steps`` (joint Newton steps, or polish steps), ``start_steps``,
+        ``factorizations`` (the Newton route's sparse LUs), ``lbfgs_iterations``,
+        ``reduced_residual`` (the flow equations' largest relative residual; NaN on the L-BFGS
+        route), ``newton_failure`` (why the Newton route was not used, "" if it was),
+        ``continuation`` (whether the Newton route needed its continuation in η).
 
     Raises
     ------
@@ -349,7 +687,37 @@ def reps_step(
     >>> step = reps_step(envs.make("nchain"), eta=5.0)
     >>> step.certificate["flow_residual"] < FLOW_TOL, abs(step.certificate["duality_gap"]) < 1e-8
     (True, True)
+    >>> step.extras["route"]
+    'newton'
     """
+    return _reps_step(
+        mdp,
+        eta=eta,
+        epsilon=epsilon,
+        psi=psi,
+        log_p0=log_p0,
+        theta0=theta0,
+        tol=tol,
+        max_iter=max_iter,
+        route="auto",
+    )
+
+
+def _reps_step(
+    mdp: TabularMDP,
+    *,
+    eta=None,
+    epsilon=None,
+    psi=None,
+    log_p0=None,
+    theta0=None,
+    tol: float = 1e-10,
+    max_iter: int = 10_000,
+    route: str = "auto",
+) -> DualStep:
+    """:func:`reps_step` with the route chosen: one of :data:`ROUTES` (tests, benchmarks)."""
+    if route not in ROUTES:
+        raise InvalidInputError(f"route must be one of {ROUTES}; got {route!r}")
     S, A = mdp.num_states, mdp.num_actions
     if (eta is None) == (epsilon is None):
         raise InvalidInputError(
@@ -396,7 +764,31 @@ def reps_step(
     w = gauge_direction(psi, S)
     polish = _polish_affordable(mdp, psi, k)
 
+    info = {
+        "route": "lbfgs",
+        "newton_steps": 0,
+        "start_steps": 0,
+        "factorizations": 0,
+        "lbfgs_iterations": 0,
+        "reduced_residual": float("nan"),
+        "newton_failure": "",
+        "continuation": False,
+    }
+
     def regularized(inverse_temperature: float, start: np.ndarray):
+        info.update(route="lbfgs", newton_steps=0, start_steps=0, factorizations=0)
+        info.update(lbfgs_iterations=0, reduced_residual=float("nan"), newton_failure="")
+        info["continuation"] = False
+        if route != "lbfgs":
+            theta, why = _newton_route(
+                mdp, log_p0, inverse_temperature, start, tabular, kernel, info
+            )
+            if theta is not None:
+                return theta, None, info["newton_steps"]
+            if route == "newton":
+                raise SolverError(f"the REPS Newton route failed: {why}")
+            info["newton_failure"] = why
+
         def fun(theta):
             return reps_dual(theta, mdp, psi=psi, log_p0=log_p0, eta=inverse_temperature)
 
@@ -407,6 +799,8 @@ def reps_step(
             return float(np.max(np.abs(fun(theta)[1]), initial=0.0))
 
         theta, result = minimize_dual(fun, start, tol=tol, max_iter=max_iter, what="the REPS dual")
+        info["route"] = "lbfgs"
+        info["lbfgs_iterations"] = int(result.nit)
         steps = 0
         if polish:
             theta, steps = newton_polish(
@@ -422,6 +816,7 @@ def reps_step(
                 theta,
                 target=FLOW_TOL * 1e-3 if tabular else tol,
             )
+        info["newton_steps"] = steps
         return theta, result, steps
 
     if constrained:
@@ -435,7 +830,7 @@ def reps_step(
             beta = float(np.exp(log_beta))
             theta_b, result_b, steps_b = regularized(beta, theta0)
             _, _, logits_b, p_b, lse_b = _parts(theta_b, mdp, psi, log_p0, beta)
-            cache[log_beta] = (theta_b, result_b, steps_b)
+            cache[log_beta] = (theta_b, result_b, steps_b, dict(info))
             return kl_divergence(p_b, logits_b - lse_b, log_p0.ravel()) - epsilon
 
         lo, hi = 0.0, 0.0
@@ -461,7 +856,8 @@ def reps_step(
         )
         if root not in cache:
             kl_at(root)
-        theta, result, polish_steps = cache[root]
+        theta, result, polish_steps, snapshot = cache[root]
+        info.update(snapshot)
         scale = float(np.exp(root))
         eta_used = 1.0 / scale
     else:
@@ -481,17 +877,22 @@ def reps_step(
     flow_l1 = float(np.sum(np.abs(grad))) if tabular else feature_residual
     accept = FLOW_TOL if tabular else max(tol, FLOW_TOL)
     # Accepted on the flow residual in log space, or else on its linear (total-variation) form:
-    # REPS has no log-space Newton yet, so states with mass below ~1e-12 may keep a log
-    # residual above FLOW_TOL, and so may steps too large or too dense to polish
-    # (_polish_affordable); reported in the certificate, status "inaccurate" then.
+    # on the L-BFGS route (features, gamma = 1, or a Newton failure) states with mass below
+    # ~1e-12 may keep a log residual above FLOW_TOL, and so may steps too large or too dense to
+    # polish (_polish_affordable); reported in the certificate, status "inaccurate" then.
     status = "optimal" if flow <= accept else "inaccurate"
     if not (flow <= accept or flow_l1 <= accept):
+        why = info["newton_failure"]
+        tried = f" (the Newton route: {why})" if why else ""
         measure = "flow residual" if tabular else "largest gradient entry"
+        done = (
+            f"{result.nit} L-BFGS-B iterations ({result.message}) and {polish_steps} Newton steps"
+            if result is not None
+            else f"{polish_steps} Newton steps"
+        )
         raise SolverError(
-            f"REPS step did not converge: {measure}"
-            f" = {flow:.3g} > {accept:g} after {result.nit} L-BFGS-B iterations "
-            f"({result.message}) and {polish_steps} Newton steps; try a smaller eta or a p0 with "
-            "more mass where the flow goes"
+            f"REPS step did not converge: {measure} = {flow:.3g} > {accept:g} after {done}"
+            f"{tried}; try a smaller eta or a p0 with more mass where the flow goes"
         )
     kl = kl_divergence(p, log_p, log_p0.ravel())
     reward = float(p @ mdp.r.ravel())
@@ -525,11 +926,14 @@ def reps_step(
         objective=objective,
         primal_value=primal,
         certificate=certificate,
-        iterations=int(result.nit),
+        iterations=int(result.nit)
+        if result is not None
+        else info["newton_steps"] + info["start_steps"],
         eta=eta_used,
         log_p=log_p,
         log_policy=log_policy,
         status=status,
+        extras=info,
     )
 
 
@@ -562,7 +966,8 @@ def reps(
         ``policy_gap`` :math:`= J^* - J(\pi_K)` and, regularized, ``gap_bound``
         :math:`= D(p^\star\|p_0)/(\eta K)` in J units (tabular ψ: each step is the proximal point
         step of the LP); ``extras``: ``history``, ``eta`` (the last, learned if constrained),
-        ``epsilon``, ``steps``, ``p``, ``lbfgs_iterations``.
+        ``epsilon``, ``steps``, ``p``, ``lbfgs_iterations``, ``routes`` (the routes of
+        :func:`reps_step` the steps took).
 
     Examples
     --------
@@ -586,6 +991,7 @@ def reps(
     history = [dp.policy_value(mdp, policy0)]
     theta, last, total = None, None, 0
     stopped = None
+    routes: set[str] = set()
     for k in range(K):
         try:
             current = step(
@@ -597,6 +1003,7 @@ def reps(
             stopped = k  # the KL ball around p_k holds the LP optimum: converged
             break
         last = current
+        routes.add(last.extras.get("route", "custom"))
         log_p = last.log_p if last.log_p is not None else safe_log(last.p)
         theta = np.asarray(last.theta)
         total += int(last.iterations)
@@ -616,7 +1023,7 @@ def reps(
         policy=last.policy,
         objective=last.objective,
         certificate=certificate,
-        solver="scipy/L-BFGS-B" if step is reps_step else getattr(step, "__module__", "custom"),
+        solver=_solver_name(routes) if step is reps_step else getattr(step, "__module__", "custom"),
         status=last.status,
         iterations=K,
         time_s=time.perf_counter() - t0,
@@ -628,5 +1035,12 @@ def reps(
             "p": np.asarray(last.p),
             "lbfgs_iterations": total,
             "stopped_at": K if stopped is None else stopped,
+            "routes": sorted(routes),
         },
     )
+
+
+def _solver_name(routes: set[str]) -> str:
+    """The ``solver`` of :func:`reps`: which routes of :func:`reps_step` its steps took."""
+    names = {"newton": "exactrl/log-flow-Newton (SuperLU)", "lbfgs": "scipy/L-BFGS-B"}
+    return " + ".join(names.get(route, route) for route in sorted(routes))
