@@ -46,6 +46,7 @@ __all__ = [
     "BLACKWELL_GAMMA",
     "LOG_NORMALIZATION_ATOL",
     "DualStep",
+    "FlowSupport",
     "LogKernel",
     "check_iterations",
     "check_log_distribution",
@@ -61,7 +62,9 @@ __all__ = [
     "optimal_reference",
     "row_logsumexp",
     "safe_log",
+    "segment_logsumexp",
     "softmax_weights",
+    "sparse_lu",
 ]
 
 #: How far ``logsumexp(log_p0)`` (or a row of ``log_pi0``) may be from 0 before it is an error; the
@@ -628,3 +631,85 @@ def log_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
     """``log`` of the occupancy measure of ``policy`` (``-inf`` where it has no mass), (S, A)."""
     p = dp.occupancy_measure(mdp, policy)
     return safe_log(p) - float(np.log(p.sum()))
+
+
+# --------------------------------------------------------------------------------------------
+# the Newton routes of tabular steps with γ < 1 (exactrl.qreps, exactrl.reps)
+# --------------------------------------------------------------------------------------------
+
+
+def segment_logsumexp(z: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    r""":math:`\log\sum e^{z}` over the consecutive segments of ``z`` that begin at ``starts``."""
+    peak = np.maximum.reduceat(z, starts)
+    shift = np.where(np.isfinite(peak), peak, 0.0)
+    counts = np.diff(np.append(starts, z.size))
+    with np.errstate(divide="ignore"):
+        return np.log(np.add.reduceat(np.exp(z - np.repeat(shift, counts)), starts)) + shift
+
+
+def sparse_lu(matrix: sp.csc_matrix, *, symmetric: bool):
+    r"""Sparse LU (SuperLU) for the Newton routes of :mod:`exactrl.qreps` and :mod:`exactrl.reps`.
+
+    ``symmetric``: the pattern is symmetric (the Schur complement); then minimum degree on
+    :math:`A + A^\top` with a preference for diagonal pivots (threshold 0.1) halves the fill
+    of COLAMD's column ordering (10^5-state maze: 6.6e6 entries against 1.5e7, 0.8 s against
+    1.2 s). :math:`I - \gamma\Pi P` keeps SuperLU's default (COLAMD, faster there).
+    """
+    import scipy.sparse.linalg as spla
+
+    if not symmetric:
+        return spla.splu(matrix)
+    return spla.splu(
+        matrix,
+        permc_spec="MMD_AT_PLUS_A",
+        diag_pivot_thresh=0.1,
+        options={"SymmetricMode": True},
+    )
+
+
+class FlowSupport:
+    r"""The demanded states and supported pairs of a tabular step, restricted and in log space.
+
+    :math:`\mathcal D` (``states``, ``n`` of them) are the states the flow of the supported
+    pairs :math:`\mathcal K = \{(s,a): p_0(s,a) > 0\}` (``pairs``, sorted by state) reaches;
+    ``at`` is each pair's state in :math:`\mathcal D`, ``starts`` where each state's pairs
+    begin. ``r``, ``P`` (pairs x demanded states), its transpose, the pair-to-state matrix ``E``,
+    :math:`(1-\gamma)\nu_0` and the logs the flow equations need. ``applicable`` is False when
+    p0 puts mass on a state no flow reaches or a demanded state has no p0 mass (then the dual has
+    no minimizer, and the L-BFGS routes report it).
+    """
+
+    def __init__(self, mdp: TabularMDP, log_p0: np.ndarray) -> None:
+        S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
+        active = np.isfinite(log_p0)
+        demanded = demanded_states(mdp, active.ravel())
+        self.applicable = not (active & ~demanded[:, None]).any()
+        if not self.applicable:
+            return
+        self.gamma = gamma
+        self.states = np.flatnonzero(demanded)
+        n = self.n = self.states.size
+        position = np.full(S, -1)
+        position[self.states] = np.arange(n)
+        self.pairs = np.flatnonzero(active.ravel())
+        self.at = position[self.pairs // A]  # the demanded state of each pair, nondecreasing
+        self.starts = np.flatnonzero(np.r_[True, self.at[1:] != self.at[:-1]])
+        if self.starts.size != n:  # a demanded state without p0 mass (rejected before)
+            self.applicable = False
+            return
+        self.r = mdp.r.ravel()[self.pairs]
+        P = mdp.P[self.pairs]
+        if n < S:
+            P = P[:, self.states]  # supported pairs only lead to demanded states
+        self.P = sp.csr_matrix(P)
+        PT = sp.csr_matrix(self.P.T)
+        self.PT, self.PT_rows = PT, np.repeat(np.arange(n), np.diff(PT.indptr))
+        self.kernel = LogKernel(self.P)
+        K = self.pairs.size
+        self.E = sp.csr_matrix((np.ones(K), (np.arange(K), self.at)), shape=(K, n))
+        self.eye = sp.identity(n, format="csr")
+        with np.errstate(divide="ignore"):
+            self.nu_term = (1.0 - gamma) * mdp.nu0[self.states]
+            self.log_nu = np.log(self.nu_term)
+            self.log_gamma = np.log(gamma) if gamma > 0.0 else -np.inf
+        self.mu0_log = segment_logsumexp(log_p0.ravel()[self.pairs], self.starts)

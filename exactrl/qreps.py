@@ -169,6 +169,7 @@ import scipy.sparse as sp
 from exactrl import dp
 from exactrl._duals import (
     DualStep,
+    FlowSupport,
     LogKernel,
     check_iterations,
     check_log_distribution,
@@ -183,7 +184,9 @@ from exactrl._duals import (
     optimal_reference,
     row_logsumexp,
     safe_log,
+    segment_logsumexp,
     softmax_weights,
+    sparse_lu,
 )
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.features import check_phi, is_identity
@@ -590,16 +593,7 @@ def _log_newton(
     return theta, steps
 
 
-def _segment_logsumexp(z: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    r""":math:`\log\sum e^{z}` over the consecutive segments of ``z`` that begin at ``starts``."""
-    peak = np.maximum.reduceat(z, starts)
-    shift = np.where(np.isfinite(peak), peak, 0.0)
-    counts = np.diff(np.append(starts, z.size))
-    with np.errstate(divide="ignore"):
-        return np.log(np.add.reduceat(np.exp(z - np.repeat(shift, counts)), starts)) + shift
-
-
-class _Reduced:
+class _Reduced(FlowSupport):
     r"""The reduced stationarity equations of a tabular step with γ < 1 (module docstring).
 
     Unknowns :math:`x = (V, \ell)` on the demanded states :math:`\mathcal D`; the pairs are the
@@ -619,55 +613,24 @@ class _Reduced:
     """
 
     def __init__(self, mdp: TabularMDP, log_p0, log_pi0, eta: float, alpha: float) -> None:
-        S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
-        active = np.isfinite(log_p0)
-        demanded = demanded_states(mdp, active.ravel())
-        self.applicable = bool(
-            np.all(np.isfinite(log_pi0[active])) and not (active & ~demanded[:, None]).any()
-        )
+        super().__init__(mdp, log_p0)
+        if self.applicable and not np.all(np.isfinite(log_pi0[np.isfinite(log_p0)])):
+            self.applicable = False  # p0 mass where pi0 has none: Q -> +inf there, no minimizer
         if not self.applicable:
-            # p0 mass where pi0 has none, or at a state no flow reaches: the dual then has no
-            # minimizer (Q -> +inf there); the L-BFGS route reports it.
-            return
-        self.S, self.A, self.gamma = S, A, gamma
+            return  # the L-BFGS route reports why
+        self.S, self.A = mdp.num_states, mdp.num_actions
         self.eta, self.alpha = eta, alpha
         self.kappa = eta * alpha / (eta + alpha)
-        self.states = np.flatnonzero(demanded)
-        n = self.n = self.states.size
-        position = np.full(S, -1)
-        position[self.states] = np.arange(n)
-        self.pairs = np.flatnonzero(active.ravel())
-        self.at = position[self.pairs // A]  # the demanded state of each pair, nondecreasing
-        self.starts = np.flatnonzero(np.r_[True, self.at[1:] != self.at[:-1]])
-        if self.starts.size != n:  # a demanded state without p0 mass (_check_support rejects it)
-            self.applicable = False
-            return
         log_p0_k = log_p0.ravel()[self.pairs]
         log_pi0_k = log_pi0.ravel()[self.pairs]
         self.b = log_p0_k - log_pi0_k
         self.log_w0 = (eta * log_pi0_k + alpha * log_p0_k) / (eta + alpha)
-        self.r = mdp.r.ravel()[self.pairs]
-        P = mdp.P[self.pairs]
-        if n < S:
-            P = P[:, self.states]  # supported pairs only lead to demanded states
-        self.P = sp.csr_matrix(P)
-        PT = sp.csr_matrix(self.P.T)
-        self.PT, self.PT_rows = PT, np.repeat(np.arange(n), np.diff(PT.indptr))
-        self.kernel = LogKernel(self.P)
-        K = self.pairs.size
-        self.E = sp.csr_matrix((np.ones(K), (np.arange(K), self.at)), shape=(K, n))
-        self.eye = sp.identity(n, format="csr")
-        with np.errstate(divide="ignore"):
-            self.nu_term = (1.0 - gamma) * mdp.nu0[self.states]
-            self.log_nu = np.log(self.nu_term)
-            self.log_gamma = np.log(gamma) if gamma > 0.0 else -np.inf
-        self.mu0_log = _segment_logsumexp(log_p0_k, self.starts)
 
     def residual(self, V: np.ndarray, ell: np.ndarray):
         """``(F1, F2, aux)`` with aux = (q, log_pi, log_flow, log_inflow) for the Jacobian."""
         q = self.r + self.gamma * (self.P @ V) if self.gamma > 0.0 else self.r
         z = self.log_w0 + self.kappa * q
-        L = _segment_logsumexp(z, self.starts)
+        L = segment_logsumexp(z, self.starts)
         F1 = V + ell / self.eta - L / self.kappa
         log_pi = z - L[self.at]
         log_flow = log_pi + ell[self.at]
@@ -707,26 +670,6 @@ class _Reduced:
         )
 
 
-def _lu(matrix: sp.csc_matrix, *, symmetric: bool):
-    r"""Sparse LU (SuperLU) for the systems of :func:`_reduced_newton`.
-
-    ``symmetric``: the pattern is symmetric (the Schur complement); then minimum degree on
-    :math:`A + A^\top` with a preference for diagonal pivots (threshold 0.1) halves the fill
-    of COLAMD's column ordering (10^5-state maze: 6.6e6 entries against 1.5e7, 0.8 s against
-    1.2 s). :math:`I - \gamma\Pi P` keeps SuperLU's default (COLAMD, faster there).
-    """
-    import scipy.sparse.linalg as spla
-
-    if not symmetric:
-        return spla.splu(matrix)
-    return spla.splu(
-        matrix,
-        permc_spec="MMD_AT_PLUS_A",
-        diag_pivot_thresh=0.1,
-        options={"SymmetricMode": True},
-    )
-
-
 def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
     r"""Newton's method on the reduced equations :math:`F(V, \ell) = 0` of :class:`_Reduced`.
 
@@ -752,8 +695,8 @@ def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
         (J_{21} - \eta J_{22} J_{11})\,\delta V = -F_2 + \eta J_{22} F_1,
 
     an n x n system whose pattern (states that share a predecessor, plus predecessors and
-    successors) is symmetric: one sparse LU per step (:func:`_lu`). Steps are halved until
-    :math:`\|F\|_2^2` falls by the Armijo factor :math:`1 - 10^{-4} t`.
+    successors) is symmetric: one sparse LU per step (:func:`~exactrl._duals.sparse_lu`).
+    Steps are halved until :math:`\|F\|_2^2` falls by the Armijo factor :math:`1 - 10^{-4} t`.
 
     Start: :math:`\ell_0 = \log\sum_a p_0(s,a)` (the state distribution of :math:`p_0`) and
     :math:`V_0` solving :math:`F_1(V; \ell_0) = 0` to :data:`NEWTON_START_TOL`, by soft policy
@@ -787,7 +730,7 @@ def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
             if not np.all(np.isfinite(F1)):
                 return None
             J11 = reduced.eye - reduced.gamma * reduced.policy_matrix(aux[1])
-            lu = _lu(sp.csc_matrix(J11), symmetric=False)
+            lu = sparse_lu(sp.csc_matrix(J11), symmetric=False)
             factorizations += 1
             if np.max(np.abs(F1)) <= NEWTON_START_TOL * (1.0 + np.max(np.abs(V))):
                 break  # with the factorization at this V, for the occupancy below
@@ -816,7 +759,7 @@ def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
     while residual > NEWTON_TOL and steps < max_steps and np.isfinite(merit):
         S_matrix, J11, J22 = reduced.schur(aux)
         try:
-            lu = _lu(S_matrix, symmetric=True)
+            lu = sparse_lu(S_matrix, symmetric=True)
         except RuntimeError:
             return None
         factorizations += 1

@@ -117,6 +117,7 @@ import scipy.sparse as sp
 from exactrl import dp
 from exactrl._duals import (
     DualStep,
+    FlowSupport,
     LogKernel,
     check_iterations,
     check_log_distribution,
@@ -130,12 +131,13 @@ from exactrl._duals import (
     optimal_reference,
     row_logsumexp,
     safe_log,
+    segment_logsumexp,
     softmax_weights,
+    sparse_lu,
 )
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.features import check_psi, is_identity
 from exactrl.mdp import TabularMDP
-from exactrl.qreps import _lu, _segment_logsumexp
 from exactrl.solution import Solution
 
 __all__ = [
@@ -326,7 +328,7 @@ def _hessian(mdp, psi, p, eta, w):
     return B, np.stack(columns, axis=1), np.array(c)
 
 
-class _Reduced:
+class _Reduced(FlowSupport):
     r"""The log-space flow equations of a tabular regularized step with γ < 1 (module docstring).
 
     Unknowns V on the demanded states :math:`\mathcal D`; pairs the supported ones,
@@ -342,48 +344,18 @@ class _Reduced:
     """
 
     def __init__(self, mdp: TabularMDP, log_p0: np.ndarray, eta: float) -> None:
-        S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
-        active = np.isfinite(log_p0)
-        demanded = demanded_states(mdp, active.ravel())
-        self.applicable = not (active & ~demanded[:, None]).any()
+        super().__init__(mdp, log_p0)
         if not self.applicable:
-            # p0 mass at a state no flow reaches: V -> +inf there, no minimizer (L-BFGS reports)
-            return
-        self.gamma, self.eta = gamma, eta
-        self.states = np.flatnonzero(demanded)
-        n = self.n = self.states.size
-        position = np.full(S, -1)
-        position[self.states] = np.arange(n)
-        self.pairs = np.flatnonzero(active.ravel())
-        self.at = position[self.pairs // A]  # the demanded state of each pair, nondecreasing
-        self.starts = np.flatnonzero(np.r_[True, self.at[1:] != self.at[:-1]])
-        if self.starts.size != n:  # a demanded state without p0 mass (rejected before)
-            self.applicable = False
-            return
+            return  # no minimizer (V -> +inf at a state with p0 mass but no flow): L-BFGS reports
+        self.eta = eta
         self.log_p0 = log_p0.ravel()[self.pairs]
-        self.r = mdp.r.ravel()[self.pairs]
-        P = mdp.P[self.pairs]
-        if n < S:
-            P = P[:, self.states]  # supported pairs only lead to demanded states
-        self.P = sp.csr_matrix(P)
-        PT = sp.csr_matrix(self.P.T)
-        self.PT, self.PT_rows = PT, np.repeat(np.arange(n), np.diff(PT.indptr))
-        self.kernel = LogKernel(self.P)
-        K = self.pairs.size
-        self.E = sp.csr_matrix((np.ones(K), (np.arange(K), self.at)), shape=(K, n))
-        self.eye = sp.identity(n, format="csr")
-        with np.errstate(divide="ignore"):
-            self.nu_term = (1.0 - gamma) * mdp.nu0[self.states]
-            self.log_nu = np.log(self.nu_term)
-            self.log_gamma = np.log(gamma) if gamma > 0.0 else -np.inf
-        self.mu0_log = _segment_logsumexp(self.log_p0, self.starts)
 
     def residual(self, V: np.ndarray, ell: np.ndarray | None = None):
         r"""``(F, aux)``, aux = (L, log_pi, log_p, log_in); with ``ell``, the start's
         :math:`F_1 = L - \eta V - \ell` (the soft Bellman equation for that state flow)."""
         q = self.r + self.gamma * (self.P @ V) if self.gamma > 0.0 else self.r
         z = self.log_p0 + self.eta * q
-        L = _segment_logsumexp(z, self.starts)
+        L = segment_logsumexp(z, self.starts)
         log_pi = z - L[self.at]
         if ell is not None:
             return L - self.eta * V - ell, (L, log_pi, None, None)
@@ -433,7 +405,7 @@ def _reduced_newton(
         \frac{\partial F}{\partial V} = -\eta\,\big(I - \gamma\Pi P + X(\gamma P - E)\big),
 
     whose pattern (successors, predecessors, states that share a predecessor) is symmetric: one
-    sparse LU per step (:func:`exactrl.qreps._lu`). Steps are halved until
+    sparse LU per step (:func:`exactrl._duals.sparse_lu`). Steps are halved until
     :math:`\|F\|_2^2` falls by the Armijo factor :math:`1 - 10^{-4} t`.
 
     Start: ``V0`` if given (the warm start of :func:`_continuation`); else, as in
@@ -466,7 +438,7 @@ def _reduced_newton(
                 if not np.all(np.isfinite(F1)):
                     return None
                 J11 = reduced.eye - gamma * reduced.policy_matrix(aux[1])
-                lu = _lu(sp.csc_matrix(J11), symmetric=False)
+                lu = sparse_lu(sp.csc_matrix(J11), symmetric=False)
                 factorizations += 1
                 if np.max(np.abs(F1)) <= NEWTON_START_TOL * eta * (1.0 + np.max(np.abs(V))):
                     break  # with the factorization at this V, for the occupancy below
@@ -488,7 +460,7 @@ def _reduced_newton(
     steps = 0
     while residual > NEWTON_TOL and steps < max_steps and np.isfinite(merit):
         try:
-            lu = _lu(reduced.jacobian(aux), symmetric=True)
+            lu = sparse_lu(reduced.jacobian(aux), symmetric=True)
         except RuntimeError:
             return None
         factorizations += 1
