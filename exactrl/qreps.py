@@ -786,15 +786,7 @@ def _reduced_newton(reduced: _Reduced, max_steps: int = NEWTON_MAX_STEPS):
 
 def _flow_residual(problem: _LBE, parts: dict, kernel: LogKernel) -> float:
     r""":math:`\max|\log d_\theta - \log p_\theta|` over the pairs where either has mass."""
-    gamma, mdp = problem.gamma, problem.mdp
-    log_p = parts["logits"] - parts["lse"]
-    with np.errstate(divide="ignore"):
-        log_nu = np.log((1.0 - gamma) * mdp.nu0) if gamma < 1.0 else np.full(problem.S, -np.inf)
-        if gamma > 0.0:
-            log_demand = np.logaddexp(np.log(gamma) + kernel.transpose_logmatvec(log_p), log_nu)
-        else:
-            log_demand = log_nu
-    log_d = (parts["log_pi"] + log_demand[:, None]).ravel()
+    log_p, _, log_d = _log_flows(problem, parts, kernel)
     either = np.isfinite(log_p) | np.isfinite(log_d)
     if not either.any():
         return 0.0
