@@ -391,10 +391,11 @@ def _offline_problem(
 
 
 def _optimal_value(mdp: TabularMDP) -> float:
-    r""":math:`J^* = \langle\nu_0, V^*\rangle` of the true MDP (policy iteration)."""
-    from exactrl import dp
+    r""":math:`J^* = \langle\nu_0, V^*\rangle` of the true MDP (policy iteration, certified at
+    what float64 allows: :func:`exactrl._duals.reference_tol`)."""
+    from exactrl._duals import optimal_reference
 
-    return float(mdp.nu0 @ dp.policy_iteration(mdp, tol=1e-10).V)
+    return optimal_reference(mdp)[0]
 
 
 def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
