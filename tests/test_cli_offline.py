@@ -204,3 +204,11 @@ def test_sample_offline_errors_are_one_line(capsys, argv, message):
     status, out, err = run(capsys, "sample", *argv)
     assert status == 2 and out == ""
     assert message in err and err.count("\n") == 1
+
+
+def test_optimal_value_near_gamma_one(capsys):
+    """J* is certified at what float64 allows (policy iteration cannot reach 1e-10 there)."""
+    record = solve_json(capsys, "iql", "nchain", "--gamma", "0.9999")
+    assert record["optimal_value"] == pytest.approx(
+        nchain_optimal_values(gamma=0.9999)[0], rel=1e-9
+    )
