@@ -45,6 +45,9 @@ from exactrl.mdp import TabularMDP
 __all__ = [
     "BLACKWELL_GAMMA",
     "LOG_NORMALIZATION_ATOL",
+    "NEWTON_MAX_STEPS",
+    "NEWTON_START_TOL",
+    "NEWTON_TOL",
     "DualStep",
     "FlowSupport",
     "LogKernel",
@@ -636,6 +639,20 @@ def log_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # the Newton routes of tabular steps with γ < 1 (exactrl.qreps, exactrl.reps)
 # --------------------------------------------------------------------------------------------
+
+
+#: The Newton routes (tabular, γ < 1) stop when every residual of their log-space equations is
+#: at most this, relative to the size of the unknowns (a few float64 roundoffs).
+NEWTON_TOL = 1e-13
+
+#: Their start solves the soft Bellman equation for a start state distribution to this relative
+#: accuracy only: the joint Newton steps finish it, and each start step costs an LU (measured on
+#: a 31k-state maze, Q-REPS, eta = 10: 1e-8 takes 7 start + 7 joint steps, 1e-2 takes 2 + 8,
+#: 25% less).
+NEWTON_START_TOL = 1e-2
+
+#: At most this many steps in each of the two Newton phases.
+NEWTON_MAX_STEPS = 50
 
 
 def segment_logsumexp(z: np.ndarray, starts: np.ndarray) -> np.ndarray:

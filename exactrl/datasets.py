@@ -87,7 +87,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
-import zipfile
 
 import numpy as np
 import scipy.sparse as sp
@@ -95,6 +94,7 @@ import scipy.sparse as sp
 from exactrl import dp
 from exactrl._atomic import atomic_open
 from exactrl.envs import terminal_state
+from exactrl.envs.npz import read_arrays
 from exactrl.errors import InvalidInputError, UnsupportedDiscountError
 from exactrl.mdp import TabularMDP
 from exactrl.sampling import _inverse_cdf, _last_positive, _lookup
@@ -491,25 +491,9 @@ class Dataset:
 a dataset .npz written by Dataset.save
         """
         path = os.fspath(path)
-        if not os.path.isfile(path):
-            raise InvalidInputError(
-                f"no such file: {path!r}; give the path of a dataset .npz written by Dataset.save"
-            )
-        try:
-            archive = np.load(path, allow_pickle=False)
-            if not isinstance(archive, np.lib.npyio.NpzFile):
-                raise InvalidInputError(
-                    f"{path}: holds a single array, not an .npz archive of named arrays; "
-                    "write it with Dataset.save"
-                )
-            with archive:
-                arrays = {key: archive[key] for key in archive.files}
-        except InvalidInputError:
-            raise
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-            raise InvalidInputError(
-                f"{path}: not a readable .npz file of arrays: {error}"
-            ) from None
+        arrays = read_arrays(
+            path, what="a dataset .npz written by Dataset.save", writer="Dataset.save"
+        )
         needed = (*_FIELDS, "num_states", "num_actions")
         missing = [key for key in needed if key not in arrays]
         if missing:

@@ -153,6 +153,7 @@ __all__ = [
     "UNSEEN",
     "Theorem41Check",
     "ValueLossVariances",
+    "check_model",
     "eiql",
     "theorem_4_1",
     "value_loss_variances",
@@ -263,6 +264,22 @@ class _Map:
                 d2 = c2 * (1.0 + beta * np.where(pi > 0, Q - m2[:, None], 0.0))
             grad = (1.0 - p) * omega_in + p * d2 / c2.sum(axis=1, keepdims=True)
         return grad
+
+
+def check_model(model: object, unseen: str, sizes: tuple[int, int], whose: str) -> TabularMDP:
+    """``model`` (for the pairs outside the support), checked: only with ``unseen="model"``, and
+    a TabularMDP with the ``sizes`` (S, A) ``whose`` names (e.g. "of mdp")."""
+    if unseen != "model":
+        raise InvalidInputError(
+            f"model= is used only with unseen='model'; got unseen={unseen!r}. Drop model= or "
+            "pass unseen='model'"
+        )
+    if not isinstance(model, TabularMDP) or (model.num_states, model.num_actions) != sizes:
+        raise InvalidInputError(
+            f"model must be a TabularMDP with the sizes {whose} (S, A) = {sizes}; got "
+            f"{getattr(model, 'describe', lambda: type(model).__name__)()}"
+        )
+    return model
 
 
 def eiql(
@@ -378,19 +395,7 @@ def _make_map(mdp, pi_b, p, tau, tau_out, form, policy, beta, unseen, model, q_i
     if model is None:
         model = mdp
     else:
-        if unseen != "model":
-            raise InvalidInputError(
-                f"model= is used only with unseen='model'; got unseen={unseen!r}. Drop model= "
-                "or pass unseen='model'"
-            )
-        if not isinstance(model, TabularMDP) or (model.num_states, model.num_actions) != (
-            mdp.num_states,
-            mdp.num_actions,
-        ):
-            raise InvalidInputError(
-                f"model must be a TabularMDP with the sizes of mdp (S, A) = ({mdp.num_states}, "
-                f"{mdp.num_actions}); got {getattr(model, 'describe', lambda: model)()}"
-            )
+        check_model(model, unseen, (mdp.num_states, mdp.num_actions), "of mdp")
         if model.gamma != mdp.gamma:
             raise InvalidInputError(
                 f"model must have the discount of mdp, gamma = {mdp.gamma:g}; got "

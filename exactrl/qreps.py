@@ -168,6 +168,9 @@ import scipy.sparse as sp
 
 from exactrl import dp
 from exactrl._duals import (
+    NEWTON_MAX_STEPS,
+    NEWTON_START_TOL,
+    NEWTON_TOL,
     DualStep,
     FlowSupport,
     LogKernel,
@@ -226,17 +229,6 @@ CONTINUATION_STEPS = 6
 #: Up to this many pairs the log-space Newton step is a dense least-squares solve.
 DENSE_NEWTON_MAX = 1500
 
-#: The reduced Newton route (tabular, γ < 1) stops when every residual of the reduced equations
-#: is at most this, relative to the size of the unknowns (a few float64 roundoffs).
-NEWTON_TOL = 1e-13
-
-#: Its start solves the soft Bellman equation for the start ``ell`` to this relative accuracy
-#: only: the joint Newton steps finish it, and each start step costs an LU (measured on a
-#: 31k-state maze, eta = 10: 1e-8 takes 7 start + 7 joint steps, 1e-2 takes 2 + 8, 25% less).
-NEWTON_START_TOL = 1e-2
-
-#: At most this many steps in each of the two Newton phases.
-NEWTON_MAX_STEPS = 50
 
 #: Which way :func:`qreps_step` solves a step: ``"auto"`` (the reduced Newton route where it
 #: applies, tabular with γ < 1, and L-BFGS where it does not or fails), ``"newton"`` (that

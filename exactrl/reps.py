@@ -116,6 +116,9 @@ import scipy.sparse as sp
 
 from exactrl import dp
 from exactrl._duals import (
+    NEWTON_MAX_STEPS,
+    NEWTON_START_TOL,
+    NEWTON_TOL,
     DualStep,
     FlowSupport,
     LogKernel,
@@ -172,16 +175,6 @@ POLISH_MAX_VARIABLES = 50_000
 POLISH_MAX_ROW_NONZEROS = 30
 POLISH_MAX_SPARSE_VARIABLES = 1_000_000
 
-#: The Newton route (tabular, γ < 1, fixed η) stops when the largest residual of the flow
-#: equations is at most this, relative to the size of the logs it is a difference of.
-NEWTON_TOL = 1e-13
-
-#: Its start solves the soft Bellman equation for the state distribution of p0 to this relative
-#: accuracy only (as in :mod:`exactrl.qreps`): the Newton steps on the flow equations finish it.
-NEWTON_START_TOL = 1e-2
-
-#: At most this many steps in each of the two Newton phases.
-NEWTON_MAX_STEPS = 50
 
 #: The Newton route's continuation, when a step fails to certify: it starts at eta / 2^this,
 #: accepts a level whose relative residual is at most CONTINUATION_TOL, and gives up after

@@ -129,7 +129,7 @@ from collections.abc import Callable
 import numpy as np
 
 from exactrl.datasets import Dataset
-from exactrl.eiql import UNSEEN
+from exactrl.eiql import UNSEEN, check_model
 from exactrl.errors import InvalidInputError
 from exactrl.expectile import check_level
 from exactrl.iql import awr_policy, check_beta
@@ -977,17 +977,5 @@ def _check_probability(p) -> float:
 def _check_model(model, unseen: str, data: _Data, gamma: float) -> TabularMDP | None:
     if model is None:
         return None
-    if unseen != "model":
-        raise InvalidInputError(
-            f"model= is used only with unseen='model'; got unseen={unseen!r}. Drop model= or "
-            "pass unseen='model'"
-        )
-    if not isinstance(model, TabularMDP) or (model.num_states, model.num_actions) != (
-        data.S,
-        data.A,
-    ):
-        raise InvalidInputError(
-            f"model must be a TabularMDP with the dataset's sizes (S, A) = ({data.S}, {data.A}); "
-            f"got {getattr(model, 'describe', lambda: type(model).__name__)()}"
-        )
+    model = check_model(model, unseen, (data.S, data.A), "of the dataset")
     return model if model.gamma == gamma else model.replace(gamma=gamma)

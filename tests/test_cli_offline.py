@@ -11,24 +11,13 @@ import json
 import numpy as np
 import pytest
 
-from exactrl import cli, datasets, dp, envs
+from exactrl import datasets, dp, envs
 from exactrl.envs.nchain import nchain_optimal_values
 from exactrl.iql import iql
+from tests.test_cli import run, solve_json
 
 #: The offline fixed points are certified to ~1e-12; closed forms agree to this.
 ATOL = 1e-9
-
-
-def run(capsys, *argv: str) -> tuple[int, str, str]:
-    status = cli.main(list(argv))
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
-
-
-def solve_json(capsys, *argv: str) -> dict:
-    status, out, err = run(capsys, "solve", *argv, "--json")
-    assert status == 0, err
-    return json.loads(out)
 
 
 def test_iql_at_tau_one_half_is_the_behaviour_value(capsys):

@@ -465,7 +465,7 @@ def test_result_is_frozen_and_read_only(always_left):
                 d, gamma=0.9, steps=1, unseen="model", model=envs.make("nchain")
             ),
             InvalidInputError,
-            "dataset's sizes",
+            "sizes of the dataset",
         ),
         (lambda d: sampled_cql(d, gamma=0.9, steps=1, alpha=-1), InvalidInputError, "alpha"),
         (

@@ -32,7 +32,7 @@ from exactrl.envs._base import DEFAULT_GAMMA
 from exactrl.errors import InvalidInputError
 from exactrl.mdp import TabularMDP
 
-__all__ = ["load_npz", "save_npz"]
+__all__ = ["load_npz", "read_arrays", "save_npz"]
 
 _CSR_PARTS = ("data", "indices", "indptr")
 
@@ -130,6 +130,30 @@ def _matrix(arrays, key: str, path: str, S: int, A: int):
     return sp.csr_matrix((data, indices, indptr), shape=expected)
 
 
+def read_arrays(path: str, *, what: str, writer: str) -> dict[str, np.ndarray]:
+    """The named arrays of the ``.npz`` file at ``path`` (``allow_pickle=False``).
+
+    Every failure is one InvalidInputError that starts with the path: no such file (``what`` it
+    should be), a single array instead of an archive (``writer`` makes the right kind), or an
+    unreadable file.
+    """
+    if not os.path.isfile(path):
+        raise InvalidInputError(f"no such file: {path!r}; give the path of {what}")
+    try:
+        archive = np.load(path, allow_pickle=False)
+        if not isinstance(archive, np.lib.npyio.NpzFile):
+            raise InvalidInputError(
+                f"{path}: holds a single array, not an .npz archive of named arrays; "
+                f"write it with {writer}"
+            )
+        with archive:
+            return {key: archive[key] for key in archive.files}
+    except InvalidInputError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise InvalidInputError(f"{path}: not a readable .npz file of arrays: {error}") from None
+
+
 def load_npz(path: str | os.PathLike, *, gamma: float | None = None) -> TabularMDP:
     """Read an MDP written by :func:`save_npz` (or by hand, see the module docstring).
 
@@ -155,24 +179,11 @@ def load_npz(path: str | os.PathLike, *, gamma: float | None = None) -> TabularM
 give the path of an .npz file written by save_npz or exactrl export
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise InvalidInputError(
-            f"no such file: {path!r}; give the path of an .npz file written by save_npz or "
-            "exactrl export"
-        )
-    try:
-        archive = np.load(path, allow_pickle=False)
-        if not isinstance(archive, np.lib.npyio.NpzFile):
-            raise InvalidInputError(
-                f"{path}: holds a single array, not an .npz archive of named arrays; "
-                "write it with save_npz or numpy.savez"
-            )
-        with archive:
-            arrays = {key: archive[key] for key in archive.files}
-    except InvalidInputError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        raise InvalidInputError(f"{path}: not a readable .npz file of arrays: {error}") from None
+    arrays = read_arrays(
+        path,
+        what="an .npz file written by save_npz or exactrl export",
+        writer="save_npz or numpy.savez",
+    )
 
     if "r" not in arrays:
         raise InvalidInputError(
