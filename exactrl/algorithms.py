@@ -53,6 +53,9 @@ class AlgorithmSpec:
     #: An offline algorithm: called as ``fn(mdp, pi_b, ...)`` on the true MDP with a known
     #: behaviour policy (``--behavior``) or on a dataset's empirical MDP (``--dataset``).
     offline: bool = False
+    #: A finite-horizon algorithm (``--horizon T``): γ = 1 is accepted as the undiscounted total
+    #: reward over T stages (not an average reward), and its policy is time-indexed.
+    finite_horizon: bool = False
 
     @property
     def average_reward(self) -> bool:
@@ -113,6 +116,17 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 Option("backend", str, "auto", "auto, numpy or numba"),
             ),
             progress=True,
+        ),
+        AlgorithmSpec(
+            "bi",
+            "backward induction: the exact T-stage values V_t and policies pi_t (any gamma <= 1)",
+            "exactrl.dp:backward_induction",
+            (
+                Option(
+                    "horizon", int, None, "number of decision stages T, an integer >= 1 (required)"
+                ),
+            ),
+            finite_horizon=True,
         ),
         AlgorithmSpec(
             "reps",
@@ -223,7 +237,7 @@ def get_algorithm(name: str) -> AlgorithmSpec:
     >>> get_algorithm("vl")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    exactrl.errors.InvalidInputError: unknown algorithm 'vl'; did you mean 'vi'? Valid: cql, ...
+    exactrl.errors.InvalidInputError: unknown algorithm 'vl'; did you mean 'vi'? Valid: bi, cql, ...
     """
     try:
         return ALGORITHMS[name]

@@ -266,10 +266,15 @@ def _translate(
     return kwargs
 
 
-def _policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
+def _policy_value(mdp: TabularMDP, solution: Solution) -> float:
     from exactrl import dp
 
-    return dp.policy_value(mdp, policy)
+    if "policy_t" in solution.extras:  # finite horizon: the time-indexed policy over T stages
+        V_t = solution.extras["V_t"]
+        return float(
+            mdp.nu0 @ dp.finite_horizon_evaluation(mdp, solution.extras["policy_t"], V_t[-1])[0]
+        )
+    return dp.policy_value(mdp, solution.policy)
 
 
 def _to_json_value(value: Any) -> Any:
@@ -320,6 +325,9 @@ def solution_record(
 def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: float) -> str:
     gamma_note = " (average reward)" if mdp.gamma == 1.0 else ""
     value_note = "average reward" if mdp.gamma == 1.0 else "<nu0, V^pi>"
+    if "horizon" in solution.extras:  # finite horizon: gamma = 1 is the undiscounted total reward
+        gamma_note = f", horizon T = {solution.extras['horizon']} (V and policy of stage t = 0)"
+        value_note = "<nu0, V_0^pi> over the T stages"
     lines = [
         f"{solution.algorithm} on {env}: S = {mdp.num_states}, A = {mdp.num_actions}, "
         f"gamma = {mdp.gamma:g}{gamma_note}",
@@ -409,7 +417,9 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             "MDP itself"
         )
     mdp = envs.make(args.env, gamma=args.gamma)
-    if not spec.average_reward:
+    if spec.finite_horizon:  # a finite sum: gamma = 1 is meaningful; the solver asks for T
+        kwargs.setdefault("horizon", None)
+    elif not spec.average_reward:
         require_discounted(mdp.gamma, spec.name)  # before any solver is imported or run
     kwargs = _translate(spec, mdp, args.env, kwargs)
     entries: dict[str, Any] = {}
@@ -423,7 +433,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         if spec.progress:
             kwargs["progress"] = progress.update
         solution = solver(*arguments, **kwargs)
-        policy_value = _policy_value(mdp, solution.policy)
+        policy_value = _policy_value(mdp, solution)
         if spec.offline:
             entries["optimal_value"] = _optimal_value(mdp)
     record = solution_record(solution, mdp, args.env, policy_value)
@@ -721,6 +731,7 @@ def _listing() -> dict[str, Any]:
         spec.name: {
             "summary": spec.summary,
             "average_reward": spec.average_reward,
+            "finite_horizon": spec.finite_horizon,
             "offline": spec.offline,
             "options": {o.name: {"default": spec.default(o), "help": o.help} for o in spec.options},
         }
@@ -748,6 +759,8 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
     width = max(map(len, listing["algorithms"]))
     for name, entry in listing["algorithms"].items():
         gamma_one = "  [gamma = 1 allowed]" if entry["average_reward"] else ""
+        if entry["finite_horizon"]:
+            gamma_one = "  [finite horizon; gamma = 1 allowed]"
         offline = "  [offline: --behavior SPEC or --dataset SPEC]" if entry["offline"] else ""
         lines.append(f"  {name:<{width}} {entry['summary']}{gamma_one}{offline}")
         for option, meta in entry["options"].items():

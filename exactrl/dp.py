@@ -89,9 +89,18 @@ iteration — a constant commutes with :math:`T_\pi` up to the factor :math:`\ga
 the same certified bound. The numba backend (:mod:`exactrl._gauss_seidel`, the default from
 :math:`SA \ge 1000`) runs Gauss-Seidel sweeps on deep MDPs and Jacobi sweeps on shallow ones.
 
+Finite horizon
+--------------
+With T decision stages and a terminal value :math:`V_T` there is no fixed point to approach:
+:func:`backward_induction` applies T backups, :math:`V_t = \max_a (r + \gamma P V_{t+1})`, and
+returns the time-indexed values and greedy policies, exact up to roundoff for any
+:math:`\gamma \in [0, 1]` (γ = 1 is the undiscounted total reward, a finite sum);
+:func:`finite_horizon_evaluation` is the same recursion for a given time-indexed policy.
+
 The average-reward case (γ = 1)
 -------------------------------
-Only :func:`policy_value` and :func:`occupancy_measure` accept γ = 1. They use the Cesàro limit
+Of the infinite-horizon functions, only :func:`policy_value` and :func:`occupancy_measure`
+accept γ = 1. They use the Cesàro limit
 :math:`d_\infty = \lim_T \frac1T \sum_{t<T} \nu_0 P_\pi^t`, computed exactly for multichain
 policies: the closed strongly connected classes of :math:`P_\pi` are its recurrent classes; each
 receives the probability mass that :math:`\nu_0` puts on it directly or sends into it through the
@@ -101,8 +110,9 @@ r_\pi\rangle`.
 
 References
 ----------
-M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.3 (value iteration), §6.4 (policy
-iteration), §6.5 (modified policy iteration), §6.6 (bounds), §8.2 (the Cesàro limit).
+M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §4.5 (backward induction), §6.3 (value
+iteration), §6.4 (policy iteration), §6.5 (modified policy iteration), §6.6 (bounds), §8.2 (the
+Cesàro limit).
 J. MacQueen, "A modified dynamic programming method for Markovian decision problems", J. Math.
 Anal. Appl. 14 (1966). E. L. Porteus, "Some bounds for discounted sequential decision processes",
 Management Science 18 (1971).
@@ -131,9 +141,11 @@ __all__ = [
     "DIRECT_SOLVE_MAX_STATES",
     "KRYLOV_BUDGET",
     "POLICY_ATOL",
+    "backward_induction",
     "certify",
     "check_stochastic_rows",
     "finish_solution",
+    "finite_horizon_evaluation",
     "greedy_policy",
     "modified_policy_iteration",
     "occupancy_measure",
@@ -968,3 +980,211 @@ def _stationary(P_C: sp.csr_matrix) -> np.ndarray:
     b[k - 1] = 1.0
     mu, _ = _solve(M.tocsr(), b, np.full(k, 1.0 / k), 1e-14, "the stationary distribution")
     return np.maximum(mu, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# finite horizon: backward induction
+# --------------------------------------------------------------------------------------------
+
+
+def _check_horizon(horizon) -> int:
+    if horizon is None:
+        raise InvalidInputError(
+            "backward induction needs the horizon T, the number of decision stages: pass "
+            "horizon=T (on the command line --horizon T), an integer >= 1"
+        )
+    return _check_count("horizon", horizon)
+
+
+def _terminal_values(mdp: TabularMDP, terminal) -> np.ndarray:
+    """The terminal value V_T (S,): zeros by default, else a checked finite float64 copy."""
+    S = mdp.num_states
+    if terminal is None:
+        return np.zeros(S)
+    try:
+        V = np.array(terminal, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise InvalidInputError(
+            f"terminal must be an array of S = {S} finite numbers; got {terminal!r} ({error})"
+        ) from None
+    if V.shape != (S,):
+        raise InvalidInputError(
+            f"terminal must have shape (S,) = ({S},), one value per state; got {V.shape}"
+        )
+    if not np.all(np.isfinite(V)):
+        s = int(np.flatnonzero(~np.isfinite(V))[0])
+        raise InvalidInputError(f"terminal must be finite: violated for s = {s}, value = {V[s]}")
+    return V
+
+
+def finite_horizon_evaluation(
+    mdp: TabularMDP, policy_t: np.ndarray, terminal: np.ndarray | None = None
+) -> np.ndarray:
+    r"""The values :math:`V^\pi_t` of a time-indexed policy over a finite horizon, exactly.
+
+    For :math:`\pi = (\pi_0, \dots, \pi_{T-1})`, with :math:`P_{\pi_t}, r_{\pi_t}` as in the
+    module docstring,
+
+    .. math::
+
+        V^\pi_T = V_T, \qquad V^\pi_t = r_{\pi_t} + \gamma P_{\pi_t} V^\pi_{t+1}
+        \quad (t = T-1, \dots, 0),
+
+    so :math:`V^\pi_t(s) = \mathbb E\big[\sum_{k=t}^{T-1} \gamma^{k-t} r(s_k, a_k) +
+    \gamma^{T-t} V_T(s_T) \mid s_t = s\big]`. Any :math:`\gamma \in [0, 1]`; γ = 1 is the
+    undiscounted total reward.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    policy_t : ndarray, shape (T, S, A)
+        ``policy_t[t]`` row-stochastic, the policy at stage t.
+    terminal : ndarray, shape (S,), optional
+        The terminal value :math:`V_T` (zeros by default).
+
+    Returns
+    -------
+    ndarray, shape (T + 1, S)
+        ``[V^pi_0, ..., V^pi_T]``.
+
+    Raises
+    ------
+    InvalidInputError
+        For a ``policy_t`` of the wrong shape or with a row that is not a distribution, or a bad
+        ``terminal``.
+
+    Examples
+    --------
+    One state paying 1 per step, γ = 1, three stages: :math:`V^\pi_t = 3 - t`.
+
+    >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=1.0)
+    >>> finite_horizon_evaluation(mdp, np.ones((3, 1, 1)))[:, 0].tolist()
+    [3.0, 2.0, 1.0, 0.0]
+    """
+    S, A = mdp.num_states, mdp.num_actions
+    policy_t = np.array(policy_t, dtype=np.float64)
+    if policy_t.ndim != 3 or policy_t.shape[1:] != (S, A) or policy_t.shape[0] < 1:
+        raise InvalidInputError(
+            f"policy_t must have shape (T, S, A) = (T, {S}, {A}) with T >= 1; got {policy_t.shape}"
+        )
+    horizon = policy_t.shape[0]
+    V_t = np.empty((horizon + 1, S))
+    V_t[horizon] = _terminal_values(mdp, terminal)
+    for t in range(horizon - 1, -1, -1):
+        check_stochastic_rows(policy_t[t], f"policy_t[{t}]")
+        P_pi, r_pi = _policy_kernel(mdp, policy_t[t])
+        V_t[t] = r_pi + mdp.gamma * (P_pi @ V_t[t + 1])
+    return V_t
+
+
+def backward_induction(
+    mdp: TabularMDP, horizon: int, *, terminal: np.ndarray | None = None
+) -> Solution:
+    r"""The optimal values and policies of a T-stage problem, exactly, by backward induction.
+
+    With the terminal value :math:`V_T` given (zeros by default), for
+    :math:`t = T-1, \dots, 0`:
+
+    .. math::
+
+        Q_t = r + \gamma P V_{t+1} \quad(\texttt{mdp.backup}(V_{t+1})), \qquad
+        V_t(s) = \max_a Q_t(s, a), \qquad
+        \pi_t(s) = \min \arg\max_a Q_t(s, a),
+
+    so :math:`V_t(s) = \max_\pi \mathbb E\big[\sum_{k=t}^{T-1} \gamma^{k-t} r(s_k, a_k) +
+    \gamma^{T-t} V_T(s_T) \mid s_t = s\big]` and the deterministic, time-indexed
+    :math:`(\pi_0, \dots, \pi_{T-1})` attains it (Puterman 1994, §4.5). Ties go to
+    the lowest action (:func:`greedy_policy`). There is no fixed point to approach: T backups
+    give the answer up to roundoff, for any :math:`\gamma \in [0, 1]`; γ = 1 is the
+    undiscounted total reward over T stages (a finite sum, not an average reward).
+
+    The certificate is recomputed from the returned arrays, not taken from the recursion:
+    ``bellman_residual`` :math:`\varepsilon = \max_t \|\max_a (r + \gamma P V_{t+1}) -
+    V_t\|_\infty` by one fresh backup of each returned :math:`V_{t+1}`, hence
+    ``error_bound`` :math:`\|V_0 - V^*_0\|_\infty \le \varepsilon \sum_{k<T} \gamma^k` (T is
+    non-expansive and :math:`V_T` is exact); ``policy_residual``
+    :math:`\max_t \|V^\pi_t - V_t\|_\infty` with :math:`V^\pi` the value of the returned policy
+    by its own recursion (:func:`finite_horizon_evaluation`), which is 0 up to roundoff iff
+    the policy attains :math:`V_t` at every stage.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        Any γ in [0, 1].
+    horizon : int
+        T, the number of decision stages, ``>= 1``.
+    terminal : ndarray, shape (S,), optional
+        The terminal value :math:`V_T`, finite (zeros by default).
+
+    Returns
+    -------
+    Solution
+        ``algorithm="bi"``; ``V``, ``Q``, ``policy`` those of stage t = 0; ``objective``
+        :math:`\langle\nu_0, V_0\rangle`; ``iterations`` T; certificate ``bellman_residual``,
+        ``error_bound``, ``policy_residual``; ``extras``: ``horizon`` (T), ``V_t`` (T + 1, S)
+        with ``V_t[T]`` the terminal value, ``Q_t`` (T, S, A) and ``policy_t`` (T, S, A),
+        one-hot rows.
+
+    Raises
+    ------
+    InvalidInputError
+        For a ``horizon`` that is not an integer >= 1, or a ``terminal`` of the wrong shape or
+        not finite.
+
+    References
+    ----------
+    M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §4.5 (the backward induction
+    algorithm).
+
+    Examples
+    --------
+    One state paying r = 1 at γ = 0.5 for T = 3 stages: :math:`V_0 = r (1 - \gamma^T) / (1 -
+    \gamma) = 1.75`, and with the terminal value 8 it gains :math:`\gamma^T \cdot 8 = 1`.
+
+    >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
+    >>> solution = backward_induction(mdp, 3)
+    >>> solution.V.tolist(), solution.extras["V_t"][:, 0].tolist()
+    ([1.75], [1.75, 1.5, 1.0, 0.0])
+    >>> backward_induction(mdp, 3, terminal=[8.0]).objective
+    2.75
+    """
+    start = time.perf_counter()
+    horizon = _check_horizon(horizon)
+    S, A = mdp.num_states, mdp.num_actions
+    V_t = np.empty((horizon + 1, S))
+    Q_t = np.empty((horizon, S, A))
+    policy_t = np.empty((horizon, S, A))
+    V_t[horizon] = _terminal_values(mdp, terminal)
+    for t in range(horizon - 1, -1, -1):
+        Q_t[t] = mdp.backup(V_t[t + 1])
+        V_t[t] = _row_max(Q_t[t])
+        policy_t[t] = greedy_policy(Q_t[t])
+    # The certificate, from the returned arrays only: one fresh backup of each V_{t+1}, and the
+    # returned policy evaluated by its own recursion.
+    residual = max(
+        float(np.max(np.abs(_row_max(mdp.backup(V_t[t + 1])) - V_t[t]))) for t in range(horizon)
+    )
+    discount_sum = (
+        float(horizon) if mdp.gamma == 1.0 else (1.0 - mdp.gamma**horizon) / (1.0 - mdp.gamma)
+    )
+    V_pi = finite_horizon_evaluation(mdp, policy_t, V_t[horizon])
+    certificate = {
+        "bellman_residual": residual,
+        "error_bound": residual * discount_sum,
+        "policy_residual": float(np.max(np.abs(V_pi - V_t))),
+    }
+    for array in (V_t, Q_t, policy_t):
+        array.flags.writeable = False
+    return Solution(
+        algorithm="bi",
+        V=V_t[0],
+        Q=Q_t[0],
+        policy=policy_t[0],
+        objective=float(mdp.nu0 @ V_t[0]),
+        certificate=certificate,
+        solver="numpy",
+        status="optimal",
+        iterations=horizon,
+        time_s=time.perf_counter() - start,
+        extras={"horizon": horizon, "V_t": V_t, "Q_t": Q_t, "policy_t": policy_t},
+    )
