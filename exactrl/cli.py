@@ -21,6 +21,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, TextIO
 
@@ -786,18 +787,38 @@ def _export(args: argparse.Namespace, stdout: TextIO) -> int:
     return EXIT_OK
 
 
+def _run(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    if args.command == "solve":
+        return _solve(args, stdout, stderr)
+    if args.command == "sample":
+        return _sample(args, stdout, stderr)
+    if args.command == "list":
+        return _list(args, stdout)
+    return _export(args, stdout)
+
+
+def _show_notes(stderr: TextIO) -> Callable[..., None]:
+    """A ``warnings.showwarning`` that prints exactrl's own warnings (e.g. a deprecated gym id
+    built from its successor) as one ``exactrl: note:`` line, and passes the others on."""
+    show = warnings.showwarning
+
+    def showwarning(message, category, filename, lineno, file=None, line=None) -> None:
+        if category.__module__.partition(".")[0] == "exactrl":
+            stderr.write(f"exactrl: note: {message}\n")
+        else:
+            show(message, category, filename, lineno, file, line)
+
+    return showwarning
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 solver failed, 2 bad input)."""
     stdout, stderr = sys.stdout, sys.stderr
     try:
         args = _build_parser().parse_args(argv)
-        if args.command == "solve":
-            return _solve(args, stdout, stderr)
-        if args.command == "sample":
-            return _sample(args, stdout, stderr)
-        if args.command == "list":
-            return _list(args, stdout)
-        return _export(args, stdout)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_notes(stderr)
+            return _run(args, stdout, stderr)
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
     except InvalidInputError as error:

@@ -1055,11 +1055,12 @@ def finite_horizon_evaluation(
 
     Examples
     --------
-    One state paying 1 per step, γ = 1, three stages: :math:`V^\pi_t = 3 - t`.
+    One state paying 1 per step, γ = 1, three stages, terminal value 0.5:
+    :math:`V^\pi_t = 3 - t + 0.5`.
 
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=1.0)
-    >>> finite_horizon_evaluation(mdp, np.ones((3, 1, 1)))[:, 0].tolist()
-    [3.0, 2.0, 1.0, 0.0]
+    >>> finite_horizon_evaluation(mdp, np.ones((3, 1, 1)), terminal=[0.5])[:, 0].tolist()
+    [3.5, 2.5, 1.5, 0.5]
     """
     S, A = mdp.num_states, mdp.num_actions
     policy_t = np.array(policy_t, dtype=np.float64)
@@ -1143,8 +1144,8 @@ def backward_induction(
 
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
     >>> solution = backward_induction(mdp, 3)
-    >>> solution.V.tolist(), solution.extras["V_t"][:, 0].tolist()
-    ([1.75], [1.75, 1.5, 1.0, 0.0])
+    >>> solution.V.tolist(), solution.extras["V_t"][:-1, 0].tolist()  # V_T = 0 left out
+    ([1.75], [1.75, 1.5, 1.0])
     >>> backward_induction(mdp, 3, terminal=[8.0]).objective
     2.75
     """

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import warnings
 from typing import ClassVar
 
 import gymnasium
@@ -11,8 +13,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from exactrl import InvalidInputError, TabularMDP
+from exactrl import InvalidInputError, TabularMDP, cli
 from exactrl.envs import MDPEnv, from_gym, load_maze, make, terminal_state
+from exactrl.envs.gym_adapter import SUCCESSORS, SuccessorNote
 from exactrl.envs.lineworld import lineworld
 from exactrl.envs.nchain import nchain
 
@@ -105,12 +108,54 @@ def test_from_gym_accepts_an_env_and_falls_back_to_reset() -> None:
     assert mdp.name == "TwoStates"
 
 
-def test_deprecated_taxi_v3_is_built_from_taxi_v4() -> None:
-    """DESIGN.md's gym:Taxi-v3: gymnasium >= 1.3 refuses it; v4 has the same default dynamics."""
-    v3, v4 = make("gym:Taxi-v3"), make("gym:Taxi-v4")
-    assert v3.num_states == 501
-    assert (v3.P != v4.P).nnz == 0
-    np.testing.assert_array_equal(v3.r, v4.r)
+@pytest.mark.parametrize("old", list(SUCCESSORS))
+def test_deprecated_ids_are_built_from_their_successor_with_a_note(old: str) -> None:
+    """gym:CliffWalking-v0, Taxi-v3, FrozenLake(8x8)-v0: gymnasium refuses them; each is the MDP of
+    its successor (the same table), and a SuccessorNote says so."""
+    new = SUCCESSORS[old].id
+    with warnings.catch_warnings(), pytest.raises(gymnasium.error.DeprecatedEnv):
+        warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's "out of date"
+        gymnasium.make(old)  # the table holds only ids this gymnasium retired
+    with pytest.warns(SuccessorNote, match=rf"gym:{old} is deprecated .*; built {new}, which has"):
+        mdp = make(f"gym:{old}")
+    expected = make(f"gym:{new}")
+    assert mdp.name == f"gym:{old}" and mdp.num_states == expected.num_states
+    assert (mdp.P != expected.P).nnz == 0 and (mdp.R != expected.R).nnz == 0
+    np.testing.assert_array_equal(mdp.r, expected.r)
+    np.testing.assert_array_equal(mdp.nu0, expected.nu0)
+
+
+def test_deprecated_ids_keep_only_the_kwargs_that_mean_the_same() -> None:
+    with pytest.warns(SuccessorNote, match=r"gym:FrozenLake-v0 is deprecated"):
+        v0 = from_gym("FrozenLake-v0", is_slippery=False)
+    assert (v0.P != from_gym("FrozenLake-v1", is_slippery=False).P).nnz == 0
+    # CliffWalking-v0 had no is_slippery, Taxi-v3's is_rainy is not v4's: gymnasium's refusal.
+    for old, option in (("CliffWalking-v0", "is_slippery"), ("Taxi-v3", "is_rainy")):
+        with pytest.raises(InvalidInputError, match=rf"gym:{old}: .*deprecated"):
+            from_gym(old, **{option: True})
+    # Taxi-v2 -> v3 corrected the map: no successor with the same dynamics.
+    with pytest.raises(InvalidInputError, match=r"gym:Taxi-v2: .*deprecated.*Taxi-v4"):
+        from_gym("Taxi-v2")
+
+
+def test_cli_prints_the_successor_note_on_stderr(capsys) -> None:
+    """exactrl solve on gym:CliffWalking-v0: one 'exactrl: note:' line, the answer of v1."""
+    answers = {}
+    for env_id in ("CliffWalking-v0", "CliffWalking-v1"):
+        status = cli.main(["solve", "pi", f"gym:{env_id}", "--json"])
+        captured = capsys.readouterr()
+        assert status == 0, captured.err
+        answers[env_id] = json.loads(captured.out)
+        if env_id.endswith("v0"):
+            assert captured.err == (
+                "exactrl: note: gym:CliffWalking-v0 is deprecated in gymnasium "
+                f"{gymnasium.__version__}; built CliffWalking-v1, which has the same dynamics: "
+                f"{SUCCESSORS['CliffWalking-v0'].reason}\n"
+            )
+        else:
+            assert captured.err == ""
+    assert answers["CliffWalking-v0"]["V"] == answers["CliffWalking-v1"]["V"]
+    assert answers["CliffWalking-v0"]["policy"] == answers["CliffWalking-v1"]["policy"]
 
 
 def test_make_gym_spec() -> None:

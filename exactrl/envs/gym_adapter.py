@@ -24,14 +24,19 @@ exists iff the last state is absorbing with zero reward (:func:`exactrl.envs.ter
 This module imports gymnasium; :mod:`exactrl.envs` loads it only when one of its names is used, so
 ``import exactrl`` does not import gymnasium.
 
-Note: ``Taxi-v3`` (the id DESIGN.md and older papers use) is deprecated in gymnasium >= 1.3, whose
-``gymnasium.make`` refuses it. ``gym:Taxi-v3`` is then built from ``Taxi-v4``: v4 only fixed the
-optional ``is_rainy`` and ``fickle_passenger`` modes, so its default dynamics are those of v3
-(:data:`SUCCESSORS`).
+Deprecated ids: ``gymnasium.make`` refuses an id whose version it has retired (``Taxi-v3``, the id
+DESIGN.md and older papers use, since gymnasium 1.3; ``CliffWalking-v0``, renamed in 2025; the
+``FrozenLake*-v0`` of gym < 0.19). Where the successor has the same dynamics, ``gym:OLD`` builds
+the successor and says so in a :class:`SuccessorNote` warning (the command line prints it as one
+``exactrl: note:`` line on stderr); :data:`SUCCESSORS` lists them, each with the reason. Keyword
+arguments are passed on only where they mean the same in both versions (otherwise the refusal
+stands). Deprecated ids whose successor changed the dynamics (``Taxi-v2``: v3 corrected the map)
+are refused with gymnasium's message.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from typing import Any
 
@@ -44,23 +49,64 @@ from exactrl.envs._base import DEFAULT_GAMMA, check_gamma, check_int, terminal_s
 from exactrl.errors import InvalidInputError
 from exactrl.mdp import TabularMDP
 
-__all__ = ["SUCCESSORS", "MDPEnv", "from_gym"]
+__all__ = ["SUCCESSORS", "MDPEnv", "Successor", "SuccessorNote", "from_gym"]
 
-#: Deprecated ids whose default dynamics are unchanged in their successor.
-SUCCESSORS = {"Taxi-v3": "Taxi-v4"}
+
+@dataclasses.dataclass(frozen=True)
+class Successor:
+    """The id that replaces a deprecated one, why its dynamics are the same, and which keyword
+    arguments keep their meaning (the others make ``gym:OLD`` an error, as gymnasium has it)."""
+
+    id: str
+    reason: str
+    same_kwargs: frozenset[str] = frozenset()
+
+
+_FROZEN_LAKE_V1 = (
+    "v1 (gym 0.19) only lowered the registry's unattainable reward_threshold (gym PRs #2205, "
+    "#2315); the transition table is v0's"
+)
+
+#: Deprecated ids whose dynamics are unchanged in their successor (checked against the Version
+#: History of each gymnasium env and the changes that bumped the version).
+SUCCESSORS: dict[str, Successor] = {
+    "Taxi-v3": Successor(
+        "Taxi-v4",
+        "v4 (gymnasium 1.3) only fixed the optional is_rainy and fickle_passenger modes; the "
+        "default dynamics are v3's",
+    ),
+    "CliffWalking-v0": Successor(
+        "CliffWalking-v1",
+        "v1 only added the optional is_slippery mode (gymnasium PRs #1087, #1334); the default "
+        "dynamics are v0's",
+    ),
+    "FrozenLake-v0": Successor(
+        "FrozenLake-v1", _FROZEN_LAKE_V1, frozenset({"desc", "map_name", "is_slippery"})
+    ),
+    "FrozenLake8x8-v0": Successor(
+        "FrozenLake8x8-v1", _FROZEN_LAKE_V1, frozenset({"desc", "map_name", "is_slippery"})
+    ),
+}
+
+
+class SuccessorNote(UserWarning):
+    """``gym:OLD`` was built from its successor id (:data:`SUCCESSORS`), with the same dynamics."""
 
 
 def _make(env_id: str, kwargs: dict[str, Any]) -> gymnasium.Env:
     # Hold gymnasium's warnings back until make succeeds: on failure the error says it all.
+    successor = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             try:
                 env = gymnasium.make(env_id, **kwargs)
             except gymnasium.error.DeprecatedEnv:
-                if env_id not in SUCCESSORS or kwargs:
+                successor = SUCCESSORS.get(env_id)
+                if successor is None or not kwargs.keys() <= successor.same_kwargs:
                     raise
-                env = gymnasium.make(SUCCESSORS[env_id])
+                del caught[:]  # gymnasium's "out of date" warning: the note below replaces it
+                env = gymnasium.make(successor.id, **kwargs)
         except gymnasium.error.Error as error:
             raise InvalidInputError(
                 f"gym:{env_id}: gymnasium cannot make it: {str(error).rstrip('.')}. Environments "
@@ -73,6 +119,13 @@ def _make(env_id: str, kwargs: dict[str, Any]) -> gymnasium.Env:
             ) from None
     for warning in caught:
         warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    if successor is not None:
+        warnings.warn(
+            f"gym:{env_id} is deprecated in gymnasium {gymnasium.__version__}; built "
+            f"{successor.id}, which has the same dynamics: {successor.reason}",
+            SuccessorNote,
+            stacklevel=3,
+        )
     return env
 
 
@@ -100,6 +153,12 @@ def from_gym(
     InvalidInputError
         Unknown id, an env without a transition table, or dynamics ``P`` does not describe
         (Taxi's ``fickle_passenger``).
+
+    Warns
+    -----
+    SuccessorNote
+        When a deprecated id was built from its successor with the same dynamics
+        (:data:`SUCCESSORS`, e.g. ``CliffWalking-v0`` from ``CliffWalking-v1``).
 
     Examples
     --------
