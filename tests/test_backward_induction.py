@@ -121,6 +121,24 @@ def test_quantecon_inventory_example_with_an_action_mask() -> None:
     np.testing.assert_array_equal(solution.extras["policy_t"].argmax(axis=2), INVENTORY_ACTIONS_T)
 
 
+@pytest.mark.parametrize(
+    ("env_id", "old_threshold"), [("FrozenLake-v1", 0.78), ("FrozenLake8x8-v1", 0.99)]
+)
+def test_frozen_lake_within_its_time_limit(env_id: str, old_threshold: float) -> None:
+    """Known answer: the best success probability of FrozenLake within its time limit (T =
+    max_episode_steps, gamma = 1) is about 0.74 on 4x4 (gym PR #2205, which computed it by
+    backward induction); it lies above the registry's reward_threshold, lowered there to be
+    attainable, and below the old one it replaced."""
+    gymnasium = pytest.importorskip("gymnasium")
+    from exactrl.envs import make
+
+    spec = gymnasium.spec(env_id)
+    solution = dp.backward_induction(make(f"gym:{env_id}", gamma=1.0), spec.max_episode_steps)
+    assert spec.reward_threshold < solution.objective < old_threshold
+    if env_id == "FrozenLake-v1":
+        assert round(solution.objective, 2) == 0.74
+
+
 # ---------------------------------------------------------------------------------------------
 # second routes: value iteration from the terminal value, the infinite-horizon limit, closed forms
 # ---------------------------------------------------------------------------------------------
