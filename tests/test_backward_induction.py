@@ -109,16 +109,25 @@ def test_quantecon_policy_evaluated_by_its_own_recursion() -> None:
     "actions" not in {f.name for f in dataclasses.fields(TabularMDP)},
     reason="the action mask of issue 8 (TabularMDP(..., actions=mask)) is not merged yet",
 )
-def test_quantecon_inventory_example_with_an_action_mask() -> None:
-    """The same example stated as QuantEcon does, with infeasible pairs masked out."""
+def test_quantecon_inventory_example_with_infeasible_actions() -> None:
+    """The same example stated as QuantEcon does: infeasible pairs by an action mask, or by a
+    -inf reward; their Q_t is -inf and the answer is QuantEcon's."""
     mask = np.zeros((4, 4), dtype=bool)
     for s, a in INVENTORY_PAIRS:
         mask[s, a] = True
     mdp = inventory_mdp()
-    masked = TabularMDP(P=mdp.P, r=np.where(mask, mdp.r, 0.0), gamma=1.0, actions=mask)
-    solution = dp.backward_induction(masked, INVENTORY_T)
-    np.testing.assert_allclose(solution.extras["V_t"], INVENTORY_V_T, rtol=ROUNDOFF_RTOL, atol=0)
-    np.testing.assert_array_equal(solution.extras["policy_t"].argmax(axis=2), INVENTORY_ACTIONS_T)
+    for infeasible in (
+        TabularMDP(P=mdp.P, r=np.where(mask, mdp.r, 0.0), gamma=1.0, actions=mask),
+        TabularMDP(P=mdp.P, r=np.where(mask, mdp.r, -np.inf), gamma=1.0),
+    ):
+        solution = dp.backward_induction(infeasible, INVENTORY_T)
+        V_t = solution.extras["V_t"]
+        np.testing.assert_allclose(V_t, INVENTORY_V_T, rtol=ROUNDOFF_RTOL, atol=0)
+        np.testing.assert_array_equal(
+            solution.extras["policy_t"].argmax(axis=2), INVENTORY_ACTIONS_T
+        )
+        assert np.all(solution.extras["Q_t"][:, ~mask] == -np.inf)
+        assert solution.certificate["policy_residual"] <= ROUNDOFF_RTOL * 16
 
 
 @pytest.mark.parametrize(
