@@ -16,6 +16,16 @@ index; policies are ``(S, A)`` row-stochastic arrays; occupancy measures are nor
 :math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t 1\{s_t=s, a_t=a\}]`. γ = 1 is a valid MDP;
 only solvers with an average-reward form accept it (:data:`AVERAGE_REWARD_ALGORITHMS`).
 
+**Infeasible actions.** Not every action need be available in every state. A pair (s, a) is
+infeasible when the reward given for it is ``-inf`` (QuantEcon's convention) or when the boolean
+mask ``actions[s, a]`` is False; :attr:`TabularMDP.actions` holds the combined mask. An infeasible
+pair stores ``r = -inf`` (so ``Q = r + γ P V`` is ``-inf`` there and no maximum picks it), keeps
+its row of P if that row is a distribution and otherwise becomes a self-loop (an all-zero row is
+accepted for it), and no policy may put mass on it (:func:`check_policy_support`).
+Sums weighted by a policy or an occupancy use :attr:`TabularMDP.finite_r` (0 on those pairs), and
+:meth:`TabularMDP.uniform_policy` is uniform over the feasible actions. A state without a feasible
+action is an error naming the state.
+
 The container is validated once, in ``__post_init__``; its arrays are read-only afterwards.
 """
 
@@ -32,6 +42,7 @@ __all__ = [
     "AVERAGE_REWARD_ALGORITHMS",
     "PROBABILITY_ATOL",
     "TabularMDP",
+    "check_policy_support",
     "require_discounted",
 ]
 
@@ -111,6 +122,10 @@ class TabularMDP:
         too, the two must agree.
     name : str
         A label used in printed output.
+    actions : array_like of bool, shape (S, A), optional
+        Which actions are available in each state (module docstring, "Infeasible actions"); all of
+        them if omitted. Combined with the pairs whose ``r`` is ``-inf``. Rows of P for
+        infeasible pairs may be all zero.
 
     Raises
     ------
@@ -131,6 +146,14 @@ class TabularMDP:
     Traceback (most recent call last):
     ...
     exactrl.errors.InvalidMDPError: gamma must lie in [0, 1]; got gamma = 1.5
+
+    Action 1 unavailable in state 1, by a ``-inf`` reward: its Q is ``-inf``.
+
+    >>> masked = TabularMDP(P=P, r=[[0.0, 1.0], [0.0, -np.inf]], gamma=0.9)
+    >>> masked.actions.tolist(), masked.backup(np.zeros(2)).tolist()
+    ([[True, True], [True, False]], [[0.0, 1.0], [0.0, -inf]])
+    >>> masked.uniform_policy().tolist(), masked.finite_r.tolist()
+    ([[0.5, 0.5], [1.0, 0.0]], [[0.0, 1.0], [0.0, 0.0]])
     """
 
     P: sp.csr_matrix
@@ -139,6 +162,7 @@ class TabularMDP:
     nu0: np.ndarray | None = None
     R: sp.csr_matrix | None = None
     name: str = "mdp"
+    actions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         P = _as_csr("P", self.P, None)
@@ -151,7 +175,7 @@ class TabularMDP:
                 f"which is not a positive multiple of {S}"
             )
         A = SA // S
-        self._check_probabilities(P, A)
+        actions = self._given_actions(S, A)
 
         R = None
         if self.R is not None:
@@ -177,17 +201,33 @@ class TabularMDP:
                 raise InvalidMDPError(
                     f"r must have shape (S, A) = ({S}, {A}) to match P; got {r.shape}"
                 )
-            if not np.all(np.isfinite(r)):
-                s, a = np.argwhere(~np.isfinite(r))[0]
+            bad = np.argwhere(~(np.isfinite(r) | (r == -np.inf)))
+            if bad.size:
+                s, a = bad[0]
                 raise InvalidMDPError(
-                    f"r must be finite: violated for (s, a) = ({s}, {a}), value = {r[s, a]}"
+                    f"r must be finite, or -inf for an infeasible action: violated for "
+                    f"(s, a) = ({s}, {a}), value = {r[s, a]}"
                 )
-            if R is not None and not np.allclose(r, r_from_R, rtol=1e-9, atol=1e-9):
-                s, a = np.unravel_index(np.argmax(np.abs(r - r_from_R)), r.shape)
+            actions = actions & (r > -np.inf)
+            if R is not None and not np.allclose(
+                r[actions], r_from_R[actions], rtol=1e-9, atol=1e-9
+            ):
+                gap = np.where(actions, np.abs(r - r_from_R), 0.0)
+                s, a = np.unravel_index(np.argmax(gap), r.shape)
                 raise InvalidMDPError(
                     "r must equal sum_s' P R when both are given: violated for "
                     f"(s, a) = ({s}, {a}), r = {r[s, a]}, sum_s' P R = {r_from_R[s, a]}"
                 )
+        empty = np.flatnonzero(~actions.any(axis=1))
+        if empty.size:
+            raise InvalidMDPError(
+                f"every state needs at least one feasible action: state {int(empty[0])} has none "
+                f"({empty.size} such states); give it an action (e.g. a zero-reward self-loop)"
+            )
+        if not actions.all():
+            r = np.where(actions, r, -np.inf)
+            P = self._self_loops_where_empty(P, actions)
+        self._check_probabilities(P, A)
 
         gamma = self.gamma
         if isinstance(gamma, bool) or not isinstance(gamma, int | float | np.floating | np.integer):
@@ -223,6 +263,38 @@ class TabularMDP:
         object.__setattr__(self, "r", _readonly(r))
         object.__setattr__(self, "gamma", gamma)
         object.__setattr__(self, "nu0", _readonly(nu0))
+        object.__setattr__(self, "actions", _readonly(actions))
+        object.__setattr__(self, "finite_r", _readonly(np.where(actions, r, 0.0)))
+
+    def _given_actions(self, S: int, A: int) -> np.ndarray:
+        """The ``actions`` argument as an (S, A) bool array (all True when omitted)."""
+        if self.actions is None:
+            return np.ones((S, A), dtype=bool)
+        given = np.asarray(self.actions)
+        if given.shape != (S, A):
+            raise InvalidMDPError(
+                f"actions must be a boolean mask of shape (S, A) = ({S}, {A}); got {given.shape}"
+            )
+        if given.dtype != bool:
+            if not (np.issubdtype(given.dtype, np.integer) and np.isin(given, (0, 1)).all()):
+                raise InvalidMDPError(
+                    f"actions must be a boolean mask (True = available); got dtype {given.dtype}"
+                )
+            given = given.astype(bool)
+        return given.copy()
+
+    @staticmethod
+    def _self_loops_where_empty(P: sp.csr_matrix, actions: np.ndarray) -> sp.csr_matrix:
+        """An infeasible pair whose row of P is all zero becomes a self-loop (P stays a kernel)."""
+        A = actions.shape[1]
+        empty = np.asarray(abs(P).sum(axis=1)).ravel() == 0.0
+        rows = np.flatnonzero(~actions.ravel() & empty)
+        if rows.size == 0:
+            return P
+        loops = sp.csr_matrix((np.ones(rows.size), (rows, rows // A)), shape=P.shape)
+        P = (P + loops).tocsr()
+        P.sort_indices()
+        return P
 
     @staticmethod
     def _check_probabilities(P: sp.csr_matrix, A: int) -> None:
@@ -244,6 +316,15 @@ class TabularMDP:
                 f"P[s, a, :] must sum to 1 (within {PROBABILITY_ATOL:g}): violated for "
                 f"(s, a) = {divmod(row, A)}, sum = {float(sums[row])!r}"
             )
+
+    @property
+    def has_infeasible(self) -> bool:
+        """Whether some action is unavailable in some state."""
+        return not bool(self.actions.all())
+
+    def uniform_policy(self) -> np.ndarray:
+        """The uniform policy over each state's feasible actions, ``(S, A)``."""
+        return self.actions / self.actions.sum(axis=1, keepdims=True)
 
     @property
     def num_states(self) -> int:
@@ -268,13 +349,31 @@ class TabularMDP:
         """A copy with some fields changed (e.g. ``mdp.replace(gamma=0.9)``), validated again."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         fields.update(changes)
+        if "r" in changes and "actions" not in changes:
+            fields["actions"] = None  # the new r's -inf entries say which pairs are infeasible
         if fields["R"] is not None and "r" not in changes and ({"P", "R"} & changes.keys()):
             fields["r"] = None  # r follows from the new P and R
         return TabularMDP(**fields)
 
     def describe(self) -> str:
         """One line: name, sizes, number of transitions, gamma."""
+        infeasible = int(self.actions.size - self.actions.sum())
+        note = f", {infeasible} infeasible pairs" if infeasible else ""
         return (
             f"{self.name}: S = {self.num_states}, A = {self.num_actions}, "
-            f"nnz(P) = {self.P.nnz}, gamma = {self.gamma:g}"
+            f"nnz(P) = {self.P.nnz}, gamma = {self.gamma:g}{note}"
+        )
+
+
+def check_policy_support(mdp: TabularMDP, policy: np.ndarray, name: str = "policy") -> None:
+    """Raise :class:`InvalidMDPError` if ``policy`` puts mass on an infeasible (s, a)."""
+    if not mdp.has_infeasible:
+        return
+    bad = np.argwhere((np.asarray(policy) > 0.0) & ~mdp.actions)
+    if bad.size:
+        s, a = bad[0]
+        raise InvalidMDPError(
+            f"{name} must put no mass on infeasible actions: violated for (s, a) = ({s}, {a}), "
+            f"{name}[s, a] = {policy[s, a]:g} ({bad.shape[0]} such pairs); action {a} is not "
+            f"available in state {s}"
         )
