@@ -151,3 +151,72 @@ def test_strategy_draws_valid_mdps(mdp):
     """Property: every drawn MDP validates and its rows sum to one (oracle: the dense kernel)."""
     np.testing.assert_allclose(mdp.dense_P().sum(axis=2), 1.0, atol=PROBABILITY_ATOL)
     assert mdp.r.shape == (mdp.num_states, mdp.num_actions)
+
+
+# ------------------------------------------------------------------------- infeasible actions
+
+
+def test_minus_inf_reward_and_mask_mark_the_same_infeasible_pairs():
+    P = chain()
+    by_reward = TabularMDP(P=P, r=[[0, 1], [-np.inf, 2], [3, 0]], gamma=0.9)
+    mask = np.array([[True, True], [False, True], [True, True]])
+    by_mask = TabularMDP(P=P, r=[[0, 1], [7, 2], [3, 0]], gamma=0.9, actions=mask)
+    for mdp in (by_reward, by_mask):
+        np.testing.assert_array_equal(mdp.actions, mask)
+        assert mdp.has_infeasible and mdp.r[1, 0] == -np.inf
+        np.testing.assert_array_equal(mdp.finite_r, [[0, 1], [0, 2], [3, 0]])
+        np.testing.assert_array_equal(mdp.uniform_policy(), [[0.5, 0.5], [0, 1], [0.5, 0.5]])
+        Q = mdp.backup(np.ones(3))
+        assert Q[1, 0] == -np.inf and np.isfinite(np.delete(Q.ravel(), 2)).all()
+        with pytest.raises(ValueError, match="read-only"):
+            mdp.actions[0, 0] = False
+    # Both ways at once: the union of the infeasible pairs.
+    both = TabularMDP(P=P, r=[[0, -np.inf], [1, 2], [3, 0]], gamma=0.9, actions=mask)
+    assert both.actions.sum() == 4 and not both.actions[0, 1] and not both.actions[1, 0]
+
+
+def test_unmasked_mdp_has_every_action():
+    mdp = TabularMDP(P=chain(), r=np.zeros((3, 2)), gamma=0.9)
+    assert mdp.actions.all() and not mdp.has_infeasible
+    np.testing.assert_array_equal(mdp.finite_r, mdp.r)
+    np.testing.assert_array_equal(mdp.uniform_policy(), np.full((3, 2), 0.5))
+
+
+def test_empty_row_of_an_infeasible_pair_becomes_a_self_loop():
+    P = chain()
+    P[1, 0, :] = 0.0  # action 0 unavailable in state 1: no kernel needed
+    mdp = TabularMDP(P=P, r=[[0, 1], [-np.inf, 2], [3, 0]], gamma=0.9)
+    np.testing.assert_array_equal(mdp.dense_P()[1, 0], [0.0, 1.0, 0.0])
+    with pytest.raises(InvalidMDPError, match=r"sum to 1.*\(s, a\) = \(1, 0\), sum = 0.0"):
+        TabularMDP(P=P, r=[[0, 1], [5, 2], [3, 0]], gamma=0.9)  # a feasible pair needs a row
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"r": [[0, 1], [-np.inf, -np.inf], [0, 0]]}, r"state 1 has none \(1 such states\)"),
+        ({"actions": [[1, 1], [0, 0], [1, 1]]}, r"state 1 has none"),
+        ({"actions": np.ones((3, 3), bool)}, r"actions must be a boolean mask of shape \(S, A\)"),
+        ({"actions": [[1, 2], [1, 1], [1, 1]]}, r"actions must be a boolean mask.*int"),
+        ({"r": [[0, np.inf], [0, 0], [0, 0]]}, r"finite, or -inf.*\(0, 1\).*inf"),
+    ],
+)
+def test_infeasible_action_rules(kwargs, match):
+    args = {"P": chain(), "r": np.zeros((3, 2)), "gamma": 0.9, **kwargs}
+    with pytest.raises(InvalidMDPError, match=match):
+        TabularMDP(**args)
+
+
+def test_replace_keeps_the_mask_unless_r_changes():
+    mdp = TabularMDP(P=chain(), r=[[0, 1], [-np.inf, 2], [3, 0]], gamma=0.9)
+    assert not mdp.replace(gamma=0.5).actions[1, 0]
+    assert mdp.replace(r=np.zeros((3, 2))).actions.all()  # the new r says every pair is feasible
+
+
+def test_policy_support_check_names_the_pair():
+    from exactrl.mdp import check_policy_support
+
+    mdp = TabularMDP(P=chain(), r=[[0, 1], [-np.inf, 2], [3, 0]], gamma=0.9)
+    check_policy_support(mdp, mdp.uniform_policy())
+    with pytest.raises(InvalidMDPError, match=r"\(s, a\) = \(1, 0\).*not available in state 1"):
+        check_policy_support(mdp, np.full((3, 2), 0.5))
