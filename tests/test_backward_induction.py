@@ -3,7 +3,6 @@ iteration, the infinite-horizon limit and closed forms; ``exactrl solve bi`` and
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 
@@ -56,10 +55,10 @@ INVENTORY_V_T = np.array(
 )
 INVENTORY_ACTIONS_T = np.array([[3, 0, 0, 0], [2, 0, 0, 0], [0, 0, 0, 0]])
 
-#: Reward of an infeasible order (s + a > 3) until the action mask of issue 8 is available here:
-#: every feasible total over T = 3 stages lies in [3 * -5, 3 * 6] = [-15, 18], so a pair paying
-#: -1000 now (and at most 18 later) is never a maximizer and the answer is that of the feasible
-#: problem exactly.
+#: Reward of an infeasible order (s + a > 3) in the finite-reward form of the example (the masked
+#: and -inf forms are tested below): every feasible total over T = 3 stages lies in
+#: [3 * -5, 3 * 6] = [-15, 18], so a pair paying -1000 now (and at most 18 later) is never a
+#: maximizer and the answer is that of the feasible problem exactly.
 INFEASIBLE_REWARD = -1000.0
 
 
@@ -105,10 +104,6 @@ def test_quantecon_policy_evaluated_by_its_own_recursion() -> None:
     assert V_never[0, 0] == 0.0 < INVENTORY_V_T[0, 0]
 
 
-@pytest.mark.skipif(
-    "actions" not in {f.name for f in dataclasses.fields(TabularMDP)},
-    reason="the action mask of issue 8 (TabularMDP(..., actions=mask)) is not merged yet",
-)
 def test_quantecon_inventory_example_with_infeasible_actions() -> None:
     """The same example stated as QuantEcon does: infeasible pairs by an action mask, or by a
     -inf reward; their Q_t is -inf and the answer is QuantEcon's."""
