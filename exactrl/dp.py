@@ -1072,8 +1072,7 @@ def finite_horizon_evaluation(
     V_t = np.empty((horizon + 1, S))
     V_t[horizon] = _terminal_values(mdp, terminal)
     for t in range(horizon - 1, -1, -1):
-        check_stochastic_rows(policy_t[t], f"policy_t[{t}]")
-        P_pi, r_pi = _policy_kernel(mdp, policy_t[t])
+        P_pi, r_pi = _policy_kernel(mdp, _check_policy(mdp, policy_t[t], f"policy_t[{t}]"))
         V_t[t] = r_pi + mdp.gamma * (P_pi @ V_t[t + 1])
     return V_t
 
