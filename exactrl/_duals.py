@@ -114,8 +114,8 @@ def logsumexp(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
 def row_logsumexp(x: np.ndarray) -> np.ndarray:
     """:func:`logsumexp` of each row of an ``(S, A)`` array, shape ``(S,)``.
 
-    >>> row_logsumexp(safe_log(np.array([[0.25, 0.75], [1.0, 0.0]]))).round(12)
-    array([0., 0.])
+    >>> row_logsumexp(safe_log(np.array([[0.25, 0.25], [0.5, 0.0]]))).round(8)  # log 0.5 twice
+    array([-0.69314718, -0.69314718])
     """
     return logsumexp(x, axis=1)
 
@@ -126,8 +126,8 @@ def softmax_weights(z: np.ndarray) -> tuple[np.ndarray, float]:
     ``z`` is typically ``log p0 + eta * Delta``; ``-inf`` entries get weight 0.
 
     >>> p, lse = softmax_weights(np.array([0.0, -np.inf, np.log(3.0)]))
-    >>> p.round(12).tolist(), round(lse, 10)
-    ([0.25, 0.0, 0.75], 1.3862943611)
+    >>> p[[0, 2]].round(12).tolist(), bool(p[1] == 0.0), round(lse, 10)
+    ([0.25, 0.75], True, 1.3862943611)
     """
     lse = logsumexp(z)
     if not np.isfinite(lse):
@@ -190,8 +190,8 @@ def kl_divergence(p: np.ndarray, log_p: np.ndarray, log_q: np.ndarray) -> float:
     Returns ``inf`` when ``p`` has mass where ``q`` has none.
 
     >>> p = np.array([0.5, 0.5, 0.0])
-    >>> kl_divergence(p, safe_log(p), np.log([0.25, 0.25, 0.5]))
-    0.6931471805599453
+    >>> round(kl_divergence(p, safe_log(p), np.log([0.25, 0.25, 0.5])), 12)  # log 2
+    0.69314718056
     """
     mask = p > 0.0
     if np.any(np.isneginf(log_q[mask])):
@@ -315,8 +315,9 @@ def gauge_direction(features: sp.csr_matrix | np.ndarray | None, n: int) -> np.n
 
     >>> gauge_direction(None, 3)
     array([1., 1., 1.])
-    >>> gauge_direction(np.array([[1.0, 0.0], [1.0, 1.0]]), 2).round(12)
-    array([1., 0.])
+    >>> w = gauge_direction(np.array([[1.0, 0.0], [1.0, 1.0]]), 2)  # w = (1, 0) up to roundoff
+    >>> bool(np.abs(w - [1.0, 0.0]).max() < 1e-12)
+    True
     >>> gauge_direction(np.array([[1.0], [2.0]]), 2) is None
     True
     """

@@ -671,7 +671,7 @@ def cql_hessian_condition(q: Any, pi_b: Any, alpha: float) -> np.ndarray:
 
     Examples
     --------
-    >>> float(cql_hessian_condition([0.0, 0.0], [0.5, 0.5], 1.0))
+    >>> round(float(cql_hessian_condition([0.0, 0.0], [0.5, 0.5], 1.0)), 12)
     2.0
     """
     pi, one = _as_rows("pi_b", pi_b)
@@ -1415,7 +1415,7 @@ def cql_q_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_q_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.tolist()
+    >>> bound.holds, bound.gap.round(12).tolist()
     (True, [[4.0, 2.0]])
     """
     pi_b, mask, policy, alpha, true_mdp, atol, mu = _lower_bound_inputs(
@@ -1455,7 +1455,7 @@ def cql_v_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_v_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.tolist()
+    >>> bound.holds, bound.gap.round(12).tolist()
     (True, [2.0])
     """
     pi_b, mask, policy, alpha, true_mdp, atol, _ = _lower_bound_inputs(

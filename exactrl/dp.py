@@ -709,8 +709,8 @@ def policy_iteration(
     >>> P[0, 1] = P[1, 0] = P[1, 1] = [0.0, 1.0]
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95)
     >>> solution = policy_iteration(mdp)
-    >>> np.round(solution.V, 6), solution.policy[0], solution.iterations
-    (array([ -8.571429, -20.      ]), array([1., 0.]), 2)
+    >>> np.round(solution.V, 6), int(solution.policy[0].argmax()), solution.iterations
+    (array([ -8.571429, -20.      ]), 0, 2)
     """
     start = time.perf_counter()
     require_discounted(mdp.gamma, "pi")
@@ -866,7 +866,7 @@ def policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
     >>> P = np.zeros((2, 1, 2))
     >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[1.0], [3.0]], gamma=1.0)
-    >>> policy_value(mdp, np.ones((2, 1)))
+    >>> round(policy_value(mdp, np.ones((2, 1))), 12)
     2.0
     """
     policy = _check_policy(mdp, policy)

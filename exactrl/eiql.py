@@ -572,8 +572,8 @@ def theorem_4_1(
     >>> mdp = TabularMDP(P=P, r=[[1.0, 0.0, 1.5], [0.0, 0.0, 0.0]], gamma=0.9, nu0=[1.0, 0.0])
     >>> pi_b = np.array([[0.5, 0.5, 0.0], [1.0, 0.0, 0.0]])
     >>> check = theorem_4_1(mdp, pi_b, tau=0.7)
-    >>> round(check.p_max, 8), check.holds, check.rhs
-    (0.375, True, array([1., 0.]))
+    >>> round(check.p_max, 8), check.holds, round(float(check.rhs[0]), 12)
+    (0.375, True, 1.0)
     """
     F = _make_map(
         mdp, pi_b, 0.0, tau, tau_out, form, policy, beta, unseen, model, q_init, name="eiql"

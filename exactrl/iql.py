@@ -366,9 +366,9 @@ def support_optimal(mdp: TabularMDP, pi_b: np.ndarray, *, tol: float = 1e-10) ->
 
     Examples
     --------
-    >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, 1.0]], gamma=0.5)
+    >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[0.5, 1.0]], gamma=0.5)
     >>> support_optimal(mdp, np.array([[1.0, 0.0]])).V, support_optimal(mdp, np.full((1, 2), 0.5)).V
-    (array([0.]), array([2.]))
+    (array([1.]), array([2.]))
     """
     require_discounted(mdp.gamma, "support_optimal")
     pi_b = dp._check_policy(mdp, pi_b, "pi_b")

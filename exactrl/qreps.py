@@ -390,9 +390,10 @@ def logistic_bellman_error(
     :math:`G = 1 - Q/2 + Q/2 = 1` for every Q (flat: the gauge).
 
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
-    >>> logistic_bellman_error(np.array([3.0]), mdp, phi=None, log_p0=np.zeros((1, 1)),
-    ...                        log_pi0=np.zeros((1, 1)), eta=2.0, alpha=1.0)
-    (1.0, array([0.]))
+    >>> value, grad = logistic_bellman_error(np.array([3.0]), mdp, phi=None,
+    ...     log_p0=np.zeros((1, 1)), log_pi0=np.zeros((1, 1)), eta=2.0, alpha=1.0)
+    >>> round(value, 12), bool(np.abs(grad).max() < 1e-12)
+    (1.0, True)
     """
     S, A = mdp.num_states, mdp.num_actions
     log_p0 = np.asarray(log_p0, dtype=np.float64).reshape(S * A)

@@ -237,8 +237,9 @@ def reps_dual(
     :math:`g = 1 - V/2 + V/2 = 1` (flat along the gauge).
 
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
-    >>> reps_dual(np.array([4.0]), mdp, psi=None, log_p0=np.zeros((1, 1)), eta=3.0)
-    (1.0, array([0.]))
+    >>> value, grad = reps_dual(np.array([4.0]), mdp, psi=None, log_p0=np.zeros((1, 1)), eta=3.0)
+    >>> round(value, 12), bool(np.abs(grad).max() < 1e-12)
+    (1.0, True)
     """
     theta = np.asarray(theta, dtype=np.float64)
     V, _, _, p, lse = _parts(theta, mdp, psi, np.asarray(log_p0, dtype=np.float64), eta)
@@ -268,9 +269,10 @@ def reps_constrained_dual(
     Examples
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
-    >>> reps_constrained_dual(np.array([4.0, 2.0]), mdp, psi=None, log_p0=np.zeros((1, 1)),
-    ...                       epsilon=0.1)
-    (1.2, array([0. , 0.1]))
+    >>> value, grad = reps_constrained_dual(np.array([4.0, 2.0]), mdp, psi=None,
+    ...                                     log_p0=np.zeros((1, 1)), epsilon=0.1)
+    >>> round(value, 12), bool(abs(grad[0]) < 1e-12), round(float(grad[1]), 12)  # d/d eta = eps
+    (1.2, True, 0.1)
     """
     x = np.asarray(x, dtype=np.float64)
     theta, eta = x[:-1], float(x[-1])

@@ -455,8 +455,8 @@ def empirical_lbe(
     >>> batch = Transitions(s=[0], a=[0], r=[1.0], s_next=[0], done=[False])
     >>> value, grad = empirical_lbe(np.array([3.0]), batch, mdp, phi=np.eye(1),
     ...                             log_pi0=np.zeros((1, 1)), eta=1.0, alpha=1.0)
-    >>> round(value, 12), grad.round(12)
-    (1.0, array([0.]))
+    >>> round(value, 12), bool(np.abs(grad).max() < 1e-12)
+    (1.0, True)
     """
     batch = check_transitions(batch, mdp)
     phi = _phi(phi, mdp)
@@ -1153,8 +1153,8 @@ def empirical_reps_dual(
     >>> mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[1.0]], gamma=0.5)
     >>> batch = Transitions(s=[0, 0], a=[0, 0], r=[1.0, 1.0], s_next=[0, 0], done=[False] * 2)
     >>> value, grad = empirical_reps_dual(np.array([2.0]), batch, mdp, psi=np.eye(1), eta=1.0)
-    >>> round(value, 12), grad.round(12)
-    (1.0, array([0.]))
+    >>> round(value, 12), bool(np.abs(grad).max() < 1e-12)
+    (1.0, True)
     """
     batch = check_transitions(batch, mdp)
     psi = _psi(psi, mdp)

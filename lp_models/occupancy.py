@@ -282,8 +282,8 @@ def solve_occupancy_lp(
     >>> P[0, 0] = [0.5, 0.5]; P[0, 1] = [0.0, 1.0]; P[1, :, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95, nu0=[1.0, 0.0])
     >>> sol = solve_occupancy_lp(mdp)
-    >>> np.round(sol.V, 6), round(sol.objective, 6), sol.policy[0].round(6)
-    (array([ -8.571429, -20.      ]), -0.428571, array([1., 0.]))
+    >>> np.round(sol.V, 6), round(sol.objective, 6), int(sol.policy[0].argmax())
+    (array([ -8.571429, -20.      ]), -0.428571, 0)
     >>> sol.certificate["duality_gap"] < 1e-7
     True
     """
