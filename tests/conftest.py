@@ -1,7 +1,10 @@
 """Shared fixtures and the hypothesis profiles.
 
-The ``ci`` profile (loaded when ``CI`` is set, as on the CI machine) is deterministic
-(``derandomize=True``) and has no deadline, so CI never flakes on a slow machine.
+Every run is deterministic by default, with or without ``CI``: the ``ci`` profile is derandomized
+(the same examples on every machine and every run), keeps no example database (a failure found
+once is not replayed from ``.hypothesis/`` on later runs) and has no deadline (no flakes on a slow
+machine). Random exploration is opt-in: ``HYPOTHESIS_PROFILE=explore`` draws new examples on each
+run and saves failures to the local database, which then replays them.
 """
 
 from __future__ import annotations
@@ -17,14 +20,21 @@ from exactrl import TabularMDP
 settings.register_profile(
     "ci",
     derandomize=True,
-    database=None,  # CI tests exactly the derandomized examples, never replays a local database
+    database=None,  # tests exactly the derandomized examples, never replays a local database
     deadline=None,
     max_examples=60,
     suppress_health_check=[HealthCheck.too_slow],
     print_blob=True,
 )
-settings.register_profile("dev", deadline=None, max_examples=60)
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
+settings.register_profile(
+    "explore",
+    deadline=None,
+    max_examples=60,
+    suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,
+)
+settings.register_profile("dev", parent=settings.get_profile("explore"))  # the former name
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture

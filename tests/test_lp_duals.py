@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from exactrl import InvalidInputError, SolverError, TabularMDP
 from exactrl.dp import occupancy_measure
-from exactrl.qreps import qreps_step
+from exactrl.qreps import FLOW_TOL, qreps_step
 from lp_models import qreps_step_cvxpy, reps_step_cvxpy
 from tests.strategies import mdps
 from tests.test_lp import nchain
@@ -67,6 +67,34 @@ def certified_atol(conic, atol: float, gamma: float) -> float:
     return max(atol, CERTIFICATE_FACTOR * claimed / (1.0 - gamma))
 
 
+#: Clarabel's own default tolerances: where the ladder of tighter ones stalls ("optimal_inaccurate"
+#: or a numerical failure), a certified cross-check reruns the conic route at these, as the
+#: library's error advises, and compares at the accuracy that answer's certificate states.
+CLARABEL_DEFAULTS = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
+
+
+def conic_step(conic_route, mdp: TabularMDP, *, certified: bool, **kwargs):
+    """``conic_route(mdp, **kwargs)``; with ``certified``, a stall of Clarabel at the tight
+    tolerances of the ladder is rerun at :data:`CLARABEL_DEFAULTS`, and where that fails too,
+    ``None`` (the caller then checks that the L-BFGS route is certified on its own).
+
+    Clarabel stalls on about one random MDP in fifteen at 5 states, 1 action, γ = 0.368
+    (:func:`tests.test_defects_input.test_reps_cross_check_survives_a_conic_stall`); the answer it
+    reaches is then certified only to its own (looser) flow residual, which is what
+    :func:`certified_atol` compares at.
+    """
+    try:
+        return conic_route(mdp, **kwargs)
+    except SolverError as error:
+        if not certified:
+            raise
+        assert "optimal_inaccurate" in str(error) or "failed" in str(error), error
+    try:
+        return conic_route(mdp, **kwargs, **CLARABEL_DEFAULTS)
+    except SolverError:
+        return None
+
+
 def reference(mdp: TabularMDP, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(log p0, log pi0): a random full-support policy and its occupancy measure, whose support
     is every pair of every state reachable from nu0 (so both duals have a minimizer)."""
@@ -85,8 +113,11 @@ def assert_qreps_agree(mdp, log_p0, atol, *, certified=False, **kwargs):
     """The two routes agree to ``atol``; with ``certified``, to what the conic certificate
     states (:func:`certified_atol`), and Q and V weighted by the mass that pins them."""
     exact = qreps_step(mdp, log_p0=log_p0, **kwargs)
-    conic = qreps_step_cvxpy(mdp, log_p0=log_p0, **kwargs)
+    conic = conic_step(qreps_step_cvxpy, mdp, certified=certified, log_p0=log_p0, **kwargs)
     assert exact.status == "optimal"
+    if conic is None:  # Clarabel failed at every tolerance: the L-BFGS route stands alone
+        assert exact.certificate["flow_residual"] < FLOW_TOL
+        return exact, None
     if certified:
         atol = certified_atol(conic, atol, mdp.gamma)
     scale = scale_of(exact.V)
@@ -112,8 +143,11 @@ def assert_reps_agree(mdp, log_p0, atol, *, certified=False, **kwargs):
     """As :func:`assert_qreps_agree`, for REPS (V only)."""
     reps = pytest.importorskip("exactrl.reps")
     exact = reps.reps_step(mdp, log_p0=log_p0, **kwargs)
-    conic = reps_step_cvxpy(mdp, log_p0=log_p0, **kwargs)
+    conic = conic_step(reps_step_cvxpy, mdp, certified=certified, log_p0=log_p0, **kwargs)
     assert exact.status == "optimal"
+    if conic is None:  # Clarabel failed at every tolerance: the L-BFGS route stands alone
+        assert exact.certificate["flow_residual"] < FLOW_TOL
+        return exact, None
     if certified:
         atol = certified_atol(conic, atol, mdp.gamma)
     scale = scale_of(exact.V)
