@@ -21,6 +21,8 @@ import os
 import sys
 import threading
 import time
+import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, TextIO
 
@@ -773,20 +775,40 @@ def _export(args: argparse.Namespace, stdout: TextIO) -> int:
     return EXIT_OK
 
 
+def _floating_point_failure(warning: RuntimeWarning) -> str:
+    """One line for a floating-point warning raised as an error: what and where it happened."""
+    frames = traceback.extract_tb(warning.__traceback__)
+    where = ""
+    if frames:
+        frame = frames[-1]
+        where = f" in {os.path.basename(frame.filename)}:{frame.lineno} ({frame.name})"
+    return (
+        f"floating-point error{where}: {warning}; the computation left float64's range — try "
+        "smaller values of the algorithm's parameters (see 'exactrl list') or rescale the rewards"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 solver failed, 2 bad input)."""
     stdout, stderr = sys.stdout, sys.stderr
     try:
-        args = _build_parser().parse_args(argv)
-        if args.command == "solve":
-            return _solve(args, stdout, stderr)
-        if args.command == "sample":
-            return _sample(args, stdout, stderr)
-        if args.command == "list":
-            return _list(args, stdout)
-        return _export(args, stdout)
+        with warnings.catch_warnings():
+            # A floating-point warning (overflow, invalid value, division by zero) means the
+            # solver computed with inf or NaN: it has failed, whatever it would have printed.
+            warnings.simplefilter("error", RuntimeWarning)
+            args = _build_parser().parse_args(argv)
+            if args.command == "solve":
+                return _solve(args, stdout, stderr)
+            if args.command == "sample":
+                return _sample(args, stdout, stderr)
+            if args.command == "list":
+                return _list(args, stdout)
+            return _export(args, stdout)
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
+    except RuntimeWarning as warning:
+        stderr.write(f"exactrl: solver failed: {_floating_point_failure(warning)}\n")
+        return EXIT_SOLVER_FAILED
     except InvalidInputError as error:
         stderr.write(f"exactrl: error: {error}\n")
         return EXIT_BAD_INPUT

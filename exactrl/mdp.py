@@ -31,12 +31,27 @@ from exactrl.errors import InvalidMDPError, UnsupportedDiscountError
 __all__ = [
     "AVERAGE_REWARD_ALGORITHMS",
     "PROBABILITY_ATOL",
+    "VALUE_BOUND",
     "TabularMDP",
     "require_discounted",
+    "value_scale",
 ]
 
 #: How far a row of P, or ν0, may be from summing to one (the rule of ``TabularMDP``).
 PROBABILITY_ATOL = 1e-9
+
+#: The largest value scale :func:`value_scale` accepts, max|r| / (1 - γ) (a bound on |V| and |Q|
+#: of every policy). Solvers form products and squares of values — CQL's squared penalty
+#: ½ π_b (q - y)², L-BFGS's curvature pairs in Q-REPS and REPS, |V|·(1/tol) in certificates —
+#: so |V|² must stay below float64's maximum 1.8e308 with room for sums over pairs and the
+#: temperatures; measured on NChain at γ = 0.99 (``exactrl solve ALG``), the first overflow came
+#: at a scale of 1e156 (Q-REPS) and 1e158 (CQL, CQL-IM), 1e202 (CQL-Bohn), 1e309 (VI, MPI).
+VALUE_BOUND = 1e150
+
+#: At γ = 1 the horizon 1/(1 - γ) of :func:`value_scale` is replaced by this, that of the
+#: discount at which the average-reward reference is computed (``exactrl._duals.BLACKWELL_GAMMA``
+#: = 1 - 1e-6); the bias of an average-reward solution is bounded by the same scale.
+AVERAGE_REWARD_HORIZON = 1e6
 
 #: Algorithms that implement an average-reward form and so accept γ = 1.
 AVERAGE_REWARD_ALGORITHMS: tuple[str, ...] = ("lp", "reps", "qreps")
@@ -53,6 +68,51 @@ def require_discounted(gamma: float, algorithm: str) -> None:
             f"{algorithm} needs gamma < 1, got gamma = {gamma:g}; it has no average-reward form. "
             f"Use one that does ({accepted}) or pass a discount below 1 (e.g. --gamma 0.99)"
         )
+
+
+def value_scale(max_abs_reward: float, gamma: float) -> float:
+    r"""The value scale :math:`\max|r| / (1 - \gamma)`, a bound on :math:`|V^\pi|` for every π.
+
+    At γ = 1 the horizon :math:`1/(1-\gamma)` is :data:`AVERAGE_REWARD_HORIZON`. Overflow gives
+    ``inf``.
+
+    >>> value_scale(2.0, 0.5), value_scale(2.0, 1.0)
+    (4.0, 2000000.0)
+    """
+    horizon = AVERAGE_REWARD_HORIZON if gamma >= 1.0 else 1.0 / (1.0 - gamma)
+    with np.errstate(over="ignore"):
+        return float(np.float64(max_abs_reward) * horizon)
+
+
+def _check_value_scale(mdp: TabularMDP) -> None:
+    """Reject rewards whose value scale exceeds :data:`VALUE_BOUND` (the rule of ``TabularMDP``).
+
+    Called at the end of ``__post_init__``; R (the rewards that sampling draws) counts as well.
+    """
+    rewards = mdp.r if mdp.R is None else np.concatenate([mdp.r.ravel(), mdp.R.data])
+    if rewards.size == 0:
+        return
+    flat = np.abs(rewards).ravel()
+    k = int(np.argmax(flat))
+    scale = value_scale(flat[k], mdp.gamma)
+    if scale <= VALUE_BOUND:
+        return
+    if k < mdp.r.size:
+        where = "r[{}, {}]".format(*divmod(k, mdp.num_actions))
+    else:
+        j = k - mdp.r.size
+        row = int(np.searchsorted(mdp.R.indptr, j, side="right") - 1)
+        where = "R[{}, {}, {}]".format(*divmod(row, mdp.num_actions), int(mdp.R.indices[j]))
+    if mdp.gamma >= 1.0:
+        rule = "max|r| * 1e6 (the horizon used at gamma = 1)"
+    else:
+        rule = "max|r| / (1 - gamma)"
+    raise InvalidMDPError(
+        f"rewards too large for float64: {rule} = {scale:.3g} (|{where}| = {flat[k]:.3g}, "
+        f"gamma = {mdp.gamma:g}) exceeds {VALUE_BOUND:g}, the bound on |V| under which every "
+        "solver's products and squares of values stay finite; rescale the rewards (values "
+        "scale with them) or lower gamma"
+    )
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -115,7 +175,10 @@ class TabularMDP:
     Raises
     ------
     InvalidMDPError
-        Naming the rule, the first offending entry and its value.
+        Naming the rule, the first offending entry and its value. Besides the shapes, P
+        row-stochastic, r finite and ν0 a distribution, the value scale max|r| / (1 - γ) (with
+        1/(1 - γ) read as 1e6 at γ = 1; R counts too) must not exceed :data:`VALUE_BOUND` =
+        1e150, so that no solver overflows on squares of values.
 
     Examples
     --------
@@ -223,6 +286,7 @@ class TabularMDP:
         object.__setattr__(self, "r", _readonly(r))
         object.__setattr__(self, "gamma", gamma)
         object.__setattr__(self, "nu0", _readonly(nu0))
+        _check_value_scale(self)
 
     @staticmethod
     def _check_probabilities(P: sp.csr_matrix, A: int) -> None:

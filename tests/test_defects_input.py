@@ -15,7 +15,10 @@ import pytest
 
 import exactrl
 import lp_models
-from exactrl import TabularMDP
+from exactrl import InvalidMDPError, TabularMDP, cli
+from exactrl._duals import BLACKWELL_GAMMA
+from exactrl.algorithms import ALGORITHMS
+from exactrl.mdp import AVERAGE_REWARD_HORIZON, VALUE_BOUND, value_scale
 
 # ----------------------------------------------------------------------------------------------
 # Item 1: no doctest may depend on the sign of zero, BLAS summation order or thread count.
@@ -114,3 +117,76 @@ def test_reps_cross_check_survives_a_conic_stall():
     log_p0, _ = reference(mdp, 3)
     exact, conic = assert_reps_agree(mdp, log_p0, ROUTE_ATOL, certified=True, eta=2.0)
     assert conic is not None and conic.objective == pytest.approx(exact.objective, abs=1e-7)
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 7: rewards whose values overflow are rejected at load time; no RuntimeWarning reaches the
+# user.
+
+CLI_ALGORITHMS = sorted(ALGORITHMS)
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    status = cli.main(list(argv))
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+@pytest.mark.parametrize(
+    ("reward", "gamma"), [(1e308, 0.99), (1e300, 0.99), (1e149, 0.9), (1e145, 1.0), (-1e160, 0.0)]
+)
+def test_rewards_whose_values_overflow_are_rejected(reward, gamma):
+    with pytest.raises(InvalidMDPError, match=r"rewards too large for float64: max\|r\|"):
+        TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, reward]], gamma=gamma)
+
+
+def test_the_value_bound_names_the_entry_and_counts_R():
+    with pytest.raises(InvalidMDPError, match=r"\|r\[0, 1\]\| = 1e\+300, gamma = 0\.5\) exceeds"):
+        TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, 1e300]], gamma=0.5)
+    R = np.zeros((2, 1, 2))
+    R[1, 0, 0] = 1e200
+    P = np.full((2, 1, 2), 0.5)
+    with pytest.raises(InvalidMDPError, match=r"\|R\[1, 0, 0\]\| = 1e\+200"):
+        TabularMDP(P=P, R=R, gamma=0.5)
+
+
+def test_values_up_to_the_bound_are_accepted():
+    """max|r| / (1 - γ) = VALUE_BOUND / 2 passes; at γ = 1 the horizon is 1e6."""
+    half = VALUE_BOUND / 2
+    mdp = TabularMDP(P=np.ones((1, 1, 1)), r=[[half * 0.01]], gamma=0.99)
+    assert value_scale(float(mdp.r.max()), mdp.gamma) == pytest.approx(half)
+    TabularMDP(P=np.ones((1, 1, 1)), r=[[half / AVERAGE_REWARD_HORIZON]], gamma=1.0)
+    assert 1.0 / (1.0 - BLACKWELL_GAMMA) == pytest.approx(AVERAGE_REWARD_HORIZON)
+
+
+def test_cli_rejects_overflowing_rewards_in_one_line(capsys):
+    status, out, err = run(capsys, "solve", "cql", "nchain:large=1e300")
+    assert status == 2 and out == ""
+    assert err.count("\n") == 1 and "rewards too large for float64" in err and "1e+150" in err
+
+
+@pytest.mark.parametrize("algorithm", CLI_ALGORITHMS)
+def test_every_algorithm_at_the_value_bound_computes_without_overflow(capsys, algorithm):
+    """On NChain at γ = 0.99 with max|r| / (1 - γ) = 1e149 (just inside the bound), no solver
+    meets a floating-point error: it answers, or fails for its tolerance (absolute tolerances
+    cannot be met at this scale), never on inf or NaN."""
+    status, _, err = run(
+        capsys, "solve", algorithm, "nchain:large=1e147,small=2e146", "--gamma", "0.99"
+    )
+    assert "floating-point" not in err and "RuntimeWarning" not in err
+    assert status in (0, 1), err
+
+
+def test_a_floating_point_warning_is_a_solver_failure_in_one_line():
+    """CQL-IM with temp = 1e300 overflows in its objective; the CLI says so in one line, exit 1,
+    instead of leaking the RuntimeWarning and printing an 'optimal' answer."""
+    done = subprocess.run(
+        [sys.executable, "-m", "exactrl", "solve", "cql-im", "nchain", "--temp", "1e300"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 1, done.stderr
+    assert "RuntimeWarning" not in done.stderr and done.stderr.count("\n") == 1
+    assert done.stderr.startswith("exactrl: solver failed: floating-point error in ")
+    assert "overflow" in done.stderr and done.stdout == ""
