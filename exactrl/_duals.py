@@ -416,7 +416,8 @@ def minimize_dual(
                 raise SolverError(
                     f"L-BFGS-B did not minimize {what} within max_iter = {max_iter} iterations "
                     f"({result.message}); largest gradient entry {grad_max:.3g}, tol = {tol:g}. "
-                    "Raise max_iter, or check that the dual has a minimizer (p0 must cover "
+                    "Raise max_iter (a keyword of the step functions reps_step / qreps_step, "
+                    "from Python), or check that the dual has a minimizer (p0 must cover "
                     "every pair the flow reaches)"
                 )
             break

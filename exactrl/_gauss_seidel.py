@@ -550,14 +550,16 @@ class _Stall:
             raise SolverError(
                 f"Gauss-Seidel MPI stalled: its sweep estimate {estimate:.3g} has not decreased "
                 f"for {_STALL_ITERATIONS} iterations (values up to {np.max(np.abs(V)):.3g}); "
-                f"tol = {self.tol:g} is likely below float64 rounding for this MDP: loosen tol"
+                f"tol = {self.tol:g} is likely below float64 rounding for this MDP: loosen tol "
+                "(--tol)"
             )
 
 
 def _limit(tol: float, max_iter: int, estimate: float) -> SolverError:
     return SolverError(
         f"Gauss-Seidel MPI did not reach the certified tolerance {tol:g} in max_iter = "
-        f"{max_iter} iterations (last estimate {estimate:.3g}); raise max_iter or loosen tol"
+        f"{max_iter} iterations (last estimate {estimate:.3g}); raise max_iter (--max-iter) or "
+        "loosen tol (--tol)"
     )
 
 

@@ -53,6 +53,8 @@ class AlgorithmSpec:
     #: An offline algorithm: called as ``fn(mdp, pi_b, ...)`` on the true MDP with a known
     #: behaviour policy (``--behavior``) or on a dataset's empirical MDP (``--dataset``).
     offline: bool = False
+    #: What the result's ``objective`` is for this algorithm (``exactrl list``, README).
+    objective: str = ""
 
     @property
     def average_reward(self) -> bool:
@@ -77,6 +79,11 @@ def _load(target: str) -> Callable:
 
 _TOL = Option("tol", float, 1e-8, "certified bound on ||V - V*||_inf")
 _MAX_ITER = Option("max_iter", int, 100_000, "iteration limit (a SolverError beyond it)")
+#: The offline fixed points: ``tol`` bounds the distance of V to the algorithm's fixed point.
+_FIXED_TOL = Option("tol", float, FROM_SIGNATURE, "certified bound on ||V - V_fixed||_inf")
+_FIXED_MAX_ITER = Option(
+    "max_iter", int, FROM_SIGNATURE, "iteration limit (a SolverError beyond it)"
+)
 _ITERATIONS = Option("iterations", int, FROM_SIGNATURE, "policy-update steps K")
 _FEATURES = Option(
     "features", str, "tabular", "tabular, or coarse:B (B x B blocks of a gridmaze's cells)"
@@ -85,6 +92,14 @@ _TAU = Option("tau", float, FROM_SIGNATURE, "expectile level in (0, 1)")
 _BETA = Option("beta", float, FROM_SIGNATURE, "inverse temperature of the extracted policy")
 _CQL_ALPHA = Option("alpha", float, FROM_SIGNATURE, "weight of the conservative penalty")
 _METHOD = Option("method", str, "lbfgs", "lbfgs (scipy L-BFGS-B) or cvxpy (Clarabel)")
+
+#: The two meanings of ``objective`` (README, "What objective means").
+_DISCOUNTED_VALUE = "<nu0, V>: the expected discounted return from nu0 (V = V*)"
+_FIXED_POINT_VALUE = "<nu0, V> of the fixed point V (not the extracted policy's value)"
+_PER_STEP = (
+    "(1 - gamma) <nu0, V>, the expected reward per step (at gamma = 1: the average reward, "
+    "and V is a bias)"
+)
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     spec.name: spec
@@ -95,6 +110,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             "exactrl.dp:value_iteration",
             (_TOL, _MAX_ITER),
             progress=True,
+            objective=_DISCOUNTED_VALUE,
         ),
         AlgorithmSpec(
             "pi",
@@ -102,6 +118,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             "exactrl.dp:policy_iteration",
             (_TOL, Option("max_iter", int, 10_000, "policy-improvement steps at most")),
             progress=True,
+            objective=_DISCOUNTED_VALUE,
         ),
         AlgorithmSpec(
             "mpi",
@@ -113,6 +130,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 Option("backend", str, "auto", "auto, numpy or numba"),
             ),
             progress=True,
+            objective=_DISCOUNTED_VALUE,
         ),
         AlgorithmSpec(
             "reps",
@@ -134,6 +152,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             ),
             cvxpy_step="lp_models:reps_step_cvxpy",
             features="psi",
+            objective="the REPS dual g(theta*) of the last step: " + _PER_STEP,
         ),
         AlgorithmSpec(
             "qreps",
@@ -148,6 +167,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             ),
             cvxpy_step="lp_models:qreps_step_cvxpy",
             features="phi",
+            objective="the logistic Bellman error G(theta*) of the last step: " + _PER_STEP,
         ),
         AlgorithmSpec(
             "iql",
@@ -157,8 +177,11 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 _TAU,
                 _BETA,
                 Option("weight_clip", float, None, "clip of the AWR weights exp(beta (Q - V))"),
+                _FIXED_TOL,
+                _FIXED_MAX_ITER,
             ),
             offline=True,
+            objective=_FIXED_POINT_VALUE,
         ),
         AlgorithmSpec(
             "eiql",
@@ -178,15 +201,19 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                     "Q outside the data's support: model (the true MDP), support, initial",
                 ),
                 Option("q_init", float, FROM_SIGNATURE, "Q outside the support (unseen=initial)"),
+                _FIXED_TOL,
+                _FIXED_MAX_ITER,
             ),
             offline=True,
+            objective=_FIXED_POINT_VALUE,
         ),
         AlgorithmSpec(
             "cql",
             "CQL(H): the exact fixed point of the conservative per-state problem (damped Newton)",
             "exactrl.cql:cql",
-            (_CQL_ALPHA,),
+            (_CQL_ALPHA, _FIXED_TOL, _FIXED_MAX_ITER),
             offline=True,
+            objective=_FIXED_POINT_VALUE,
         ),
         AlgorithmSpec(
             "cql-bohn",
@@ -195,21 +222,39 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             (
                 _CQL_ALPHA,
                 Option("anchor", str, FROM_SIGNATURE, "previous (the last iterate) or fixed"),
+                _FIXED_TOL,
+                _FIXED_MAX_ITER,
             ),
             offline=True,
+            objective=_FIXED_POINT_VALUE,
         ),
         AlgorithmSpec(
             "cql-im",
             "CQL-IM: CQL(H) with the behaviour-cloning reward temp * log pi_b",
             "exactrl.cql:cql_im",
-            (_CQL_ALPHA, Option("temp", float, FROM_SIGNATURE, "weight of log pi_b")),
+            (
+                _CQL_ALPHA,
+                Option("temp", float, FROM_SIGNATURE, "weight of log pi_b"),
+                _FIXED_TOL,
+                _FIXED_MAX_ITER,
+            ),
             offline=True,
+            objective=_FIXED_POINT_VALUE,
         ),
         AlgorithmSpec(
             "lp",
             "occupancy-measure LP, primal and dual, in CVXPY (small MDPs)",
             "lp_models:solve_occupancy_lp",
-            (Option("solver", str, "CLARABEL", "any installed CVXPY solver"),),
+            (
+                Option("solver", str, "CLARABEL", "any installed CVXPY solver"),
+                Option(
+                    "max_pairs",
+                    int,
+                    FROM_SIGNATURE,
+                    "refuse MDPs with more state-action pairs (Clarabel's time grows fast)",
+                ),
+            ),
+            objective="the LP value <p*, r> = " + _PER_STEP,
         ),
     )
 }

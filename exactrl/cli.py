@@ -54,6 +54,34 @@ class _ArgumentParser(argparse.ArgumentParser):
         raise InvalidInputError(f"{message} (see '{self.prog} --help')")
 
 
+class _LazyHelp(str):
+    """A help text computed only when ``--help`` prints it (the defaults some options read from
+    their function's signature need that function imported)."""
+
+    def __new__(cls, make: Callable[[], str]) -> _LazyHelp:
+        text = super().__new__(cls, "(computed for --help)")
+        text.make = make
+        return text
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Resolves :class:`_LazyHelp` texts."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help
+        return text.make().replace("%", "%%") if isinstance(text, _LazyHelp) else text
+
+
+def _option_help(takers: list[tuple[str, Option]]) -> str:
+    """``HELP (default D1 for a, b; D2 for c)``, with each algorithm's actual default."""
+    by_default: dict[str, list[str]] = {}
+    for algorithm, option in takers:
+        value = get_algorithm(algorithm).default(option)
+        by_default.setdefault(str(value), []).append(algorithm)
+    defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
+    return f"{takers[0][1].help} (default {defaults})"
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog="exactrl",
@@ -66,6 +94,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     solve = commands.add_parser(
         "solve",
+        formatter_class=_HelpFormatter,
         help="solve an MDP exactly and print the certified answer",
         description=(
             "Solve ENV with ALGORITHM and print V*, the policy, the objective, the certificate "
@@ -80,16 +109,12 @@ def _build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
     for name, takers in _options_by_name().items():
         first = takers[0][1]
-        by_default: dict[str, list[str]] = {}
-        for algorithm, option in takers:
-            by_default.setdefault(str(option.default), []).append(algorithm)
-        defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
         solve.add_argument(
             first.flag,
             dest=name,
             type=first.type,
             default=None,
-            help=f"{first.help} (default {defaults})",
+            help=_LazyHelp(lambda takers=takers: _option_help(takers)),
         )
     solve.add_argument(
         "--behavior",
@@ -126,15 +151,21 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(SAMPLED))
     sample.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
     sample.add_argument("--gamma", type=float, help="discount in [0, 1) (default: the env's)")
-    sample.add_argument("--transitions", type=int, default=10_000, help="N (default 10000)")
-    sample.add_argument("--sampler", default="eg", help="eg (exponentiated gradient) or br")
-    sample.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    sample.add_argument("--eta", type=float, help="eta (default: the exact algorithm's)")
-    sample.add_argument("--alpha", type=float, help="alpha, qreps (default: the exact one's)")
+    sample.add_argument(
+        "--transitions", type=int, help=f"qreps/reps: N (default {SAMPLE_TRANSITIONS})"
+    )
+    sample.add_argument(
+        "--sampler", help="qreps: eg (exponentiated gradient, the default) or br (best response)"
+    )
+    sample.add_argument("--seed", type=int, default=0, help="random seed, >= 0 (default 0)")
+    sample.add_argument("--eta", type=float, help="qreps/reps: eta (default: the exact one's)")
+    sample.add_argument(
+        "--alpha", type=float, help="qreps/cql: alpha (default: the exact algorithm's)"
+    )
     sample.add_argument(
         "--steps",
         type=int,
-        help=f"MinMax rounds T (default {MINMAX_STEPS}) or SGD steps of the offline algorithms "
+        help=f"qreps: MinMax rounds T (default {MINMAX_STEPS}); iql/eiql/cql: SGD steps "
         f"(default {OFFLINE_STEPS})",
     )
     sample.add_argument("--tau", type=float, help="iql/eiql: expectile level (default: exact's)")
@@ -521,8 +552,36 @@ SAMPLED = ("qreps", "reps", "iql", "eiql", "cql")
 #: Offline algorithms with an SGD version, and the default number of SGD steps.
 SAMPLED_OFFLINE = ("iql", "eiql", "cql")
 OFFLINE_STEPS = 20_000
+#: Transitions N that ``sample qreps|reps`` draws by default.
+SAMPLE_TRANSITIONS = 10_000
+#: The options of ``exactrl sample`` and the algorithms that take them (the others refuse them).
+SAMPLE_OPTIONS: dict[str, tuple[str, ...]] = {
+    "transitions": ("qreps", "reps"),
+    "sampler": ("qreps",),
+    "eta": ("qreps", "reps"),
+    "alpha": ("qreps", "cql"),
+    "steps": ("qreps", "iql", "eiql", "cql"),
+    "tau": ("iql", "eiql"),
+    "p": ("eiql",),
+    "dataset": ("iql", "eiql", "cql"),
+}
 #: MinMax-Q-REPS defaults: rounds, learner step, EG step, gradient draws per round.
 MINMAX_STEPS, MINMAX_BETA, MINMAX_BETA_PRIME, MINMAX_BATCH = 3000, 0.5, 0.1, 32
+
+
+def _check_sample_options(args: argparse.Namespace) -> None:
+    """Refuse a ``sample`` option the algorithm does not take (as ``solve`` does) and a bad
+    ``--seed`` / ``--steps``, before anything runs."""
+    for name, takers in SAMPLE_OPTIONS.items():
+        if getattr(args, name) is not None and args.algorithm not in takers:
+            raise InvalidInputError(
+                f"--{name} does not apply to sample {args.algorithm}; it applies to: "
+                + ", ".join(takers)
+            )
+    if args.seed < 0:
+        raise InvalidInputError(f"--seed must be a nonnegative integer; got {args.seed}")
+    if args.steps is not None and args.steps < 1:
+        raise InvalidInputError(f"--steps must be >= 1; got {args.steps}")
 
 
 def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
@@ -535,15 +594,15 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         raise InvalidInputError(
             f"{args.algorithm} has no sampled version; sampled: {', '.join(SAMPLED)}"
         )
+    _check_sample_options(args)
     if args.algorithm in SAMPLED_OFFLINE:
         return _sample_offline(args, stdout, stderr)
-    for flag in ("dataset", "tau", "p"):
-        if getattr(args, flag) is not None:
-            raise InvalidInputError(
-                f"--{flag} applies to sample {', '.join(SAMPLED_OFFLINE)}, not {args.algorithm}"
-            )
     if args.steps is None:
         args.steps = MINMAX_STEPS
+    if args.transitions is None:
+        args.transitions = SAMPLE_TRANSITIONS
+    if args.sampler is None:
+        args.sampler = "eg"
     if args.transitions < 1:
         raise InvalidInputError(f"--transitions must be >= 1; got {args.transitions}")
     if args.sampler not in ("eg", "br"):
@@ -658,11 +717,6 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
     from exactrl import datasets, dp, sampled_offline
 
     spec = get_algorithm(args.algorithm)
-    for flag, applies in (("tau", ("iql", "eiql")), ("p", ("eiql",)), ("alpha", ("cql",))):
-        if getattr(args, flag) is not None and spec.name not in applies:
-            raise InvalidInputError(f"--{flag} applies to sample {', '.join(applies)} only")
-    if args.eta is not None:
-        raise InvalidInputError("--eta applies to sample qreps and reps only")
     steps = OFFLINE_STEPS if args.steps is None else args.steps
     mdp = envs.make(args.env, gamma=args.gamma)
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
@@ -724,6 +778,7 @@ def _listing() -> dict[str, Any]:
             "summary": spec.summary,
             "average_reward": spec.average_reward,
             "offline": spec.offline,
+            "objective": spec.objective,
             "options": {o.name: {"default": spec.default(o), "help": o.help} for o in spec.options},
         }
         for spec in ALGORITHMS.values()
@@ -752,6 +807,7 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
         gamma_one = "  [gamma = 1 allowed]" if entry["average_reward"] else ""
         offline = "  [offline: --behavior SPEC or --dataset SPEC]" if entry["offline"] else ""
         lines.append(f"  {name:<{width}} {entry['summary']}{gamma_one}{offline}")
+        lines.append(f"  {'':<{width}} objective: {entry['objective']}")
         for option, meta in entry["options"].items():
             flag = "--" + option.replace("_", "-")
             lines.append(f"  {'':<{width}} {flag} (default {meta['default']}): {meta['help']}")

@@ -988,9 +988,13 @@ def _fixed_point(
             break  # the iterates no longer move but the bound stays above the target
     if certified is None or certified["error_bound"] > target:
         bound = certified["error_bound"] if certified else float("nan")
+        if iteration < max_iter:  # stopped by the stall check: more iterations do not help
+            hint = "the iterates stopped improving at this accuracy: loosen tol (--tol)"
+        else:
+            hint = "raise max_iter (--max-iter) or loosen tol (--tol)"
         raise SolverError(
             f"{run.algorithm} did not reach tol = {target:g} in {iteration} iterations "
-            f"(error bound {bound:.3g}); raise max_iter or tol"
+            f"(error bound {bound:.3g}); {hint}"
         )
     certified["stationarity"] = last["stationarity"]
     certified["tol"] = target

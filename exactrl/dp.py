@@ -644,7 +644,8 @@ def _shifted_iteration(
     raise SolverError(
         f"{name} did not reach tol = {tol:g} within max_iter = {max_iter} iterations: the "
         f"certified error bound is {residual / (1.0 - gamma):.3g} (Bellman residual "
-        f"{residual:.3g}); raise max_iter, loosen tol, or use policy iteration"
+        f"{residual:.3g}); raise max_iter (--max-iter), loosen tol (--tol), or use policy "
+        "iteration (exactrl solve pi)"
     )
 
 
@@ -764,12 +765,13 @@ def policy_iteration(
             raise SolverError(
                 f"pi stopped improving but its certified error bound "
                 f"{certificate['error_bound']:.3g} exceeds tol = {tol:g}: float64 cannot "
-                f"evaluate more accurately (residual {rho:.3g}); loosen tol"
+                f"evaluate more accurately (residual {rho:.3g}); loosen tol (--tol)"
             )
         target = max(target / 100.0, floor)
     raise SolverError(
         f"pi did not converge within max_iter = {max_iter} policy evaluations; raise max_iter "
-        "or use modified_policy_iteration (fewer, cheaper steps on large MDPs)"
+        "(--max-iter) or use modified policy iteration (exactrl solve mpi: fewer, cheaper steps "
+        "on large MDPs)"
     )
 
 

@@ -425,10 +425,10 @@ def _solve(F: _Map, V0: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarr
             return V, residual, sweep
         V = TV
     hint = (
-        "the softmax map need not contract for large beta; lower beta, raise max_iter, or use "
-        "policy='greedy'"
+        "the softmax map need not contract for large beta; lower beta (--beta), raise max_iter "
+        "(--max-iter), or use policy='greedy' (--policy greedy)"
         if F.policy == "softmax"
-        else "raise max_iter or loosen tol"
+        else "raise max_iter (--max-iter) or loosen tol (--tol)"
     )
     raise SolverError(
         f"eiql did not reach tol = {tol:g} within max_iter = {max_iter} sweeps: residual "

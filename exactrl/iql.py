@@ -226,7 +226,7 @@ def iql(
             raise SolverError(
                 f"iql did not reach tol = {tol:g} within max_iter = {max_iter} linear solves: "
                 f"the residual is {residual:.3g} (error bound {residual / (1.0 - gamma):.3g}); "
-                "raise max_iter or loosen tol"
+                "raise max_iter (--max-iter) or loosen tol (--tol)"
             )
         if key in seen:
             # A repeated pattern (possible only through floating-point ties): finish with the
@@ -449,8 +449,8 @@ def shifted_fixed_point(
         residual = (high - low) / 2.0
     raise SolverError(
         f"{name} did not reach tol = {tol:g} within max_iter = {max_iter} sweeps: the residual "
-        f"is {residual:.3g} (error bound {residual / (1.0 - gamma):.3g}); raise max_iter or "
-        "loosen tol"
+        f"is {residual:.3g} (error bound {residual / (1.0 - gamma):.3g}); raise max_iter "
+        "(--max-iter) or loosen tol (--tol)"
     )
 
 

@@ -154,7 +154,7 @@ def _resolve_solver(solver: str) -> str:
 
 
 #: What to use instead when the LP fails.
-POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration)"
+POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration; CLI: exactrl solve pi)"
 
 
 def _solve_lp(problem, solver: str, options: dict[str, Any], what: str) -> int:
@@ -204,7 +204,9 @@ def solve_ladder(
             break
     raise SolverError(
         f"{what}: CVXPY status {problem.status!r} from solver {solver}, expected 'optimal'; "
-        f"raise max_iter or loosen the tolerances, try another solver, or use {fallback}"
+        "try another solver (solver=..., --solver for lp), raise its iteration limit or loosen "
+        "its tolerances (from Python: solver options such as max_iter=..., tol_gap_rel=...), "
+        f"or use {fallback}"
     )
 
 
@@ -300,7 +302,7 @@ def solve_occupancy_lp(
             "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes ~2 s "
             "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use policy iteration or "
             "modified policy iteration (exactrl.dp, CLI `exactrl solve pi` / `mpi`), "
-            "or pass a larger max_pairs"
+            "or pass a larger max_pairs (--max-pairs)"
         )
     options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
     options.update(solver_options)

@@ -288,7 +288,7 @@ def qreps_step_cvxpy(
     d_support = np.flatnonzero(flat_log_pi0 > -np.inf)
     r_flat = np.asarray(mdp.r, dtype=np.float64).ravel()
     p0_supp = np.exp(flat_log_p0[p_support])
-    fallback = "the L-BFGS version (exactrl.qreps.qreps_step)"
+    fallback = "the L-BFGS version (exactrl.qreps.qreps_step; CLI: --method lbfgs)"
 
     # --- Primal: p on the support of p0, d on the support of π0. ---
     p_var = cp.Variable(p_support.size, nonneg=True)

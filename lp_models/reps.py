@@ -386,7 +386,7 @@ def reps_step_cvxpy(
     r_supp = data.r[support]
     B_supp = data.B[support]  # (n, S): δ on the support = r_supp - B_supp V
     rhs = (1.0 - gamma) * (psi_m.T @ mdp.nu0)
-    fallback = "the L-BFGS version (exactrl.reps.reps_step)"
+    fallback = "the L-BFGS version (exactrl.reps.reps_step; CLI: --method lbfgs)"
     label = "regularized" if regularized else "KL-constrained"
 
     # --- Primal: p on the support of p0. ---

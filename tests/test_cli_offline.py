@@ -183,9 +183,15 @@ def test_sample_iql_converges_to_the_empirical_fixed_point(capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["qreps", "nchain", "--tau", "0.9"], "--tau applies to sample iql, eiql, cql"),
-        (["iql", "nchain", "--eta", "1"], "--eta applies to sample qreps and reps only"),
-        (["cql", "nchain", "--p", "0.1"], "--p applies to sample eiql only"),
+        (
+            ["qreps", "nchain", "--tau", "0.9"],
+            "--tau does not apply to sample qreps; it applies to: iql, eiql",
+        ),
+        (
+            ["iql", "nchain", "--eta", "1"],
+            "--eta does not apply to sample iql; it applies to: qreps, reps",
+        ),
+        (["cql", "nchain", "--p", "0.1"], "--p does not apply to sample cql; it applies to: eiql"),
         (["iql", "nchain", "--dataset", "nope"], "nope"),
     ],
 )

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import doctest
 import importlib
+import json
 import os
+import pathlib
 import pkgutil
 import re
 import subprocess
@@ -15,9 +17,9 @@ import pytest
 
 import exactrl
 import lp_models
-from exactrl import InvalidMDPError, TabularMDP, cli
+from exactrl import InvalidMDPError, TabularMDP, cli, envs
 from exactrl._duals import BLACKWELL_GAMMA
-from exactrl.algorithms import ALGORITHMS
+from exactrl.algorithms import ALGORITHMS, FROM_SIGNATURE
 from exactrl.mdp import AVERAGE_REWARD_HORIZON, VALUE_BOUND, value_scale
 
 # ----------------------------------------------------------------------------------------------
@@ -190,3 +192,134 @@ def test_a_floating_point_warning_is_a_solver_failure_in_one_line():
     assert "RuntimeWarning" not in done.stderr and done.stderr.count("\n") == 1
     assert done.stderr.startswith("exactrl: solver failed: floating-point error in ")
     assert "overflow" in done.stderr and done.stdout == ""
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 8: every hint names an option that exists.
+
+_SOURCES = sorted(
+    path
+    for package in (exactrl, lp_models)
+    for path in pathlib.Path(package.__path__[0]).rglob("*.py")
+)
+#: A parameter a message tells the user to change, by its Python name.
+_BARE_HINT = re.compile(
+    r"(raise|loosen|lower|pass a larger|pass a smaller) (max_iter|tol|max_pairs|beta)\b"
+    r"(?![\s\"]*\()"  # the flag may follow in the next literal of a wrapped string
+)
+
+
+def _cli_flags() -> set[str]:
+    parser = cli._build_parser()
+    flags = set()
+    for action in parser._subparsers._group_actions[0].choices.values():  # solve, sample, ...
+        for option in action._actions:
+            flags.update(s for s in option.option_strings if s.startswith("--"))
+    return flags
+
+
+def test_every_flag_a_message_names_exists():
+    flags = _cli_flags()
+    named = {
+        (path.name, flag)
+        for path in _SOURCES
+        for flag in re.findall(r"\((--[a-z][a-z-]*)", path.read_text())
+    }
+    assert named, "no message names a flag"
+    assert not [(where, flag) for where, flag in named if flag not in flags]
+
+
+def test_no_message_names_a_parameter_without_its_flag():
+    """A hint such as 'raise max_iter' says how: '(--max-iter)' or '(a keyword of ...)'."""
+    offenders = [
+        f"{path.name}: {match.group(0)}"
+        for path in _SOURCES
+        for match in _BARE_HINT.finditer(path.read_text())
+    ]
+    assert not offenders
+
+
+@pytest.mark.parametrize("algorithm", ["iql", "eiql", "cql", "cql-bohn", "cql-im"])
+def test_offline_algorithms_take_the_max_iter_and_tol_their_errors_name(capsys, algorithm):
+    status, out, err = run(capsys, "solve", algorithm, "nchain", "--max-iter", "1")
+    assert status == 1 and out == ""
+    assert "raise max_iter (--max-iter)" in err and "(--tol)" in err
+
+
+def test_cql_at_a_large_alpha_follows_its_own_advice(capsys):
+    """α = 1e4 stalls above the default tolerance; the error says --tol, and --tol 1e-7 solves."""
+    status, _, err = run(capsys, "solve", "cql", "nchain", "--alpha", "1e4")
+    assert status == 1 and "loosen tol (--tol)" in err and "--max-iter" not in err
+    status, out, err = run(capsys, "solve", "cql", "nchain", "--alpha", "1e4", "--tol", "1e-7")
+    assert status == 0, err
+    assert "optimal" in out
+
+
+def test_lp_max_pairs_is_a_cli_option(capsys):
+    status, _, err = run(capsys, "solve", "lp", "nchain", "--max-pairs", "9")
+    assert status == 2 and "above max_pairs = 9" in err and "(--max-pairs)" in err
+    status, _, err = run(capsys, "solve", "lp", "nchain", "--max-pairs", "10", "--json")
+    assert status == 0, err
+    status, _, err = run(capsys, "solve", "vi", "nchain", "--max-pairs", "10")
+    assert status == 2 and "--max-pairs does not apply to vi; it applies to: lp" in err
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 9 (the command line part): bad sample input is exit 2, options that do not apply refused.
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["qreps", "nchain", "--seed", "-1"], "--seed must be a nonnegative integer; got -1"),
+        (["iql", "nchain", "--seed", "-3"], "--seed must be a nonnegative integer; got -3"),
+        (["qreps", "nchain", "--steps", "0"], "--steps must be >= 1; got 0"),
+        (
+            ["iql", "gridmaze:map=umaze", "--transitions", "100"],
+            "--transitions does not apply to sample iql; it applies to: qreps, reps",
+        ),
+        (["reps", "nchain", "--alpha", "2"], "--alpha does not apply to sample reps; it applies"),
+        (["reps", "nchain", "--sampler", "br"], "--sampler does not apply to sample reps"),
+        (["reps", "nchain", "--steps", "5"], "--steps does not apply to sample reps"),
+        (["cql", "nchain", "--eta", "1"], "--eta does not apply to sample cql"),
+        (["qreps", "nchain", "--dataset", "uniform"], "--dataset does not apply to sample qreps"),
+    ],
+)
+def test_sample_refuses_bad_or_inapplicable_options(capsys, argv, message):
+    status, out, err = run(capsys, "sample", *argv)
+    assert status == 2 and out == ""
+    assert message in err and err.count("\n") == 1
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 11: --help prints the actual defaults; `exactrl list` says what objective means.
+
+
+def test_solve_help_prints_the_actual_defaults(capsys):
+    status = cli.main(["solve", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert status == 0
+    assert "function's default" not in text and FROM_SIGNATURE not in text
+    assert "expectile level in (0, 1) (default 0.7 for iql; 0.9 for eiql)" in text
+    assert "(default 10.0 for qreps; 1.0 for cql, cql-bohn, cql-im)" in text
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "normalized"),
+    [(name, name in ("lp", "reps", "qreps")) for name in sorted(ALGORITHMS)],
+)
+def test_list_says_what_objective_means_and_it_is_so(capsys, algorithm, normalized):
+    """The listing's objective line against the record: <nu0, V> or (1 - gamma) <nu0, V>."""
+    status, out, _ = run(capsys, "list", "--json")
+    assert status == 0
+    meaning = json.loads(out)["algorithms"][algorithm]["objective"]
+    assert ("(1 - gamma) <nu0, V>" in meaning) == normalized
+    assert normalized or "<nu0, V>" in meaning
+    status, out, err = run(capsys, "solve", algorithm, "gym:FrozenLake-v1", "--json")
+    assert status == 0, err
+    record = json.loads(out)
+    value = float(np.dot(envs.make("gym:FrozenLake-v1").nu0, record["V"]))
+    factor = 1.0 - record["gamma"] if normalized else 1.0
+    assert record["objective"] == pytest.approx(factor * value, rel=1e-9, abs=1e-12)
+    status, out, _ = run(capsys, "list")
+    assert f"objective: {meaning}" in out
