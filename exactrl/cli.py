@@ -245,6 +245,22 @@ def _options_by_name() -> dict[str, list[tuple[str, Option]]]:
     return takers
 
 
+def _make_env(args: argparse.Namespace, stderr: TextIO) -> TabularMDP:
+    """``envs.make(args.env, gamma=args.gamma)``, with a note on stderr for each optional key an
+    ``.npz`` file lacks (gamma, nu0): the default used instead."""
+    mdp = envs.make(args.env, gamma=args.gamma)
+    path = args.env.strip()
+    if path.lower().endswith(".npz"):
+        from exactrl.envs.npz import missing_defaults
+
+        for key, default in missing_defaults(path).items():
+            if key == "gamma" and args.gamma is not None:
+                continue
+            how = "pass --gamma" if key == "gamma" else "add nu0 to the file"
+            stderr.write(f"exactrl: note: {path} has no {key}; using {default} ({how} to set it)\n")
+    return mdp
+
+
 def _algorithm_kwargs(spec: AlgorithmSpec, args: argparse.Namespace) -> dict[str, Any]:
     """The options the user set, checked against those the algorithm takes."""
     accepted = {option.name for option in spec.options}
@@ -441,7 +457,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             f"{flag} applies only to the offline algorithms ({offline}); {spec.name} solves the "
             "MDP itself"
         )
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     if not spec.average_reward:
         require_discounted(mdp.gamma, spec.name)  # before any solver is imported or run
     kwargs = _translate(spec, mdp, args.env, kwargs)
@@ -608,7 +624,7 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     if args.sampler not in ("eg", "br"):
         raise InvalidInputError(f"--sampler must be eg or br; got {args.sampler!r}")
     spec = get_algorithm(args.algorithm)
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
     rng = numpy.random.default_rng(args.seed)
     module = importlib.import_module(f"exactrl.{spec.name}")
@@ -718,7 +734,7 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
 
     spec = get_algorithm(args.algorithm)
     steps = OFFLINE_STEPS if args.steps is None else args.steps
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
     dataset_spec = args.dataset or default_behavior(args.env)
     data = datasets.dataset_from_spec(mdp, dataset_spec)
@@ -824,8 +840,8 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
     return EXIT_OK
 
 
-def _export(args: argparse.Namespace, stdout: TextIO) -> int:
-    mdp = envs.make(args.env, gamma=args.gamma)
+def _export(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    mdp = _make_env(args, stderr)
     envs.save_npz(mdp, args.path)
     stdout.write(f"wrote {args.path}: {mdp.describe()}\n")
     return EXIT_OK
@@ -859,7 +875,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _sample(args, stdout, stderr)
             if args.command == "list":
                 return _list(args, stdout)
-            return _export(args, stdout)
+            return _export(args, stdout, stderr)
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
     except RuntimeWarning as warning:

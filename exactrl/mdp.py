@@ -33,6 +33,7 @@ __all__ = [
     "PROBABILITY_ATOL",
     "VALUE_BOUND",
     "TabularMDP",
+    "as_real_array",
     "require_discounted",
     "value_scale",
 ]
@@ -120,12 +121,49 @@ def _readonly(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def as_real_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array; InvalidMDPError unless every entry is a real number.
+
+    Booleans and integers are cast; complex entries are refused (a cast would silently drop the
+    imaginary part), as are strings and other non-numeric data.
+
+    >>> as_real_array("P", [[1, 0]]).dtype
+    dtype('float64')
+    >>> as_real_array("P", [[1.0 + 0.5j]])
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidMDPError: P must hold real numbers; got complex entries (dtype \
+complex128, largest |imaginary part| 0.5); pass the real part if the imaginary one is roundoff
+    """
+    try:
+        array = value.data if sp.issparse(value) else np.asarray(value)
+    except (TypeError, ValueError) as error:  # ragged nested lists
+        raise InvalidMDPError(f"{name} must be an array of real numbers; {error}") from None
+    kind = array.dtype.kind
+    if kind == "c":
+        imaginary = float(np.max(np.abs(array.imag), initial=0.0))
+        raise InvalidMDPError(
+            f"{name} must hold real numbers; got complex entries (dtype {array.dtype}, largest "
+            f"|imaginary part| {imaginary:.3g}); pass the real part if the imaginary one is "
+            "roundoff"
+        )
+    if kind not in "biuf":
+        what = _DTYPE_KINDS.get(kind, kind)
+        raise InvalidMDPError(f"{name} must hold real numbers; got dtype {array.dtype} ({what})")
+    return np.asarray(array, dtype=np.float64)
+
+
+#: numpy dtype kinds, for messages.
+_DTYPE_KINDS = {"U": "strings", "S": "bytes", "O": "Python objects", "V": "records", "M": "dates"}
+
+
 def _as_csr(name: str, value, num_states: int | None) -> sp.csr_matrix:
     """Cast ``value`` (dense (S, A, S), dense (S*A, S) or sparse) to a canonical float64 CSR."""
     if sp.issparse(value):
+        as_real_array(name, value)  # the stored entries are real numbers
         matrix = sp.csr_matrix(value, dtype=np.float64, copy=True)
     else:
-        dense = np.asarray(value, dtype=np.float64)
+        dense = as_real_array(name, value)
         if dense.ndim == 3:
             S, A, T = dense.shape
             if S != T:

@@ -17,9 +17,10 @@ import pytest
 
 import exactrl
 import lp_models
-from exactrl import InvalidMDPError, TabularMDP, cli, envs
+from exactrl import InvalidInputError, InvalidMDPError, TabularMDP, cli, envs
 from exactrl._duals import BLACKWELL_GAMMA
 from exactrl.algorithms import ALGORITHMS, FROM_SIGNATURE
+from exactrl.envs.npz import OPTIONAL_DEFAULTS, load_npz, missing_defaults
 from exactrl.mdp import AVERAGE_REWARD_HORIZON, VALUE_BOUND, value_scale
 
 # ----------------------------------------------------------------------------------------------
@@ -323,3 +324,81 @@ def test_list_says_what_objective_means_and_it_is_so(capsys, algorithm, normaliz
     assert record["objective"] == pytest.approx(factor * value, rel=1e-9, abs=1e-12)
     status, out, _ = run(capsys, "list")
     assert f"objective: {meaning}" in out
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 9 (the .npz part): a file that is not an MDP of real numbers is exit 2, never a cast.
+
+
+def _chain_arrays() -> dict[str, np.ndarray]:
+    mdp = envs.make("nchain:n=3")
+    return {"r": mdp.r, "P": mdp.dense_P(), "nu0": mdp.nu0, "gamma": np.asarray(0.9)}
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"P": np.full((3, 2, 3), "a")}, r"bad\.npz: P must hold real numbers; got dtype <U1"),
+        ({"P": np.ones((3, 2, 3)) / 3 + 0j}, r"bad\.npz: P must hold real numbers; got complex"),
+        ({"r": np.zeros((3, 2), dtype=np.complex128)}, r"bad\.npz: r must hold real numbers"),
+        ({"r": np.full((3, 2), "1.0")}, r"bad\.npz: r must hold real numbers; got dtype <U3"),
+        ({"nu0": np.array(["a", "b", "c"])}, r"bad\.npz: nu0 must hold real numbers"),
+        ({"gamma": np.asarray("0.9")}, r"bad\.npz: gamma must be a real number in \[0, 1\]"),
+        ({"gamma": np.asarray(0.9 + 0j)}, r"bad\.npz: gamma must be a real number"),
+    ],
+)
+def test_npz_arrays_must_hold_real_numbers(tmp_path, capsys, change, match):
+    path = tmp_path / "bad.npz"
+    np.savez(path, **{**_chain_arrays(), **change})
+    with pytest.raises(InvalidInputError, match=match):
+        load_npz(path)
+    status, out, err = run(capsys, "solve", "vi", str(path))
+    assert status == 2 and out == "" and err.count("\n") == 1 and "internal error" not in err
+
+
+def test_npz_csr_arrays_must_hold_real_numbers(tmp_path):
+    mdp = envs.make("nchain:n=3")
+    arrays = {"r": mdp.r, "P_data": mdp.P.data}
+    arrays.update(P_indices=mdp.P.indices, P_indptr=mdp.P.indptr, P_shape=np.array(["6", "3"]))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(InvalidInputError, match=r"P_shape must be integers \(S\*A, S\)"):
+        load_npz(tmp_path / "bad.npz")
+    arrays.update(P_shape=np.array(mdp.P.shape), P_data=mdp.P.data.astype(np.complex128))
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(InvalidInputError, match=r"bad\.npz: P_data must hold real numbers"):
+        load_npz(tmp_path / "bad.npz")
+
+
+def test_the_python_api_refuses_non_real_kernels():
+    with pytest.raises(InvalidMDPError, match=r"P must hold real numbers; got dtype <U1"):
+        TabularMDP(P=[[["a"]]], r=[[1.0]], gamma=0.5)
+    with pytest.raises(InvalidMDPError, match=r"largest \|imaginary part\| 0\.5"):
+        TabularMDP(P=np.array([[[1.0 + 0.5j]]]), r=[[1.0]], gamma=0.5)
+
+
+def test_npz_with_a_dense_and_a_csr_kernel_is_refused(tmp_path):
+    """The two forms could disagree (here they do): neither is picked silently."""
+    other = envs.make("nchain:n=3,slip=0.5")
+    arrays = {**_chain_arrays(), "P_data": other.P.data}
+    arrays.update(P_indices=other.P.indices, P_indptr=other.P.indptr)
+    np.savez(tmp_path / "both.npz", **arrays)
+    with pytest.raises(InvalidInputError, match=r"holds P twice, dense as P and as the CSR"):
+        load_npz(tmp_path / "both.npz")
+
+
+def test_missing_gamma_and_nu0_are_noted_on_stderr(tmp_path, capsys):
+    """The defaults stay (0.99, uniform) and the CLI says so; --gamma silences the gamma note."""
+    arrays = _chain_arrays()
+    del arrays["gamma"], arrays["nu0"]
+    path = tmp_path / "bare.npz"
+    np.savez(path, **arrays)
+    assert missing_defaults(path) == OPTIONAL_DEFAULTS
+    record_status, out, err = run(capsys, "solve", "vi", str(path), "--json")
+    assert record_status == 0 and json.loads(out)["gamma"] == 0.99
+    assert f"exactrl: note: {path} has no gamma; using gamma = 0.99 (pass --gamma" in err
+    assert "has no nu0; using the uniform initial distribution (add nu0" in err
+    status, out, err = run(capsys, "solve", "vi", str(path), "--gamma", "0.5")
+    assert status == 0 and "no gamma" not in err and "no nu0" in err
+    np.savez(path, **_chain_arrays())
+    status, out, err = run(capsys, "solve", "vi", str(path))
+    assert status == 0 and err == ""

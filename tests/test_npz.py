@@ -139,7 +139,7 @@ def broken(**changes) -> dict[str, np.ndarray]:
         ),
         (broken(P_indptr=None), r"the CSR form of P needs .*; missing P_indptr"),
         (
-            broken(P=np.ones((3, 2, 2))),
+            broken(P=np.ones((3, 2, 2)), P_data=None, P_indices=None, P_indptr=None, P_shape=None),
             r"P must have shape \(S, A, S\) = \(3, 2, 3\) .*\(3, 2, 2\)",
         ),
         (

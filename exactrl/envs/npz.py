@@ -6,7 +6,7 @@ Keys of the file (``DESIGN.md``):
 ``r``                                  expected reward, float (S, A) — required
 ``nu0``                                initial distribution (S,) — optional, uniform if absent
 ``gamma``                              discount, a 0-d array — optional, 0.99 if absent
-``P``                                  dense kernel (S, A, S) — or the CSR arrays below
+``P``                                  dense kernel (S, A, S) — or (not and) the CSR arrays
 ``P_data, P_indices, P_indptr``        CSR of the (S·A, S) matrix, row ``s*A + a``
 ``P_shape``                            ``(S·A, S)`` — optional with the CSR arrays
 ``R`` or ``R_data, R_indices, ...``    next-state reward, same forms as ``P`` — optional
@@ -16,7 +16,11 @@ Keys of the file (``DESIGN.md``):
 :func:`save_npz` always writes the CSR form, so a :math:`10^6`-state MDP round-trips without a
 dense array; it writes atomically (a temporary file in the target's directory, then
 :func:`os.replace`), so a reader never sees half a file. :func:`load_npz` reads with
-``allow_pickle=False``: a file can hold only arrays, never code.
+``allow_pickle=False``: a file can hold only arrays, never code. Every numeric array must hold
+real numbers (a complex or string array is an error, never cast), and a kernel must come in
+exactly one form: a file with both ``P`` and ``P_data, ...`` is refused, since the two could
+disagree. :func:`missing_defaults` names the optional keys a file lacks, so that the command line
+can say which defaults it used.
 """
 
 from __future__ import annotations
@@ -30,9 +34,15 @@ import scipy.sparse as sp
 from exactrl._atomic import atomic_open
 from exactrl.envs._base import DEFAULT_GAMMA
 from exactrl.errors import InvalidInputError
-from exactrl.mdp import TabularMDP
+from exactrl.mdp import TabularMDP, as_real_array
 
-__all__ = ["load_npz", "read_arrays", "save_npz"]
+__all__ = ["OPTIONAL_DEFAULTS", "load_npz", "missing_defaults", "read_arrays", "save_npz"]
+
+#: The optional keys of an MDP file and what :func:`load_npz` uses where one is absent.
+OPTIONAL_DEFAULTS = {
+    "gamma": f"gamma = {DEFAULT_GAMMA:g}",
+    "nu0": "the uniform initial distribution",
+}
 
 _CSR_PARTS = ("data", "indices", "indptr")
 
@@ -75,17 +85,28 @@ def save_npz(mdp: TabularMDP, path: str | os.PathLike, *, compress: bool = False
         (np.savez_compressed if compress else np.savez)(file, **arrays)
 
 
+def _real(arrays, key: str, path: str) -> np.ndarray:
+    """The file's array ``key`` as float64; InvalidMDPError naming the file unless it is real."""
+    return as_real_array(f"{path}: {key}", arrays[key])
+
+
 def _matrix(arrays, key: str, path: str, S: int, A: int):
     """``key`` (P or R) in dense or CSR form from the file, or None when absent."""
+    present = [part for part in _CSR_PARTS if f"{key}_{part}" in arrays]
+    if key in arrays and present:
+        raise InvalidInputError(
+            f"{path}: holds {key} twice, dense as {key} and as the CSR arrays "
+            f"{', '.join(f'{key}_{part}' for part in present)}; keep one form (exactrl export "
+            "writes the CSR one)"
+        )
     if key in arrays:
-        dense = arrays[key]
+        dense = _real(arrays, key, path)
         if dense.shape != (S, A, S):
             raise InvalidInputError(
                 f"{path}: {key} must have shape (S, A, S) = ({S}, {A}, {S}) to match r; "
                 f"got {dense.shape}"
             )
         return dense
-    present = [part for part in _CSR_PARTS if f"{key}_{part}" in arrays]
     if not present:
         return None
     if len(present) < len(_CSR_PARTS):
@@ -94,10 +115,16 @@ def _matrix(arrays, key: str, path: str, S: int, A: int):
             f"{path}: the CSR form of {key} needs {key}_data, {key}_indices, {key}_indptr; "
             f"missing {', '.join(missing)}"
         )
-    data, indices, indptr = (arrays[f"{key}_{part}"] for part in _CSR_PARTS)
+    data = _real(arrays, f"{key}_data", path)
+    indices, indptr = arrays[f"{key}_indices"], arrays[f"{key}_indptr"]
     expected = (S * A, S)
     if f"{key}_shape" in arrays:
-        shape = tuple(int(v) for v in np.asarray(arrays[f"{key}_shape"]).ravel())
+        stored = arrays[f"{key}_shape"]
+        if not np.issubdtype(stored.dtype, np.integer):
+            raise InvalidInputError(
+                f"{path}: {key}_shape must be integers (S*A, S); got dtype {stored.dtype}"
+            )
+        shape = tuple(int(v) for v in stored.ravel())
         if shape != expected:
             raise InvalidInputError(
                 f"{path}: {key}_shape must be (S*A, S) = {expected} to match r of shape "
@@ -154,6 +181,21 @@ def read_arrays(path: str, *, what: str, writer: str) -> dict[str, np.ndarray]:
         raise InvalidInputError(f"{path}: not a readable .npz file of arrays: {error}") from None
 
 
+def missing_defaults(path: str | os.PathLike) -> dict[str, str]:
+    """The optional keys (:data:`OPTIONAL_DEFAULTS`) the MDP file at ``path`` lacks, each with
+    the default :func:`load_npz` uses for it; ``{}`` for a file that is not a readable archive
+    (:func:`load_npz` then says why).
+
+    Reads only the archive's directory, not its arrays.
+    """
+    try:
+        with np.load(os.fspath(path), allow_pickle=False) as archive:
+            files = set(archive.files)
+    except (OSError, ValueError, AttributeError, zipfile.BadZipFile, EOFError):
+        return {}
+    return {key: default for key, default in OPTIONAL_DEFAULTS.items() if key not in files}
+
+
 def load_npz(path: str | os.PathLike, *, gamma: float | None = None) -> TabularMDP:
     """Read an MDP written by :func:`save_npz` (or by hand, see the module docstring).
 
@@ -166,9 +208,10 @@ def load_npz(path: str | os.PathLike, *, gamma: float | None = None) -> TabularM
     Raises
     ------
     InvalidInputError
-        A missing or unreadable file, a missing key, or an array of the wrong shape (naming the key
-        and the shape); :class:`~exactrl.errors.InvalidMDPError` if the arrays break a rule of
-        :class:`~exactrl.TabularMDP`.
+        A missing or unreadable file, a missing key, an array of the wrong shape (naming the key
+        and the shape), or a kernel given both dense and as CSR arrays;
+        :class:`~exactrl.errors.InvalidMDPError` for an array that does not hold real numbers
+        (complex, strings) or arrays that break a rule of :class:`~exactrl.TabularMDP`.
 
     Examples
     --------
@@ -190,7 +233,7 @@ give the path of an .npz file written by save_npz or exactrl export
             f"{path}: missing key 'r' (expected reward, shape (S, A)); keys present: "
             f"{', '.join(sorted(arrays)) or 'none'}"
         )
-    r = arrays["r"]
+    r = _real(arrays, "r", path)
     if r.ndim != 2 or 0 in r.shape:
         raise InvalidInputError(f"{path}: r must have shape (S, A) with S, A >= 1; got {r.shape}")
     S, A = r.shape
@@ -201,11 +244,15 @@ give the path of an .npz file written by save_npz or exactrl export
             "P_data, P_indices, P_indptr of the (S*A, S) matrix"
         )
     R = _matrix(arrays, "R", path, S, A)
-    nu0 = arrays.get("nu0")
+    nu0 = _real(arrays, "nu0", path) if "nu0" in arrays else None
     if nu0 is not None and nu0.shape != (S,):
         raise InvalidInputError(f"{path}: nu0 must have shape (S,) = ({S},); got {nu0.shape}")
     if gamma is None:
         stored = arrays.get("gamma")
+        if stored is not None and stored.dtype.kind not in "iuf":
+            raise InvalidInputError(
+                f"{path}: gamma must be a real number in [0, 1]; got dtype {stored.dtype}"
+            )
         if stored is not None and stored.size != 1:
             raise InvalidInputError(f"{path}: gamma must be a scalar; got shape {stored.shape}")
         gamma = DEFAULT_GAMMA if stored is None else float(stored.ravel()[0])
