@@ -96,10 +96,8 @@ _METHOD = Option("method", str, "lbfgs", "lbfgs (scipy L-BFGS-B) or cvxpy (Clara
 #: The two meanings of ``objective`` (README, "What objective means").
 _DISCOUNTED_VALUE = "<nu0, V>: the expected discounted return from nu0 (V = V*)"
 _FIXED_POINT_VALUE = "<nu0, V> of the fixed point V (not the extracted policy's value)"
-_PER_STEP = (
-    "(1 - gamma) <nu0, V>, the expected reward per step (at gamma = 1: the average reward, "
-    "and V is a bias)"
-)
+_AVERAGE = "(at gamma = 1: the average reward, and V is a bias)"
+_PER_STEP = "(1 - gamma) <nu0, V>, on the per-step scale of the LP " + _AVERAGE
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     spec.name: spec
@@ -152,7 +150,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             ),
             cvxpy_step="lp_models:reps_step_cvxpy",
             features="psi",
-            objective="the REPS dual g(theta*) of the last step: " + _PER_STEP,
+            objective="the REPS dual g(theta*) of the last step, V in the gauge "
+            "sum p0 exp(eta delta) = 1: " + _PER_STEP,
         ),
         AlgorithmSpec(
             "qreps",
@@ -167,7 +166,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             ),
             cvxpy_step="lp_models:qreps_step_cvxpy",
             features="phi",
-            objective="the logistic Bellman error G(theta*) of the last step: " + _PER_STEP,
+            objective="the logistic Bellman error G(theta*) of the last step, Q in the gauge "
+            "sum p0 exp(eta Delta) = 1: " + _PER_STEP,
         ),
         AlgorithmSpec(
             "iql",
@@ -254,7 +254,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                     "refuse MDPs with more state-action pairs (Clarabel's time grows fast)",
                 ),
             ),
-            objective="the LP value <p*, r> = " + _PER_STEP,
+            objective="the LP value <p*, r> = (1 - gamma) <nu0, V*>, the expected reward per "
+            "step " + _AVERAGE,
         ),
     )
 }

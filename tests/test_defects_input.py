@@ -314,7 +314,7 @@ def test_list_says_what_objective_means_and_it_is_so(capsys, algorithm, normaliz
     status, out, _ = run(capsys, "list", "--json")
     assert status == 0
     meaning = json.loads(out)["algorithms"][algorithm]["objective"]
-    assert ("(1 - gamma) <nu0, V>" in meaning) == normalized
+    assert bool(re.search(r"\(1 - gamma\) <nu0, V\*?>", meaning)) == normalized
     assert normalized or "<nu0, V>" in meaning
     status, out, err = run(capsys, "solve", algorithm, "gym:FrozenLake-v1", "--json")
     assert status == 0, err
