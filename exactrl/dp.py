@@ -317,8 +317,9 @@ def _solve(
     if not np.all(np.isfinite(x)) or rho > max(target, floor):
         raise SolverError(
             f"{what}: the linear solve did not reach the residual {max(target, floor):.3g} "
-            f"(||b - M x||_inf = {rho:.3g} for n = {n} unknowns); use value_iteration or "
-            "modified_policy_iteration for this MDP, or a looser tol"
+            f"(||b - M x||_inf = {rho:.3g} for n = {n} unknowns); use value iteration or "
+            "modified policy iteration (exactrl solve vi / mpi) for this MDP, or a looser tol "
+            "(--tol)"
         )
     return x, rho
 

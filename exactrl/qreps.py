@@ -1078,7 +1078,8 @@ def _lbfgs_route(problem: _LBE, kernel, theta0, w, tol, max_iter, target, accept
             f"Q-REPS step did not converge: {measure} = {final:.3g} > {accept:g} after "
             f"{nit} L-BFGS-B iterations ({result.message}) and {polish_steps} Newton "
             f"steps{tried}. Pairs with very little mass limit float64 here: try a smaller "
-            "eta/alpha, or a reference p0 with more mass where the flow goes"
+            "eta or alpha (--eta, --alpha), or (from Python) a reference p0 with more mass "
+            "where the flow goes"
         )
     info.update(route="lbfgs", newton_steps=polish_steps, lbfgs_iterations=nit)
     return theta, info

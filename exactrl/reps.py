@@ -859,7 +859,8 @@ def _reps_step(
         )
         raise SolverError(
             f"REPS step did not converge: {measure} = {flow:.3g} > {accept:g} after {done}"
-            f"{tried}; try a smaller eta or a p0 with more mass where the flow goes"
+            f"{tried}; try a smaller eta (--eta) or (from Python) a p0 with more mass where the "
+            "flow goes"
         )
     kl = kl_divergence(p, log_p, log_p0.ravel())
     reward = float(p @ mdp.r.ravel())

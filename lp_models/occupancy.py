@@ -148,7 +148,7 @@ def _resolve_solver(solver: str) -> str:
     if name not in installed:
         raise InvalidInputError(
             f"unknown or uninstalled CVXPY solver {solver!r}; installed: {', '.join(installed)} "
-            "(case-insensitive); pass one of them, e.g. solver='CLARABEL'"
+            "(case-insensitive); pass one of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
         )
     return name
 
