@@ -23,6 +23,9 @@ from exactrl.algorithms import ALGORITHMS, FROM_SIGNATURE
 from exactrl.envs.npz import OPTIONAL_DEFAULTS, load_npz, missing_defaults
 from exactrl.mdp import AVERAGE_REWARD_HORIZON, VALUE_BOUND, value_scale
 
+#: The repository root: subprocesses import this checkout's exactrl and tests from there.
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
 # ----------------------------------------------------------------------------------------------
 # Item 1: no doctest may depend on the sign of zero, BLAS summation order or thread count.
 
@@ -78,7 +81,7 @@ def test_default_hypothesis_profile_is_deterministic():
         "print(settings.default.derandomize, settings.default.database)"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, check=True
     )
     assert out.stdout.split() == ["True", "None"]
 
@@ -92,7 +95,7 @@ def test_random_exploration_is_opt_in():
         "print(settings.default.derandomize)"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, check=True
     )
     assert out.stdout.split() == ["False"]
 
@@ -185,6 +188,7 @@ def test_a_floating_point_warning_is_a_solver_failure_in_one_line():
     instead of leaking the RuntimeWarning and printing an 'optimal' answer."""
     done = subprocess.run(
         [sys.executable, "-m", "exactrl", "solve", "cql-im", "nchain", "--temp", "1e300"],
+        cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=120,
