@@ -21,6 +21,7 @@ import os
 import sys
 import threading
 import time
+import traceback
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, TextIO
@@ -53,6 +54,34 @@ class _ArgumentParser(argparse.ArgumentParser):
         raise InvalidInputError(f"{message} (see '{self.prog} --help')")
 
 
+class _LazyHelp(str):
+    """A help text computed only when ``--help`` prints it (the defaults some options read from
+    their function's signature need that function imported)."""
+
+    def __new__(cls, make: Callable[[], str]) -> _LazyHelp:
+        text = super().__new__(cls, "(computed for --help)")
+        text.make = make
+        return text
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Resolves :class:`_LazyHelp` texts."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help
+        return text.make().replace("%", "%%") if isinstance(text, _LazyHelp) else text
+
+
+def _option_help(takers: list[tuple[str, Option]]) -> str:
+    """``HELP (default D1 for a, b; D2 for c)``, with each algorithm's actual default."""
+    by_default: dict[str, list[str]] = {}
+    for algorithm, option in takers:
+        value = get_algorithm(algorithm).default(option)
+        by_default.setdefault(str(value), []).append(algorithm)
+    defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
+    return f"{takers[0][1].help} (default {defaults})"
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog="exactrl",
@@ -65,6 +94,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     solve = commands.add_parser(
         "solve",
+        formatter_class=_HelpFormatter,
         help="solve an MDP exactly and print the certified answer",
         description=(
             "Solve ENV with ALGORITHM and print V*, the policy, the objective, the certificate "
@@ -79,16 +109,12 @@ def _build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
     for name, takers in _options_by_name().items():
         first = takers[0][1]
-        by_default: dict[str, list[str]] = {}
-        for algorithm, option in takers:
-            by_default.setdefault(str(option.default), []).append(algorithm)
-        defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
         solve.add_argument(
             first.flag,
             dest=name,
             type=first.type,
             default=None,
-            help=f"{first.help} (default {defaults})",
+            help=_LazyHelp(lambda takers=takers: _option_help(takers)),
         )
     solve.add_argument(
         "--behavior",
@@ -125,15 +151,21 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(SAMPLED))
     sample.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
     sample.add_argument("--gamma", type=float, help="discount in [0, 1) (default: the env's)")
-    sample.add_argument("--transitions", type=int, default=10_000, help="N (default 10000)")
-    sample.add_argument("--sampler", default="eg", help="eg (exponentiated gradient) or br")
-    sample.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    sample.add_argument("--eta", type=float, help="eta (default: the exact algorithm's)")
-    sample.add_argument("--alpha", type=float, help="alpha, qreps (default: the exact one's)")
+    sample.add_argument(
+        "--transitions", type=int, help=f"qreps/reps: N (default {SAMPLE_TRANSITIONS})"
+    )
+    sample.add_argument(
+        "--sampler", help="qreps: eg (exponentiated gradient, the default) or br (best response)"
+    )
+    sample.add_argument("--seed", type=int, default=0, help="random seed, >= 0 (default 0)")
+    sample.add_argument("--eta", type=float, help="qreps/reps: eta (default: the exact one's)")
+    sample.add_argument(
+        "--alpha", type=float, help="qreps/cql: alpha (default: the exact algorithm's)"
+    )
     sample.add_argument(
         "--steps",
         type=int,
-        help=f"MinMax rounds T (default {MINMAX_STEPS}) or SGD steps of the offline algorithms "
+        help=f"qreps: MinMax rounds T (default {MINMAX_STEPS}); iql/eiql/cql: SGD steps "
         f"(default {OFFLINE_STEPS})",
     )
     sample.add_argument("--tau", type=float, help="iql/eiql: expectile level (default: exact's)")
@@ -211,6 +243,22 @@ def _options_by_name() -> dict[str, list[tuple[str, Option]]]:
         for option in spec.options:
             takers.setdefault(option.name, []).append((spec.name, option))
     return takers
+
+
+def _make_env(args: argparse.Namespace, stderr: TextIO) -> TabularMDP:
+    """``envs.make(args.env, gamma=args.gamma)``, with a note on stderr for each optional key an
+    ``.npz`` file lacks (gamma, nu0): the default used instead."""
+    mdp = envs.make(args.env, gamma=args.gamma)
+    path = args.env.strip()
+    if path.lower().endswith(".npz"):
+        from exactrl.envs.npz import missing_defaults
+
+        for key, default in missing_defaults(path).items():
+            if key == "gamma" and args.gamma is not None:
+                continue
+            how = "pass --gamma" if key == "gamma" else "add nu0 to the file"
+            stderr.write(f"exactrl: note: {path} has no {key}; using {default} ({how} to set it)\n")
+    return mdp
 
 
 def _algorithm_kwargs(spec: AlgorithmSpec, args: argparse.Namespace) -> dict[str, Any]:
@@ -417,7 +465,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
             f"{flag} applies only to the offline algorithms ({offline}); {spec.name} solves the "
             "MDP itself"
         )
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     if spec.finite_horizon:  # a finite sum: gamma = 1 is meaningful; the solver asks for T
         kwargs.setdefault("horizon", None)
     elif not spec.average_reward:
@@ -530,8 +578,36 @@ SAMPLED = ("qreps", "reps", "iql", "eiql", "cql")
 #: Offline algorithms with an SGD version, and the default number of SGD steps.
 SAMPLED_OFFLINE = ("iql", "eiql", "cql")
 OFFLINE_STEPS = 20_000
+#: Transitions N that ``sample qreps|reps`` draws by default.
+SAMPLE_TRANSITIONS = 10_000
+#: The options of ``exactrl sample`` and the algorithms that take them (the others refuse them).
+SAMPLE_OPTIONS: dict[str, tuple[str, ...]] = {
+    "transitions": ("qreps", "reps"),
+    "sampler": ("qreps",),
+    "eta": ("qreps", "reps"),
+    "alpha": ("qreps", "cql"),
+    "steps": ("qreps", "iql", "eiql", "cql"),
+    "tau": ("iql", "eiql"),
+    "p": ("eiql",),
+    "dataset": ("iql", "eiql", "cql"),
+}
 #: MinMax-Q-REPS defaults: rounds, learner step, EG step, gradient draws per round.
 MINMAX_STEPS, MINMAX_BETA, MINMAX_BETA_PRIME, MINMAX_BATCH = 3000, 0.5, 0.1, 32
+
+
+def _check_sample_options(args: argparse.Namespace) -> None:
+    """Refuse a ``sample`` option the algorithm does not take (as ``solve`` does) and a bad
+    ``--seed`` / ``--steps``, before anything runs."""
+    for name, takers in SAMPLE_OPTIONS.items():
+        if getattr(args, name) is not None and args.algorithm not in takers:
+            raise InvalidInputError(
+                f"--{name} does not apply to sample {args.algorithm}; it applies to: "
+                + ", ".join(takers)
+            )
+    if args.seed < 0:
+        raise InvalidInputError(f"--seed must be a nonnegative integer; got {args.seed}")
+    if args.steps is not None and args.steps < 1:
+        raise InvalidInputError(f"--steps must be >= 1; got {args.steps}")
 
 
 def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
@@ -544,21 +620,21 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         raise InvalidInputError(
             f"{args.algorithm} has no sampled version; sampled: {', '.join(SAMPLED)}"
         )
+    _check_sample_options(args)
     if args.algorithm in SAMPLED_OFFLINE:
         return _sample_offline(args, stdout, stderr)
-    for flag in ("dataset", "tau", "p"):
-        if getattr(args, flag) is not None:
-            raise InvalidInputError(
-                f"--{flag} applies to sample {', '.join(SAMPLED_OFFLINE)}, not {args.algorithm}"
-            )
     if args.steps is None:
         args.steps = MINMAX_STEPS
+    if args.transitions is None:
+        args.transitions = SAMPLE_TRANSITIONS
+    if args.sampler is None:
+        args.sampler = "eg"
     if args.transitions < 1:
         raise InvalidInputError(f"--transitions must be >= 1; got {args.transitions}")
     if args.sampler not in ("eg", "br"):
         raise InvalidInputError(f"--sampler must be eg or br; got {args.sampler!r}")
     spec = get_algorithm(args.algorithm)
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
     rng = numpy.random.default_rng(args.seed)
     module = importlib.import_module(f"exactrl.{spec.name}")
@@ -667,13 +743,8 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
     from exactrl import datasets, dp, sampled_offline
 
     spec = get_algorithm(args.algorithm)
-    for flag, applies in (("tau", ("iql", "eiql")), ("p", ("eiql",)), ("alpha", ("cql",))):
-        if getattr(args, flag) is not None and spec.name not in applies:
-            raise InvalidInputError(f"--{flag} applies to sample {', '.join(applies)} only")
-    if args.eta is not None:
-        raise InvalidInputError("--eta applies to sample qreps and reps only")
     steps = OFFLINE_STEPS if args.steps is None else args.steps
-    mdp = envs.make(args.env, gamma=args.gamma)
+    mdp = _make_env(args, stderr)
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
     dataset_spec = args.dataset or default_behavior(args.env)
     data = datasets.dataset_from_spec(mdp, dataset_spec)
@@ -734,6 +805,7 @@ def _listing() -> dict[str, Any]:
             "average_reward": spec.average_reward,
             "finite_horizon": spec.finite_horizon,
             "offline": spec.offline,
+            "objective": spec.objective,
             "options": {o.name: {"default": spec.default(o), "help": o.help} for o in spec.options},
         }
         for spec in ALGORITHMS.values()
@@ -764,6 +836,7 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
             gamma_one = "  [finite horizon; gamma = 1 allowed]"
         offline = "  [offline: --behavior SPEC or --dataset SPEC]" if entry["offline"] else ""
         lines.append(f"  {name:<{width}} {entry['summary']}{gamma_one}{offline}")
+        lines.append(f"  {'':<{width}} objective: {entry['objective']}")
         for option, meta in entry["options"].items():
             flag = "--" + option.replace("_", "-")
             lines.append(f"  {'':<{width}} {flag} (default {meta['default']}): {meta['help']}")
@@ -780,8 +853,8 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
     return EXIT_OK
 
 
-def _export(args: argparse.Namespace, stdout: TextIO) -> int:
-    mdp = envs.make(args.env, gamma=args.gamma)
+def _export(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    mdp = _make_env(args, stderr)
     envs.save_npz(mdp, args.path)
     stdout.write(f"wrote {args.path}: {mdp.describe()}\n")
     return EXIT_OK
@@ -794,7 +867,7 @@ def _run(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         return _sample(args, stdout, stderr)
     if args.command == "list":
         return _list(args, stdout)
-    return _export(args, stdout)
+    return _export(args, stdout, stderr)
 
 
 def _show_notes(stderr: TextIO) -> Callable[..., None]:
@@ -811,16 +884,35 @@ def _show_notes(stderr: TextIO) -> Callable[..., None]:
     return showwarning
 
 
+def _floating_point_failure(warning: RuntimeWarning) -> str:
+    """One line for a floating-point warning raised as an error: what and where it happened."""
+    frames = traceback.extract_tb(warning.__traceback__)
+    where = ""
+    if frames:
+        frame = frames[-1]
+        where = f" in {os.path.basename(frame.filename)}:{frame.lineno} ({frame.name})"
+    return (
+        f"floating-point error{where}: {warning}; the computation left float64's range — try "
+        "smaller values of the algorithm's parameters (see 'exactrl list') or rescale the rewards"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 solver failed, 2 bad input)."""
     stdout, stderr = sys.stdout, sys.stderr
     try:
-        args = _build_parser().parse_args(argv)
         with warnings.catch_warnings():
+            # A floating-point warning (overflow, invalid value, division by zero) means the
+            # solver computed with inf or NaN: it has failed, whatever it would have printed.
+            warnings.simplefilter("error", RuntimeWarning)
             warnings.showwarning = _show_notes(stderr)
+            args = _build_parser().parse_args(argv)
             return _run(args, stdout, stderr)
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
+    except RuntimeWarning as warning:
+        stderr.write(f"exactrl: solver failed: {_floating_point_failure(warning)}\n")
+        return EXIT_SOLVER_FAILED
     except InvalidInputError as error:
         stderr.write(f"exactrl: error: {error}\n")
         return EXIT_BAD_INPUT

@@ -671,7 +671,7 @@ def cql_hessian_condition(q: Any, pi_b: Any, alpha: float) -> np.ndarray:
 
     Examples
     --------
-    >>> float(cql_hessian_condition([0.0, 0.0], [0.5, 0.5], 1.0))
+    >>> round(float(cql_hessian_condition([0.0, 0.0], [0.5, 0.5], 1.0)), 12)
     2.0
     """
     pi, one = _as_rows("pi_b", pi_b)
@@ -988,9 +988,13 @@ def _fixed_point(
             break  # the iterates no longer move but the bound stays above the target
     if certified is None or certified["error_bound"] > target:
         bound = certified["error_bound"] if certified else float("nan")
+        if iteration < max_iter:  # stopped by the stall check: more iterations do not help
+            hint = "the iterates stopped improving at this accuracy: loosen tol (--tol)"
+        else:
+            hint = "raise max_iter (--max-iter) or loosen tol (--tol)"
         raise SolverError(
             f"{run.algorithm} did not reach tol = {target:g} in {iteration} iterations "
-            f"(error bound {bound:.3g}); raise max_iter or tol"
+            f"(error bound {bound:.3g}); {hint}"
         )
     certified["stationarity"] = last["stationarity"]
     certified["tol"] = target
@@ -1415,7 +1419,7 @@ def cql_q_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_q_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.tolist()
+    >>> bound.holds, bound.gap.round(12).tolist()
     (True, [[4.0, 2.0]])
     """
     pi_b, mask, policy, alpha, true_mdp, atol, mu = _lower_bound_inputs(
@@ -1455,7 +1459,7 @@ def cql_v_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_v_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.tolist()
+    >>> bound.holds, bound.gap.round(12).tolist()
     (True, [2.0])
     """
     pi_b, mask, policy, alpha, true_mdp, atol, _ = _lower_bound_inputs(

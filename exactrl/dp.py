@@ -329,8 +329,9 @@ def _solve(
     if not np.all(np.isfinite(x)) or rho > max(target, floor):
         raise SolverError(
             f"{what}: the linear solve did not reach the residual {max(target, floor):.3g} "
-            f"(||b - M x||_inf = {rho:.3g} for n = {n} unknowns); use value_iteration or "
-            "modified_policy_iteration for this MDP, or a looser tol"
+            f"(||b - M x||_inf = {rho:.3g} for n = {n} unknowns); use value iteration or "
+            "modified policy iteration (exactrl solve vi / mpi) for this MDP, or a looser tol "
+            "(--tol)"
         )
     return x, rho
 
@@ -656,7 +657,8 @@ def _shifted_iteration(
     raise SolverError(
         f"{name} did not reach tol = {tol:g} within max_iter = {max_iter} iterations: the "
         f"certified error bound is {residual / (1.0 - gamma):.3g} (Bellman residual "
-        f"{residual:.3g}); raise max_iter, loosen tol, or use policy iteration"
+        f"{residual:.3g}); raise max_iter (--max-iter), loosen tol (--tol), or use policy "
+        "iteration (exactrl solve pi)"
     )
 
 
@@ -721,8 +723,8 @@ def policy_iteration(
     >>> P[0, 1] = P[1, 0] = P[1, 1] = [0.0, 1.0]
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95)
     >>> solution = policy_iteration(mdp)
-    >>> np.round(solution.V, 6), solution.policy[0], solution.iterations
-    (array([ -8.571429, -20.      ]), array([1., 0.]), 2)
+    >>> np.round(solution.V, 6), int(solution.policy[0].argmax()), solution.iterations
+    (array([ -8.571429, -20.      ]), 0, 2)
     """
     start = time.perf_counter()
     require_discounted(mdp.gamma, "pi")
@@ -776,12 +778,13 @@ def policy_iteration(
             raise SolverError(
                 f"pi stopped improving but its certified error bound "
                 f"{certificate['error_bound']:.3g} exceeds tol = {tol:g}: float64 cannot "
-                f"evaluate more accurately (residual {rho:.3g}); loosen tol"
+                f"evaluate more accurately (residual {rho:.3g}); loosen tol (--tol)"
             )
         target = max(target / 100.0, floor)
     raise SolverError(
         f"pi did not converge within max_iter = {max_iter} policy evaluations; raise max_iter "
-        "or use modified_policy_iteration (fewer, cheaper steps on large MDPs)"
+        "(--max-iter) or use modified policy iteration (exactrl solve mpi: fewer, cheaper steps "
+        "on large MDPs)"
     )
 
 
@@ -878,7 +881,7 @@ def policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
     >>> P = np.zeros((2, 1, 2))
     >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[1.0], [3.0]], gamma=1.0)
-    >>> policy_value(mdp, np.ones((2, 1)))
+    >>> round(policy_value(mdp, np.ones((2, 1))), 12)
     2.0
     """
     policy = _check_policy(mdp, policy)

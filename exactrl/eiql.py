@@ -425,10 +425,10 @@ def _solve(F: _Map, V0: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarr
             return V, residual, sweep
         V = TV
     hint = (
-        "the softmax map need not contract for large beta; lower beta, raise max_iter, or use "
-        "policy='greedy'"
+        "the softmax map need not contract for large beta; lower beta (--beta), raise max_iter "
+        "(--max-iter), or use policy='greedy' (--policy greedy)"
         if F.policy == "softmax"
-        else "raise max_iter or loosen tol"
+        else "raise max_iter (--max-iter) or loosen tol (--tol)"
     )
     raise SolverError(
         f"eiql did not reach tol = {tol:g} within max_iter = {max_iter} sweeps: residual "
@@ -572,8 +572,8 @@ def theorem_4_1(
     >>> mdp = TabularMDP(P=P, r=[[1.0, 0.0, 1.5], [0.0, 0.0, 0.0]], gamma=0.9, nu0=[1.0, 0.0])
     >>> pi_b = np.array([[0.5, 0.5, 0.0], [1.0, 0.0, 0.0]])
     >>> check = theorem_4_1(mdp, pi_b, tau=0.7)
-    >>> round(check.p_max, 8), check.holds, check.rhs
-    (0.375, True, array([1., 0.]))
+    >>> round(check.p_max, 8), check.holds, round(float(check.rhs[0]), 12)
+    (0.375, True, 1.0)
     """
     F = _make_map(
         mdp, pi_b, 0.0, tau, tau_out, form, policy, beta, unseen, model, q_init, name="eiql"

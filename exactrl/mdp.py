@@ -41,13 +41,29 @@ from exactrl.errors import InvalidMDPError, UnsupportedDiscountError
 __all__ = [
     "AVERAGE_REWARD_ALGORITHMS",
     "PROBABILITY_ATOL",
+    "VALUE_BOUND",
     "TabularMDP",
+    "as_real_array",
     "check_policy_support",
     "require_discounted",
+    "value_scale",
 ]
 
 #: How far a row of P, or ν0, may be from summing to one (the rule of ``TabularMDP``).
 PROBABILITY_ATOL = 1e-9
+
+#: The largest value scale :func:`value_scale` accepts, max|r| / (1 - γ) (a bound on |V| and |Q|
+#: of every policy). Solvers form products and squares of values — CQL's squared penalty
+#: ½ π_b (q - y)², L-BFGS's curvature pairs in Q-REPS and REPS, |V|·(1/tol) in certificates —
+#: so |V|² must stay below float64's maximum 1.8e308 with room for sums over pairs and the
+#: temperatures; measured on NChain at γ = 0.99 (``exactrl solve ALG``), the first overflow came
+#: at a scale of 1e156 (Q-REPS) and 1e158 (CQL, CQL-IM), 1e202 (CQL-Bohn), 1e309 (VI, MPI).
+VALUE_BOUND = 1e150
+
+#: At γ = 1 the horizon 1/(1 - γ) of :func:`value_scale` is replaced by this, that of the
+#: discount at which the average-reward reference is computed (``exactrl._duals.BLACKWELL_GAMMA``
+#: = 1 - 1e-6); the bias of an average-reward solution is bounded by the same scale.
+AVERAGE_REWARD_HORIZON = 1e6
 
 #: Algorithms that implement an average-reward form and so accept γ = 1.
 AVERAGE_REWARD_ALGORITHMS: tuple[str, ...] = ("lp", "reps", "qreps")
@@ -66,17 +82,100 @@ def require_discounted(gamma: float, algorithm: str) -> None:
         )
 
 
+def value_scale(max_abs_reward: float, gamma: float) -> float:
+    r"""The value scale :math:`\max|r| / (1 - \gamma)`, a bound on :math:`|V^\pi|` for every π.
+
+    At γ = 1 the horizon :math:`1/(1-\gamma)` is :data:`AVERAGE_REWARD_HORIZON`. Overflow gives
+    ``inf``.
+
+    >>> value_scale(2.0, 0.5), value_scale(2.0, 1.0)
+    (4.0, 2000000.0)
+    """
+    horizon = AVERAGE_REWARD_HORIZON if gamma >= 1.0 else 1.0 / (1.0 - gamma)
+    with np.errstate(over="ignore"):
+        return float(np.float64(max_abs_reward) * horizon)
+
+
+def _check_value_scale(mdp: TabularMDP) -> None:
+    """Reject rewards whose value scale exceeds :data:`VALUE_BOUND` (the rule of ``TabularMDP``).
+
+    Called at the end of ``__post_init__``; R (the rewards that sampling draws) counts as well,
+    infeasible pairs (r = -inf) do not.
+    """
+    rewards = mdp.finite_r if mdp.R is None else np.concatenate([mdp.finite_r.ravel(), mdp.R.data])
+    if rewards.size == 0:
+        return
+    flat = np.abs(rewards).ravel()
+    k = int(np.argmax(flat))
+    scale = value_scale(flat[k], mdp.gamma)
+    if scale <= VALUE_BOUND:
+        return
+    if k < mdp.r.size:
+        where = "r[{}, {}]".format(*divmod(k, mdp.num_actions))
+    else:
+        j = k - mdp.r.size
+        row = int(np.searchsorted(mdp.R.indptr, j, side="right") - 1)
+        where = "R[{}, {}, {}]".format(*divmod(row, mdp.num_actions), int(mdp.R.indices[j]))
+    if mdp.gamma >= 1.0:
+        rule = "max|r| * 1e6 (the horizon used at gamma = 1)"
+    else:
+        rule = "max|r| / (1 - gamma)"
+    raise InvalidMDPError(
+        f"rewards too large for float64: {rule} = {scale:.3g} (|{where}| = {flat[k]:.3g}, "
+        f"gamma = {mdp.gamma:g}) exceeds {VALUE_BOUND:g}, the bound on |V| under which every "
+        "solver's products and squares of values stay finite; rescale the rewards (values "
+        "scale with them) or lower gamma"
+    )
+
+
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.flags.writeable = False
     return array
 
 
+def as_real_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array; InvalidMDPError unless every entry is a real number.
+
+    Booleans and integers are cast; complex entries are refused (a cast would silently drop the
+    imaginary part), as are strings and other non-numeric data.
+
+    >>> as_real_array("P", [[1, 0]]).dtype
+    dtype('float64')
+    >>> as_real_array("P", [[1.0 + 0.5j]])
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidMDPError: P must hold real numbers; got complex entries (dtype \
+complex128, largest |imaginary part| 0.5); pass the real part if the imaginary one is roundoff
+    """
+    try:
+        array = value.data if sp.issparse(value) else np.asarray(value)
+    except (TypeError, ValueError) as error:  # ragged nested lists
+        raise InvalidMDPError(f"{name} must be an array of real numbers; {error}") from None
+    kind = array.dtype.kind
+    if kind == "c":
+        imaginary = float(np.max(np.abs(array.imag), initial=0.0))
+        raise InvalidMDPError(
+            f"{name} must hold real numbers; got complex entries (dtype {array.dtype}, largest "
+            f"|imaginary part| {imaginary:.3g}); pass the real part if the imaginary one is "
+            "roundoff"
+        )
+    if kind not in "biuf":
+        what = _DTYPE_KINDS.get(kind, kind)
+        raise InvalidMDPError(f"{name} must hold real numbers; got dtype {array.dtype} ({what})")
+    return np.asarray(array, dtype=np.float64)
+
+
+#: numpy dtype kinds, for messages.
+_DTYPE_KINDS = {"U": "strings", "S": "bytes", "O": "Python objects", "V": "records", "M": "dates"}
+
+
 def _as_csr(name: str, value, num_states: int | None) -> sp.csr_matrix:
     """Cast ``value`` (dense (S, A, S), dense (S*A, S) or sparse) to a canonical float64 CSR."""
     if sp.issparse(value):
+        as_real_array(name, value)  # the stored entries are real numbers
         matrix = sp.csr_matrix(value, dtype=np.float64, copy=True)
     else:
-        dense = np.asarray(value, dtype=np.float64)
+        dense = as_real_array(name, value)
         if dense.ndim == 3:
             S, A, T = dense.shape
             if S != T:
@@ -130,7 +229,10 @@ class TabularMDP:
     Raises
     ------
     InvalidMDPError
-        Naming the rule, the first offending entry and its value.
+        Naming the rule, the first offending entry and its value. Besides the shapes, P
+        row-stochastic, r finite and ν0 a distribution, the value scale max|r| / (1 - γ) (with
+        1/(1 - γ) read as 1e6 at γ = 1; R counts too) must not exceed :data:`VALUE_BOUND` =
+        1e150, so that no solver overflows on squares of values.
 
     Examples
     --------
@@ -265,6 +367,7 @@ class TabularMDP:
         object.__setattr__(self, "nu0", _readonly(nu0))
         object.__setattr__(self, "actions", _readonly(actions))
         object.__setattr__(self, "finite_r", _readonly(np.where(actions, r, 0.0)))
+        _check_value_scale(self)
 
     def _given_actions(self, S: int, A: int) -> np.ndarray:
         """The ``actions`` argument as an (S, A) bool array (all True when omitted)."""

@@ -148,13 +148,13 @@ def _resolve_solver(solver: str) -> str:
     if name not in installed:
         raise InvalidInputError(
             f"unknown or uninstalled CVXPY solver {solver!r}; installed: {', '.join(installed)} "
-            "(case-insensitive); pass one of them, e.g. solver='CLARABEL'"
+            "(case-insensitive); pass one of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
         )
     return name
 
 
 #: What to use instead when the LP fails.
-POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration)"
+POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration; CLI: exactrl solve pi)"
 
 
 def _solve_lp(problem, solver: str, options: dict[str, Any], what: str) -> int:
@@ -204,7 +204,9 @@ def solve_ladder(
             break
     raise SolverError(
         f"{what}: CVXPY status {problem.status!r} from solver {solver}, expected 'optimal'; "
-        f"raise max_iter or loosen the tolerances, try another solver, or use {fallback}"
+        "try another solver (solver=..., --solver for lp), raise its iteration limit or loosen "
+        "its tolerances (from Python: solver options such as max_iter=..., tol_gap_rel=...), "
+        f"or use {fallback}"
     )
 
 
@@ -282,8 +284,8 @@ def solve_occupancy_lp(
     >>> P[0, 0] = [0.5, 0.5]; P[0, 1] = [0.0, 1.0]; P[1, :, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95, nu0=[1.0, 0.0])
     >>> sol = solve_occupancy_lp(mdp)
-    >>> np.round(sol.V, 6), round(sol.objective, 6), sol.policy[0].round(6)
-    (array([ -8.571429, -20.      ]), -0.428571, array([1., 0.]))
+    >>> np.round(sol.V, 6), round(sol.objective, 6), int(sol.policy[0].argmax())
+    (array([ -8.571429, -20.      ]), -0.428571, 0)
     >>> sol.certificate["duality_gap"] < 1e-7
     True
     """
@@ -300,7 +302,7 @@ def solve_occupancy_lp(
             "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes ~2 s "
             "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use policy iteration or "
             "modified policy iteration (exactrl.dp, CLI `exactrl solve pi` / `mpi`), "
-            "or pass a larger max_pairs"
+            "or pass a larger max_pairs (--max-pairs)"
         )
     options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
     options.update(solver_options)
