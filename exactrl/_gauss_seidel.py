@@ -47,7 +47,8 @@ applied by scipy's CSR product at most :data:`JACOBI_POLICY_SWEEPS` times, stopp
 
 Stopping and the certificate
 ----------------------------
-The iteration starts from :math:`V_0 = \min_{s,a} r(s,a) / (1-\gamma)`, so :math:`T V_0 \ge V_0`
+The iteration starts from :math:`V_0 = \min_{s,a} r(s,a) / (1-\gamma)` (the minimum over the
+feasible pairs), so :math:`T V_0 \ge V_0`
 and all iterates increase monotonically to :math:`V^*` (Puterman Thm. 6.5.5). Then the change of
 the Gauss-Seidel Bellman sweep bounds the Jacobi residual from above,
 :math:`\|T_{\mathrm{GS}} V - V\|_\infty \ge \|T V - V\|_\infty` (each state's update sees values at
@@ -65,6 +66,16 @@ the sweeps continue. With :math:`\delta = TV - V`, monotonicity gives
 
 which halves the certified bound when :math:`\delta \ge 0`; it is applied and certified again, and
 kept only if its certificate is smaller.
+
+Infeasible actions
+------------------
+An infeasible pair has :math:`r = -\infty` (:mod:`exactrl.mdp`), which the relabelling keeps
+(it only multiplies by :math:`1/(1 - \gamma p_a) > 0`): its candidate value in a Bellman sweep
+is :math:`-\infty` while V is finite, and the strict comparison of the row maximum keeps a
+feasible action, whose value is finite, so the greedy policy, and with it every policy sweep, uses
+feasible rows only. The start :math:`V_0` takes the minimum reward over the feasible pairs. The
+sweep order and the depth probe read the transitions of every pair, infeasible ones included;
+they only choose the order and the kind of sweep, never the answer, which is certified as above.
 
 References
 ----------
@@ -426,6 +437,14 @@ def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no
 # --------------------------------------------------------------------------------------------
 
 
+def _lowest_reward(mdp: TabularMDP) -> float:
+    r""":math:`\min r(s, a)` over the feasible pairs (``r = -inf`` on the others would start the
+    sweeps at :math:`-\infty`); the start :math:`V_0` of the monotone iteration is it over 1 - γ."""
+    if not mdp.has_infeasible:
+        return float(mdp.r.min())
+    return float(np.min(mdp.r, where=mdp.actions, initial=np.inf))
+
+
 def _check_arguments(tol, max_iter, progress) -> tuple[float, int]:
     if isinstance(tol, bool) or not isinstance(tol, int | float | np.floating | np.integer):
         raise InvalidInputError(f"tol must be a positive number; got {tol!r}")
@@ -607,7 +626,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         P.indptr, P.indices, P.data, mdp.r.ravel(), order, gamma, A, True
     )
     # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
-    V = np.full(S, float(mdp.r.min()) / (1.0 - gamma))
+    V = np.full(S, _lowest_reward(mdp) / (1.0 - gamma))
     policy = np.zeros(S, dtype=np.int64)
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
     stall = _Stall(tol)
@@ -647,7 +666,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
     P = mdp.P
     r = mdp.r.ravel()
-    V = np.full(S, float(mdp.r.min()) / (1.0 - gamma))
+    V = np.full(S, _lowest_reward(mdp) / (1.0 - gamma))
     TV = np.empty(S)
     policy = np.full(S, -1, dtype=np.int64)  # no action yet: the first step counts as a change
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies

@@ -89,6 +89,17 @@ iteration — a constant commutes with :math:`T_\pi` up to the factor :math:`\ga
 the same certified bound. The numba backend (:mod:`exactrl._gauss_seidel`, the default from
 :math:`SA \ge 1000`) runs Gauss-Seidel sweeps on deep MDPs and Jacobi sweeps on shallow ones.
 
+Infeasible actions
+------------------
+On an MDP with infeasible pairs (:mod:`exactrl.mdp`, "Infeasible actions") the Bellman operator
+maximizes over the feasible actions only: ``mdp.backup`` gives :math:`Q = -\infty` on an
+infeasible pair, so no row maximum, greedy policy or improvement step picks it, and every
+returned ``Q`` is :math:`-\infty` there (JSON ``null``). Policy evaluation forms
+:math:`r_\pi` from ``mdp.finite_r`` (a policy's zero weight on an infeasible pair adds 0, never
+:math:`0 \cdot (-\infty)`), a given policy with mass on an infeasible pair is rejected, and the
+certificate is unchanged: :math:`T` is still a monotone :math:`\gamma`-contraction on the
+feasible actions. On MDPs without infeasible pairs nothing changes.
+
 The average-reward case (γ = 1)
 -------------------------------
 Only :func:`policy_value` and :func:`occupancy_measure` accept γ = 1. They use the Cesàro limit
@@ -124,7 +135,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse import csgraph
 
 from exactrl.errors import InvalidInputError, SolverError
-from exactrl.mdp import TabularMDP, require_discounted
+from exactrl.mdp import TabularMDP, check_policy_support, require_discounted
 from exactrl.solution import Solution
 
 __all__ = [
@@ -172,9 +183,15 @@ Progress = Callable[[int, float], object] | None
 def greedy_policy(Q: np.ndarray) -> np.ndarray:
     """The deterministic greedy policy of ``Q`` (S, A) as one-hot rows; ties go to the lowest one.
 
+    An entry ``-inf`` (an infeasible action: ``mdp.backup`` puts it there) is never chosen in a
+    row that has a finite entry, which every state of a valid MDP has, even when the finite
+    entries are tied.
+
     >>> greedy_policy(np.array([[1.0, 2.0], [3.0, 3.0]]))
     array([[0., 1.],
            [1., 0.]])
+    >>> greedy_policy(np.array([[-np.inf, 0.0, 0.0]])).tolist()
+    [[0.0, 1.0, 0.0]]
     """
     Q = np.asarray(Q, dtype=np.float64)
     policy = np.zeros_like(Q)
@@ -227,12 +244,14 @@ def _check_progress(progress) -> None:
 
 
 def _check_policy(mdp: TabularMDP, policy, name: str = "policy") -> np.ndarray:
-    """A float64 copy of ``policy`` after checking shape (S, A), nonnegativity and row sums."""
+    """A float64 copy of ``policy`` after checking shape (S, A), nonnegativity, row sums and that
+    it puts no mass on an infeasible pair (:func:`exactrl.mdp.check_policy_support`)."""
     S, A = mdp.num_states, mdp.num_actions
     policy = np.array(policy, dtype=np.float64)
     if policy.shape != (S, A):
         raise InvalidInputError(f"{name} must have shape (S, A) = ({S}, {A}); got {policy.shape}")
     check_stochastic_rows(policy, name)
+    check_policy_support(mdp, policy, name)
     return policy
 
 
@@ -270,11 +289,16 @@ def _policy_kernel(mdp: TabularMDP, policy: np.ndarray) -> tuple[sp.csr_matrix, 
     )
     P_pi = (Pi @ mdp.P).tocsr()
     P_pi.eliminate_zeros()
-    return P_pi, np.einsum("sa,sa->s", policy, mdp.r)
+    # finite_r, not r: a zero weight on an infeasible pair (r = -inf) must add 0, not nan.
+    return P_pi, np.einsum("sa,sa->s", policy, mdp.finite_r)
 
 
 def _action_kernel(mdp: TabularMDP, actions: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
-    """The kernel and reward of the deterministic policy s -> actions[s] (row selection of P)."""
+    """The kernel and reward of the deterministic policy s -> actions[s] (row selection of P).
+
+    ``actions`` must be feasible (checked policies and greedy choices are): an infeasible one
+    would give ``r_pi = -inf``, which the residual check of the solve rejects loudly.
+    """
     S, A = mdp.num_states, mdp.num_actions
     states = np.arange(S)
     return mdp.P[states * A + actions], mdp.r[states, actions]
@@ -679,7 +703,9 @@ def policy_iteration(
     max_iter : int
         Most evaluations.
     policy0 : ndarray, shape (S, A), optional
-        A deterministic (one-hot) starting policy; the greedy policy of ``r`` by default.
+        A deterministic (one-hot) starting policy, with no mass on an infeasible pair; by default
+        the greedy policy of ``r`` (``r = -inf`` on infeasible pairs, so it picks a feasible
+        action in every state).
     progress : callable(iteration, residual), optional
         Called after every evaluation with the Bellman residual :math:`\|TV - V\|_\infty`.
 
@@ -730,7 +756,7 @@ def policy_iteration(
             )
         actions = np.argmax(policy0, axis=1)
     states = np.arange(S)
-    r_scale = float(np.max(np.abs(mdp.r), initial=0.0))
+    r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     # Evaluation accuracy: rho <= (1-γ)^2 tol / 4 makes θ <= γ tol (1-γ) / 2, so a stop with no
     # switch certifies tol even if every non-switch were a near-tie.
     target = (1.0 - gamma) ** 2 * tol / 4.0
@@ -793,7 +819,7 @@ def policy_evaluation(mdp: TabularMDP, policy: np.ndarray, *, tol: float = 1e-10
     mdp : TabularMDP
         With ``gamma < 1``.
     policy : ndarray, shape (S, A)
-        Row-stochastic.
+        Row-stochastic, with no mass on an infeasible pair.
     tol : float
         Required bound :math:`\rho/(1-\gamma)`; float64 roundoff (about
         :math:`10^{-13}\,\|V\|_\infty`) is accepted where it is larger.
@@ -807,7 +833,8 @@ def policy_evaluation(mdp: TabularMDP, policy: np.ndarray, *, tol: float = 1e-10
     UnsupportedDiscountError
         If ``gamma = 1`` (use :func:`policy_value` for the average reward).
     InvalidInputError
-        For a policy of the wrong shape, with negative entries or rows not summing to 1.
+        For a policy of the wrong shape, with negative entries, rows not summing to 1 or mass on
+        an infeasible pair (:class:`~exactrl.errors.InvalidMDPError`).
     SolverError
         If the residual check fails.
 
@@ -846,7 +873,7 @@ def policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
     ----------
     mdp : TabularMDP
     policy : ndarray, shape (S, A)
-        Row-stochastic.
+        Row-stochastic, with no mass on an infeasible pair.
 
     Returns
     -------
@@ -893,7 +920,7 @@ def occupancy_measure(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
     ----------
     mdp : TabularMDP
     policy : ndarray, shape (S, A)
-        Row-stochastic.
+        Row-stochastic, with no mass on an infeasible pair.
 
     Returns
     -------

@@ -56,3 +56,39 @@ def policies(draw, num_states: int, num_actions: int, deterministic: bool = Fals
         return np.eye(num_actions)[rng.integers(num_actions, size=num_states)]
     weights = rng.exponential(size=(num_states, num_actions))
     return weights / weights.sum(axis=1, keepdims=True)
+
+
+@st.composite
+def masks(draw, num_states: int, num_actions: int) -> np.ndarray:
+    """A random (S, A) feasibility mask with at least one feasible action in every state and, when
+    A >= 2, at least one infeasible pair."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    mask = rng.random((num_states, num_actions)) < draw(st.sampled_from([0.3, 0.6, 0.9]))
+    mask[np.arange(num_states), rng.integers(num_actions, size=num_states)] = True
+    if num_actions >= 2 and mask.all():
+        mask[rng.integers(num_states), rng.integers(num_actions)] = False  # others stay True
+    return mask
+
+
+@st.composite
+def masked_mdps(draw, **options) -> TabularMDP:
+    """A random MDP of :func:`mdps` (same options) with infeasible actions from :func:`masks`.
+
+    The infeasible pairs are given as QuantEcon does (``r = -inf``), as an ``actions`` mask, or
+    both, and their rows of P are kept or zeroed (the core turns zero rows into self-loops), so
+    every form the core accepts is drawn.
+    """
+    base = draw(mdps(**options))
+    S, A = base.num_states, base.num_actions
+    mask = draw(masks(S, A))
+    form = draw(st.sampled_from(["inf", "mask", "both"]))
+    P = base.dense_P()
+    if draw(st.booleans()):
+        P[~mask] = 0.0
+    r = np.array(base.r)
+    if form in ("inf", "both"):
+        r[~mask] = -np.inf
+    actions = None if form == "inf" else mask
+    return TabularMDP(
+        P=P, r=r, gamma=base.gamma, nu0=base.nu0, actions=actions, name=f"masked {base.name}"
+    )

@@ -11,6 +11,7 @@ Keys of the file (``DESIGN.md``):
 ``P_shape``                            ``(S·A, S)`` — optional with the CSR arrays
 ``R`` or ``R_data, R_indices, ...``    next-state reward, same forms as ``P`` — optional
 ``name``                               a 0-d string — optional
+``action_mask``                        bool (S, A), False = infeasible action — optional
 =====================================  =======================================================
 
 :func:`save_npz` always writes the CSR form, so a :math:`10^6`-state MDP round-trips without a
@@ -65,6 +66,8 @@ def save_npz(mdp: TabularMDP, path: str | os.PathLike, *, compress: bool = False
         "gamma": np.asarray(mdp.gamma, dtype=np.float64),
         "name": np.asarray(str(mdp.name)),
     }
+    if mdp.has_infeasible:  # (r is -inf there too; the mask says so explicitly)
+        arrays["action_mask"] = np.asarray(mdp.actions)
     for key, matrix in (("P", mdp.P), ("R", mdp.R)):
         if matrix is None:
             continue
@@ -211,4 +214,10 @@ give the path of an .npz file written by save_npz or exactrl export
         gamma = DEFAULT_GAMMA if stored is None else float(stored.ravel()[0])
     stored_name = arrays.get("name")
     name = str(stored_name) if stored_name is not None and stored_name.ndim == 0 else path
-    return TabularMDP(P=P, r=r, gamma=gamma, nu0=nu0, R=R, name=name)
+    mask = arrays.get("action_mask")
+    if mask is not None and (mask.shape != (S, A) or mask.dtype != bool):
+        raise InvalidInputError(
+            f"{path}: action_mask must be a bool array of shape (S, A) = ({S}, {A}) (False = "
+            f"infeasible); got dtype {mask.dtype}, shape {mask.shape}"
+        )
+    return TabularMDP(P=P, r=r, gamma=gamma, nu0=nu0, R=R, name=name, actions=mask)
