@@ -586,7 +586,7 @@ def reference_tol(mdp: TabularMDP) -> float:
     >>> print(f"{reference_tol(envs.make('nchain', gamma=0.9999)):.3g}")
     8.4e-07
     """
-    r_max = max(1.0, float(np.max(np.abs(mdp.r), initial=0.0)))
+    r_max = max(1.0, float(np.max(np.abs(mdp.finite_r), initial=0.0)))
     return max(1e-10, 1e-15 * r_max / (1.0 - mdp.gamma) ** 2)
 
 

@@ -376,7 +376,7 @@ def _offline_problem(
         behavior = args.behavior or default_behavior(args.env)
         return mdp, datasets.behavior_policy(mdp, behavior), kwargs, {"behavior": behavior}
     data = datasets.dataset_from_spec(mdp, args.dataset)
-    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0)
+    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0, actions=mdp.actions)
     kwargs = dict(kwargs)
     if spec.name == "eiql" and kwargs.get("unseen", "model") == "model":
         kwargs["model"] = mdp
@@ -666,7 +666,7 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
     require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
     dataset_spec = args.dataset or default_behavior(args.env)
     data = datasets.dataset_from_spec(mdp, dataset_spec)
-    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0)
+    empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0, actions=mdp.actions)
     options: dict[str, Any] = {}
     if args.tau is not None:
         options["tau"] = args.tau
@@ -680,7 +680,9 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
     with _Progress(f"sample {spec.name} on {args.env}", stderr):
         exact = spec.load()(empirical.mdp, empirical.pi_b, **options)
         run = getattr(sampled_offline, f"sampled_{spec.name}")
-        result = run(data, gamma=mdp.gamma, steps=steps, seed=args.seed, **options)
+        result = run(
+            data, gamma=mdp.gamma, steps=steps, seed=args.seed, actions=mdp.actions, **options
+        )
         policy_value = dp.policy_value(mdp, result.policy)
         exact_value = dp.policy_value(mdp, exact.policy)
     record = _sampled_record(

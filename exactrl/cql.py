@@ -36,6 +36,8 @@ over the supported actions only. Off-support entries are returned as ``-inf`` (n
 number) and the fixed point's maximum is over finite entries. :math:`f_B` is strictly convex
 (Hessian below) and coercive (:math:`\operatorname{lse}(q_B) \ge \pi_b\!\cdot q_B` because lse
 dominates the max, which dominates any mean), so :math:`q_B^*` exists and is unique.
+An infeasible action (:mod:`exactrl.mdp`) carries no mass of :math:`\pi_b` (it is checked), so
+it lies in N and its Q is ``-inf`` by the same rule: the fixed points do not change form.
 
 **Stationarity, Hessian, conditioning** (Eq. 2, Eq. 128 of App. F.2). On the support,
 
@@ -1216,8 +1218,9 @@ def cql_bohn(
         entries are ignored with ``actions="support"`` (so a CQL(H) Q with its ``-inf`` can be
         passed).
     actions : {"support", "all"}
-        Bound the lse of the supported actions (others −∞, the default) or of all actions (then
-        all values are finite and enter the max; ``anchor="fixed"`` only, α > 0).
+        Bound the lse of the supported actions (others −∞, the default) or of all feasible
+        actions (then all their values are finite and enter the max, infeasible ones stay −∞;
+        ``anchor="fixed"`` only, α > 0).
     mdp, pi_b, alpha, target, tol, max_iter, Q0, track_kappa
         As for :func:`cql` (Q0 is also the first anchor for ``anchor="previous"``).
 
@@ -1256,8 +1259,9 @@ def cql_bohn(
     if anchor not in ("previous", "fixed"):
         raise InvalidInputError(f"anchor must be 'previous' or 'fixed'; got anchor = {anchor!r}")
     S, A = support.shape
-    mask = support if actions == "support" else np.ones((S, A), dtype=bool)
-    if actions == "all" and not support.all():
+    # "all": every feasible action (an infeasible one has r = -inf and is no action at all)
+    mask = support if actions == "support" else np.array(mdp.actions)
+    if actions == "all" and np.any(mask & ~support):
         if anchor == "previous":
             raise InvalidInputError(
                 "anchor='previous' with actions='all' has no finite fixed point where pi_b has "

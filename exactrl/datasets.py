@@ -15,6 +15,14 @@ going to the lowest action; ``epsilon:E``, the mixture :math:`(1-E)\,\pi^* + E\,
 ``always:A``, action ``A`` in every state (``always:0`` is Lineworld's always-left behaviour of
 the CQL experiments).
 
+On an MDP with infeasible actions (:mod:`exactrl.mdp`) every spec ranges over the feasible
+actions only: ``uniform`` (and the uniform part of ``epsilon:E``) is uniform over each state's
+feasible actions, ``optimal`` is greedy for a :math:`Q^*` that is :math:`-\infty` on infeasible
+pairs, and ``always:A`` is an error if A is infeasible in some state (it names the state): a
+silent fallback there would change the behaviour the spec names, and ``uniform`` or
+``epsilon:E`` already express a behaviour that exists everywhere. So :func:`generate_dataset`
+never takes an infeasible action (it rejects a ``pi_b`` with mass on one).
+
 Episodes
 --------
 :func:`generate_dataset` runs ``episodes`` roll-outs at once: :math:`s_0 \sim \nu_0`, then
@@ -66,7 +74,12 @@ data say nothing about must still make a valid :class:`~exactrl.TabularMDP`:
 - a **state never left** (:math:`n(s) = 0`, ``left[s] = False``: never visited, or only ever
   entered, e.g. the terminal state or the last state of a truncated episode) gets the
   zero-reward self-loop on *every* action and a **uniform** :math:`\hat\pi_b` row, so its value
-  under any policy is 0: it is *treated as terminal*.
+  under any policy is 0: it is *treated as terminal*;
+- an **infeasible pair** of the MDP the data come from (``actions=`` its mask, e.g.
+  ``mdp.actions``) stays infeasible: :math:`\hat r = -\infty` and the self-loop row, as the core
+  stores it, never counted as unseen, and :math:`\hat\pi_b` is uniform over the *feasible*
+  actions of a state never left. A dataset that takes an infeasible action is an error. Without
+  ``actions`` every pair is feasible, as before.
 
 The terminal state of a dataset with ``done`` flags (index ``S - 1``) is therefore absorbing with
 zero reward in the empirical MDP, as :func:`exactrl.envs.terminal_state` requires: it is never
@@ -110,6 +123,7 @@ __all__ = [
     "dataset_from_spec",
     "default_horizon",
     "empirical_mdp",
+    "feasible_actions",
     "generate_dataset",
     "iql_maze_dataset",
 ]
@@ -168,9 +182,9 @@ def _optimal_policy(mdp: TabularMDP) -> np.ndarray:
     Q = solution.Q
     # |V - V*| <= error_bound gives |Q - Q*| <= gamma * error_bound per entry, so two exactly
     # tied actions differ by at most twice that (plus the roundoff of the backup).
-    scale = float(np.max(np.abs(mdp.r), initial=0.0)) + float(np.max(np.abs(solution.V)))
+    scale = float(np.max(np.abs(mdp.finite_r), initial=0.0)) + float(np.max(np.abs(solution.V)))
     slack = 2.0 * mdp.gamma * solution.certificate["error_bound"] + _ROUNDOFF * scale
-    tied = Q >= Q.max(axis=1, keepdims=True) - slack
+    tied = Q >= Q.max(axis=1, keepdims=True) - slack  # never an infeasible pair: Q = -inf there
     policy = np.zeros_like(Q)
     policy[np.arange(mdp.num_states), np.argmax(tied, axis=1)] = 1.0  # the lowest tied action
     return policy
@@ -205,12 +219,14 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
     ----------
     mdp : TabularMDP
     spec : str
-        ``"uniform"`` (:math:`1/A` everywhere); ``"optimal"`` (one-hot on the greedy action of
+        ``"uniform"`` (:math:`1/A` everywhere; :math:`1/A_s` over the :math:`A_s` feasible
+        actions of s where some are infeasible); ``"optimal"`` (one-hot on the greedy action of
         :math:`Q^*` from :func:`exactrl.dp.policy_iteration`; actions whose :math:`Q^*` lies
         within the certified error of the maximum count as tied, and ties go to the lowest
-        action); ``"epsilon:E"`` with E in [0, 1] (:math:`(1-E)\,\pi^* + E/A`); ``"always:A"``
-        (one-hot on action A in every state). ``optimal`` and ``epsilon:E`` are uniform at the
-        terminal state, where every action is the same (a tie-broken one-hot row would let an
+        action); ``"epsilon:E"`` with E in [0, 1] (:math:`(1-E)\,\pi^* + E\,\pi_{\rm unif}`,
+        :math:`\pi_{\rm unif}` the uniform spec); ``"always:A"`` (one-hot on action A in every
+        state; A must be feasible in every state). ``optimal`` and ``epsilon:E`` are uniform at
+        the terminal state, where every action is the same (a tie-broken one-hot row would let an
         offline penalty such as CQL's lift the terminal value above 0).
 
     Returns
@@ -221,7 +237,8 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
     Raises
     ------
     InvalidInputError
-        For an unknown form (listing the valid ones) or a bad argument.
+        For an unknown form (listing the valid ones), a bad argument, or ``always:A`` with A
+        infeasible in some state (naming the first such state).
     UnsupportedDiscountError
         For ``optimal`` and ``epsilon:E`` when ``mdp.gamma = 1``.
 
@@ -256,7 +273,7 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
                 f"behaviour policy {name!r} takes no argument; got {spec!r} (write {name!r})"
             )
         return (
-            np.full((S, A), 1.0 / A)
+            mdp.uniform_policy()
             if name == "uniform"
             else _terminal_uniform(mdp, _optimal_policy(mdp))
         )
@@ -270,7 +287,9 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
                 f"epsilon:E needs a number E in [0, 1] (the weight of the uniform policy); "
                 f"got {spec!r}, e.g. write epsilon:0.1"
             )
-        return _terminal_uniform(mdp, (1.0 - epsilon) * _optimal_policy(mdp) + epsilon / A)
+        # epsilon * actions / A_s: the bits of epsilon / A where every action is feasible.
+        uniform_part = epsilon * mdp.actions / mdp.actions.sum(axis=1, keepdims=True)
+        return _terminal_uniform(mdp, (1.0 - epsilon) * _optimal_policy(mdp) + uniform_part)
     if name == "always":
         try:
             action = int(argument)
@@ -280,6 +299,13 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
             raise InvalidInputError(
                 f"always:A needs an action index A in [0, {A}) for this MDP's {A} actions; "
                 f"got {spec!r}"
+            )
+        missing = np.flatnonzero(~mdp.actions[:, action])
+        if missing.size:
+            raise InvalidInputError(
+                f"always:{action} takes action {action} in every state, but it is infeasible in "
+                f"state {int(missing[0])} ({missing.size} such states); use uniform or "
+                "epsilon:E, which range over each state's feasible actions"
             )
         policy = np.zeros((S, A))
         policy[:, action] = 1.0
@@ -747,7 +773,8 @@ def dataset_from_spec(mdp: TabularMDP, spec: str) -> Dataset:
 
     - ``umaze-iql`` or ``iql``, optionally ``,random_episodes=N,horizon=H,seed=S``:
       :func:`iql_maze_dataset`;
-    - ``PATH.npz``: :meth:`Dataset.load`, checked against the sizes of ``mdp``;
+    - ``PATH.npz``: :meth:`Dataset.load`, checked against the sizes of ``mdp`` (and its
+      infeasible actions, which the data must never take);
     - ``POLICY[,episodes=N][,horizon=H][,seed=S]`` with ``POLICY`` a :func:`behavior_policy`
       spec: :func:`generate_dataset` with ``episodes`` :data:`DEFAULT_EPISODES` = 100,
       ``horizon`` :func:`default_horizon` and ``seed`` 0 unless given.
@@ -780,6 +807,8 @@ did you mean 'episodes'? valid keys: episodes, horizon, seed
                 f"{text}: the dataset has S = {data.num_states}, A = {data.num_actions}, but the "
                 f"MDP has S = {S}, A = {A}; pass the environment the data were generated from"
             )
+        if mdp.has_infeasible:
+            feasible_actions(data, mdp.actions, text)
         return data
     head, *items = text.split(",")
     head = head.strip()
@@ -803,6 +832,36 @@ did you mean 'episodes'? valid keys: episodes, horizon, seed
 # --------------------------------------------------------------------------------------------
 
 
+def feasible_actions(dataset: Dataset, actions, where: str) -> np.ndarray:
+    """The (S, A) feasibility mask ``actions`` (all True if None), checked against ``dataset``:
+    the right shape, boolean, at least one feasible action per state, and no transition of the
+    data taking an infeasible action (InvalidInputError naming the first)."""
+    S, A = dataset.num_states, dataset.num_actions
+    if actions is None:
+        return np.ones((S, A), dtype=bool)
+    mask = np.asarray(actions)
+    if mask.shape != (S, A) or mask.dtype != bool:
+        raise InvalidInputError(
+            f"{where}: actions must be the bool feasibility mask (S, A) = ({S}, {A}) of the MDP "
+            f"the data come from (mdp.actions); got dtype {mask.dtype}, shape {mask.shape}"
+        )
+    empty = np.flatnonzero(~mask.any(axis=1))
+    if empty.size:
+        raise InvalidInputError(
+            f"{where}: actions must leave every state a feasible action; state {int(empty[0])} "
+            "has none"
+        )
+    bad = np.flatnonzero(~mask[dataset.s, dataset.a])
+    if bad.size:
+        n = int(bad[0])
+        raise InvalidInputError(
+            f"{where}: transition {n} takes action a = {int(dataset.a[n])} in state s = "
+            f"{int(dataset.s[n])}, which is infeasible there ({bad.size} such transitions); "
+            "the data must come from this MDP"
+        )
+    return mask.copy()
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class EmpiricalMDP:
     r"""The count-based model of a dataset and what the data cover (arrays read-only).
@@ -814,11 +873,12 @@ class EmpiricalMDP:
         never left are zero-reward self-loops (module docstring).
     pi_b : ndarray, shape (S, A)
         :math:`\hat\pi_b(a\mid s) = n(s, a)/n(s)`: zero on unseen pairs of states that were left,
-        uniform on states never left.
+        uniform over the feasible actions on states never left.
     counts : ndarray of int64, shape (S, A)
         :math:`n(s, a)`.
     seen : ndarray of bool, shape (S, A)
-        :math:`n(s, a) > 0`.
+        :math:`n(s, a) > 0`. The infeasible pairs (``mdp.actions`` False, when the mask was
+        given) are never seen.
     left : ndarray of bool, shape (S,)
         :math:`n(s) > 0`: the data hold a transition out of s.
     """
@@ -831,8 +891,9 @@ class EmpiricalMDP:
 
     @property
     def unseen(self) -> np.ndarray:
-        """``~seen``: the pairs whose rows are the zero-reward self-loop fill."""
-        return ~self.seen
+        """The feasible pairs not seen (``~seen`` without infeasible pairs): the zero-reward
+        self-loop fill."""
+        return ~self.seen & self.mdp.actions
 
     @property
     def never_left(self) -> np.ndarray:
@@ -840,7 +901,13 @@ class EmpiricalMDP:
         return ~self.left
 
 
-def empirical_mdp(dataset: Dataset, *, gamma: float, nu0: np.ndarray | None = None) -> EmpiricalMDP:
+def empirical_mdp(
+    dataset: Dataset,
+    *,
+    gamma: float,
+    nu0: np.ndarray | None = None,
+    actions: np.ndarray | None = None,
+) -> EmpiricalMDP:
     r"""The empirical MDP :math:`(\hat P, \hat R, \hat r)` and :math:`\hat\pi_b` of ``dataset``.
 
     Parameters
@@ -852,6 +919,9 @@ def empirical_mdp(dataset: Dataset, *, gamma: float, nu0: np.ndarray | None = No
     nu0 : ndarray, shape (S,), optional
         Its start distribution (pass the true one, ``mdp.nu0``, where it is known); the empirical
         distribution of the episodes' first states if omitted.
+    actions : ndarray of bool, shape (S, A), optional
+        The feasibility mask of the MDP the data come from (``mdp.actions``): its infeasible
+        pairs stay infeasible in the empirical MDP. All pairs feasible if omitted.
 
     Returns
     -------
@@ -881,6 +951,7 @@ def empirical_mdp(dataset: Dataset, *, gamma: float, nu0: np.ndarray | None = No
     if len(dataset) == 0:
         raise InvalidInputError("empirical_mdp needs at least one transition; got N = 0")
     S, A = dataset.num_states, dataset.num_actions
+    feasible = feasible_actions(dataset, actions, "empirical_mdp")
     pairs = dataset.s * A + dataset.a
     counts = np.bincount(pairs, minlength=S * A)
     reward_sums = np.bincount(pairs, weights=dataset.r, minlength=S * A)
@@ -906,13 +977,21 @@ def empirical_mdp(dataset: Dataset, *, gamma: float, nu0: np.ndarray | None = No
     counts = counts.reshape(S, A)
     visits = counts.sum(axis=1)
     left = visits > 0
-    pi_b = np.full((S, A), 1.0 / A)
+    pi_b = feasible / feasible.sum(axis=1, keepdims=True)  # uniform over the feasible actions
     pi_b[left] = counts[left] / visits[left, None]
     if nu0 is None:
         firsts = dataset.s[np.r_[0, np.flatnonzero(np.diff(dataset.episode)) + 1]]
         nu0 = np.bincount(firsts, minlength=S) / firsts.size
     name = f"empirical(N={len(dataset)}, episodes={dataset.num_episodes})"
-    model = TabularMDP(P=P, r=r, R=R, gamma=gamma, nu0=nu0, name=name)
+    model = TabularMDP(
+        P=P,
+        r=r,
+        R=R,
+        gamma=gamma,
+        nu0=nu0,
+        name=name,
+        actions=None if actions is None else feasible,
+    )
     return EmpiricalMDP(
         mdp=model,
         pi_b=_readonly(pi_b),

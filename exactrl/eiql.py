@@ -45,6 +45,10 @@ that value is:
 - ``"initial"``: :math:`Q(s, a') =` ``q_init`` outside the support, forever — a network whose
   unseen outputs never move from their initialization.
 
+Whatever the rule, an infeasible pair (:mod:`exactrl.mdp`) is not an action: its Q is
+:math:`-\infty` (never ``q_init`` or a model's value) and :math:`\pi` ranges over the feasible
+actions only ("over all actions" below means all feasible ones).
+
 Is it still a contraction?
 --------------------------
 Let :math:`T` be the map :math:`V \mapsto` (minimizer or paper form of) :math:`Q_V = r + \gamma P
@@ -194,10 +198,18 @@ class _Map:
             Q = np.where(self.support, Q, self.model.backup(V))
         elif self.unseen == "initial":
             Q = np.where(self.support, Q, self.q_init)
+        if self.mdp.has_infeasible:  # q_init or the model's row never stand in for -inf
+            Q = np.where(self.mdp.actions, Q, -np.inf)
         return Q
 
     def allowed(self) -> np.ndarray:
-        return self.support if self.unseen == "support" else np.ones_like(self.support)
+        """The actions pi ranges over: the support, or every action that is feasible (in the
+        model too, where it supplies Q)."""
+        if self.unseen == "support":
+            return self.support
+        if self.unseen == "model":
+            return self.mdp.actions & self.model.actions
+        return self.mdp.actions
 
     def out_policy(self, Q: np.ndarray) -> np.ndarray:
         """pi over the allowed actions: greedy (ties to the lowest action) or softmax(beta Q)."""
@@ -250,7 +262,7 @@ class _Map:
             D = (w_in * c_in + w_out * c_out).sum(axis=1, keepdims=True)
             num = w_in * c_in + w_out * c_out
             if soft:
-                u = Q - m[:, None]
+                u = np.where(pi > 0, Q - m[:, None], 0.0)  # Q = -inf (infeasible) has pi = 0
                 s_out = np.where(pi > 0, pi * c_out * u, 0.0).sum(axis=1, keepdims=True)
                 num = num + p * beta * pi * (np.where(pi > 0, c_out * u, 0.0) - s_out)
             grad = num / D
@@ -324,8 +336,9 @@ def eiql(
         (Theorem 4.1's form).
     policy : {"greedy", "softmax"}
         The out-of-sample :math:`\pi`: greedy in Q (ties to the lowest action) or
-        :math:`\operatorname{softmax}(\beta Q)`, over all actions (over the support with
-        ``unseen="support"``).
+        :math:`\operatorname{softmax}(\beta Q)`, over all feasible actions (over the support with
+        ``unseen="support"``); an infeasible action (of ``mdp``, or of ``model`` where it
+        supplies Q) never gets mass and its Q is ``-inf``.
     beta : float
         Inverse temperature of the softmax, ``>= 0`` (unused for greedy).
     unseen : {"model", "support", "initial"}
@@ -586,7 +599,9 @@ def theorem_4_1(
     star = support_optimal(mdp, F.pi_b, tol=tol)
     rhs = star.V
     rhs_bound = star.certificate["error_bound"]
-    scale = float(np.max(np.abs(rhs), initial=0.0)) + float(np.max(np.abs(mdp.r), initial=0.0))
+    scale = float(np.max(np.abs(rhs), initial=0.0)) + float(
+        np.max(np.abs(mdp.finite_r), initial=0.0)
+    )
 
     cache: dict[float, tuple[np.ndarray, float]] = {}
 

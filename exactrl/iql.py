@@ -88,6 +88,14 @@ the honest one-step value of an unseen action; on an empirical MDP the unseen ro
 fill the dataset module chose (a zero-reward self-loop), so read Q only on ``extras["support"]``
 there. Neither :math:`V` nor the AWR policy depends on off-support Q.
 
+Infeasible actions
+------------------
+A behaviour policy may put no mass on an infeasible pair (:mod:`exactrl.mdp`; ``pi_b`` is
+checked), so the support, the patterns :math:`\omega`, the AWR policy and
+:math:`V^*_{\mathrm{supp}}` all live on feasible pairs, and ``Q = mdp.backup(V)`` is
+:math:`-\infty` on the infeasible ones (the expectile ignores atoms of zero weight, whatever
+their value).
+
 References
 ----------
 I. Kostrikov, A. Nair, S. Levine, "Offline reinforcement learning with implicit Q-learning",
@@ -403,7 +411,7 @@ def support_optimal(mdp: TabularMDP, pi_b: np.ndarray, *, tol: float = 1e-10) ->
 
 def target_residual(mdp: TabularMDP, V: np.ndarray, tol: float) -> float:
     """The residual ``||TV - V||`` to stop at: (1-γ) tol, or float64 roundoff where larger."""
-    scale = float(np.max(np.abs(mdp.r), initial=0.0)) + float(np.max(np.abs(V), initial=0.0))
+    scale = float(np.max(np.abs(mdp.finite_r), initial=0.0)) + float(np.max(np.abs(V), initial=0.0))
     return max((1.0 - mdp.gamma) * tol, ROUNDOFF * scale)
 
 

@@ -95,6 +95,15 @@ curvatures down to 0.1. A larger c only adds variance (about :math:`c\lambda/2` 
 one). ``tests/test_sampled_offline.py`` measures the rate: the sup error falls by about half per
 4x steps.
 
+Infeasible actions
+------------------
+Given ``actions=mdp.actions`` (the mask of the MDP the data come from, :mod:`exactrl.mdp`), the
+data must never take an infeasible action; a state never left gets :math:`\hat\pi_b` uniform over
+its feasible actions (as :func:`exactrl.datasets.empirical_mdp` with the same mask), EIQL's
+out-of-sample action and CQL's lse range over the feasible actions, and the returned Q is
+:math:`-\infty` on the infeasible pairs, whose entries never move. The stationary points are then
+those of the exact solvers on ``empirical_mdp(data, ..., actions=mdp.actions)``.
+
 Convergence
 -----------
 The mean field of each method is the drift above; its unique zero is the exact fixed point. The
@@ -128,7 +137,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from exactrl.datasets import Dataset
+from exactrl.datasets import Dataset, feasible_actions
 from exactrl.eiql import UNSEEN, check_model
 from exactrl.errors import InvalidInputError
 from exactrl.expectile import check_level
@@ -319,16 +328,19 @@ class _Data:
     discount: np.ndarray  # gamma * (1 - done)
     seen: np.ndarray  # (S, A)
     left: np.ndarray  # (S,)
-    pi_b: np.ndarray  # count-based; uniform on states never left, as in empirical_mdp
+    pi_b: np.ndarray  # count-based; uniform (over feasible actions) never left, as empirical_mdp
+    feasible: np.ndarray  # (S, A): the actions mask of the MDP the data come from
+    has_infeasible: bool
 
     @classmethod
-    def of(cls, dataset: Dataset, gamma: float) -> _Data:
+    def of(cls, dataset: Dataset, gamma: float, actions, name: str) -> _Data:
         S, A = dataset.num_states, dataset.num_actions
+        feasible = feasible_actions(dataset, actions, name)
         pair = dataset.s * A + dataset.a
         counts = np.bincount(pair, minlength=S * A).reshape(S, A)
         visits = counts.sum(axis=1)
         left = visits > 0
-        pi_b = np.full((S, A), 1.0 / A)
+        pi_b = feasible / feasible.sum(axis=1, keepdims=True)
         pi_b[left] = counts[left] / visits[left, None]
         return cls(
             S=S,
@@ -341,12 +353,19 @@ class _Data:
             seen=counts > 0,
             left=left,
             pi_b=pi_b,
+            feasible=feasible,
+            has_infeasible=not feasible.all(),
         )
 
     @property
     def support(self) -> np.ndarray:
-        """:math:`\\hat\\pi_b > 0`: the seen pairs and every action of a state never left."""
-        return self.seen | ~self.left[:, None]
+        """:math:`\\hat\\pi_b > 0`: the seen pairs and every feasible action of a state never
+        left."""
+        return self.seen | (~self.left[:, None] & self.feasible)
+
+    def finish(self, Q: np.ndarray) -> np.ndarray:
+        """The returned Q table: ``-inf`` on the infeasible pairs (their entries never move)."""
+        return np.where(self.feasible, Q, -np.inf) if self.has_infeasible else Q
 
 
 class _Schedule:
@@ -490,6 +509,7 @@ def sampled_iql(
     exact: Solution | None = None,
     record_every: int | None = None,
     callback: Callback | None = None,
+    actions: np.ndarray | None = None,
 ) -> SampledOfflineResult:
     r"""Tabular IQL by minibatch SGD: expectile regression of V, TD regression of Q on V.
 
@@ -540,6 +560,11 @@ def sampled_iql(
         Steps between records and callbacks (``max(1, steps // 20)``; the last step always).
     callback : callable, optional
         ``callback(step, Q, V)`` with copies of the tables, at the record steps.
+    actions : ndarray of bool, shape (S, A), optional
+        The feasibility mask of the MDP the data come from (``mdp.actions``), as for
+        :func:`exactrl.datasets.empirical_mdp`: a state never left gets a uniform
+        :math:`\hat\pi_b` over its feasible actions, no policy puts mass on an infeasible pair
+        and the returned Q is ``-inf`` there. All pairs feasible if omitted.
 
     Returns
     -------
@@ -572,7 +597,7 @@ def sampled_iql(
     start = time.perf_counter()
     common = _common(
         dataset, gamma, steps, batch_size, lr, lr_decay, lr_power, polyak, seed, exact,
-        record_every, callback, "sampled_iql",
+        record_every, callback, "sampled_iql", actions=actions,
     )  # fmt: skip
     tau = check_level(tau, "tau")
     beta = check_beta(beta)
@@ -585,7 +610,7 @@ def sampled_iql(
     history = _expectile_run(common, V, Q, Q_target, atoms, p=0.0)
     Q = Q.reshape(data.S, data.A)
     policy = awr_policy(data.pi_b, Q, V, beta=beta)
-    return common.result("sampled-iql", Q, V, policy, history, start)
+    return common.result("sampled-iql", data.finish(Q), V, policy, history, start)
 
 
 def sampled_eiql(
@@ -609,6 +634,7 @@ def sampled_eiql(
     exact: Solution | None = None,
     record_every: int | None = None,
     callback: Callback | None = None,
+    actions: np.ndarray | None = None,
 ) -> SampledOfflineResult:
     r"""Tabular EIQL by minibatch SGD: the value step with the Bernoulli-mixed expectile loss.
 
@@ -622,8 +648,8 @@ def sampled_eiql(
     Parameters
     ----------
     dataset, gamma, beta, steps, batch_size, lr, lr_decay, lr_power, polyak, seed, exact, \
-record_every, callback
-        As :func:`sampled_iql`.
+record_every, callback, actions
+        As :func:`sampled_iql`; an infeasible action is never the out-of-sample one.
     p : float
         Probability of the out-of-sample term, in [0, 1].
     tau, tau_out : float
@@ -661,7 +687,7 @@ record_every, callback
     start = time.perf_counter()
     common = _common(
         dataset, gamma, steps, batch_size, lr, lr_decay, lr_power, polyak, seed, exact,
-        record_every, callback, "sampled_eiql",
+        record_every, callback, "sampled_eiql", actions=actions,
     )  # fmt: skip
     p = _check_probability(p)
     tau = check_level(tau, "tau")
@@ -686,6 +712,8 @@ record_every, callback
         elif unseen == "model":
             fill = common.gamma * V[:, None] if model is None else model.backup(V)
             Qt = np.where(data.seen, Qt, fill)
+        if data.has_infeasible:  # an infeasible action is never the out-of-sample one
+            Qt = np.where(data.feasible, Qt, -np.inf)
         return Qt[rows, np.argmax(Qt, axis=1)]
 
     def atoms(s, pair, coins):
@@ -700,7 +728,7 @@ record_every, callback
     history = _expectile_run(common, V, Q, Q_target, atoms, p=p)
     Q = Q.reshape(S, A)
     policy = awr_policy(data.pi_b, Q, V, beta=beta)
-    return common.result("sampled-eiql", Q, V, policy, history, start)
+    return common.result("sampled-eiql", data.finish(Q), V, policy, history, start)
 
 
 def _value_tables(data: _Data, q_unseen: float, polyak: float):
@@ -765,6 +793,7 @@ def sampled_cql(
     exact: Solution | None = None,
     record_every: int | None = None,
     callback: Callback | None = None,
+    actions: np.ndarray | None = None,
 ) -> SampledOfflineResult:
     r"""Tabular CQL(H) by minibatch SGD, bootstrapping from a Polyak target table.
 
@@ -786,8 +815,8 @@ def sampled_cql(
     Parameters
     ----------
     dataset, gamma, steps, batch_size, lr_decay, lr_power, polyak, seed, exact, record_every, \
-callback
-        As :func:`sampled_iql`.
+callback, actions
+        As :func:`sampled_iql`; the lse runs over the feasible actions.
     alpha : float
         Penalty weight :math:`\alpha \ge 0`.
     lr : float, optional
@@ -823,6 +852,7 @@ callback
     common = _common(
         dataset, gamma, steps, batch_size, lr, lr_decay, lr_power, polyak, seed, exact,
         record_every, callback, "sampled_cql", lr_max=2.0 / curvature, strict=True,
+        actions=actions,
     )  # fmt: skip
     data, polyak = common.data, common.polyak
     S, A, SA = data.S, data.A, data.S * data.A
@@ -845,7 +875,9 @@ callback
         lse_weight, inverse_h, rate = prepared
         pair = batches.pair[i]
         y = batches.r[i] + batches.discount[i] * values(Q_target)[batches.s_next[i]]
-        sigma = np.exp(Q - Q.max(axis=1, keepdims=True))
+        # The lse runs over the feasible actions (an infeasible one is -inf, weight 0).
+        Z = np.where(data.feasible, Q, -np.inf) if data.has_infeasible else Q
+        sigma = np.exp(Z - Z.max(axis=1, keepdims=True))
         sigma /= sigma.sum(axis=1, keepdims=True)
         data_term = np.bincount(pair, weights=Q.ravel()[pair] - y - alpha, minlength=SA)
         gradient = lse_weight[i][:, None] * sigma + inverse_h[i][:, None] * data_term.reshape(S, A)
@@ -859,7 +891,7 @@ callback
     history = common.run(prepare, step, tables, batches)
     policy = np.zeros((S, A))
     policy[np.arange(S), np.argmax(np.where(support, Q, -np.inf), axis=1)] = 1.0
-    return common.result("sampled-cql", Q.copy(), values(Q), policy, history, start)
+    return common.result("sampled-cql", data.finish(Q.copy()), values(Q), policy, history, start)
 
 
 # --------------------------------------------------------------------------------------------
@@ -869,7 +901,7 @@ callback
 
 def _common(
     dataset, gamma, steps, batch_size, lr, lr_decay, lr_power, polyak, seed, exact, record_every,
-    callback, name, lr_max: float = 1.0, strict: bool = False,
+    callback, name, lr_max: float = 1.0, strict: bool = False, actions=None,
 ) -> _Common:  # fmt: skip
     if not isinstance(dataset, Dataset):
         raise InvalidInputError(
@@ -904,7 +936,7 @@ def _common(
             f"polyak = {polyak!r}"
         )
     seed = _check_count("seed", seed, 0)
-    data = _Data.of(dataset, gamma)
+    data = _Data.of(dataset, gamma, actions, name)
     if exact is not None and (
         not isinstance(exact, Solution)
         or np.shape(exact.Q) != (data.S, data.A)

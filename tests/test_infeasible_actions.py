@@ -327,3 +327,231 @@ def test_cli_solve_vi_on_a_masked_npz_prints_null_q(tmp_path, capsys):
     assert all(value is not None for value in (*record["Q"][0], record["Q"][1][0]))
     assert record["policy"] == [[1.0, 0.0], [1.0, 0.0]]
     np.testing.assert_allclose(record["V"], V_STAR_PUTERMAN, atol=1e-7, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# offline: behaviour policies, datasets, the empirical MDP
+# --------------------------------------------------------------------------------------------
+
+
+def with_infeasible_column(base: TabularMDP, k: int, rng, zero_row: bool, by_mask: bool):
+    """``base`` (A - 1 actions) with a new action inserted at index k, infeasible in every state.
+
+    Its row of P goes to a random state (or is all zero) and, given by mask, its r is large:
+    a solver that let it in would notice. Removing column k re-indexes back to ``base``.
+    """
+    S, A1 = base.num_states, base.num_actions
+    P_new = np.zeros((S, 1, S)) if zero_row else np.eye(S)[rng.integers(S, size=S)][:, None, :]
+    P = np.concatenate([base.dense_P()[:, :k], P_new, base.dense_P()[:, k:]], axis=1)
+    extra = np.full((S, 1), 100.0 if by_mask else -np.inf)
+    r = np.concatenate([base.r[:, :k], extra, base.r[:, k:]], axis=1)
+    mask = np.ones((S, A1 + 1), dtype=bool)
+    mask[:, k] = False
+    return TabularMDP(P=P, r=r, gamma=base.gamma, nu0=base.nu0, actions=mask if by_mask else None)
+
+
+def insert_zero_column(array: np.ndarray, k: int) -> np.ndarray:
+    return np.insert(array, k, 0.0, axis=1)
+
+
+def drop(array: np.ndarray, k: int) -> np.ndarray:
+    return np.delete(array, k, axis=1)
+
+
+def masked_nchain() -> tuple[TabularMDP, TabularMDP]:
+    """NChain (A = 2) and the same chain with a third action at index 1, infeasible everywhere."""
+    base = envs.make("nchain", gamma=0.9)
+    return base, with_infeasible_column(base, 1, np.random.default_rng(0), False, True)
+
+
+def test_behavior_policies_range_over_feasible_actions():
+    """uniform/optimal/epsilon on the masked chain = the unmasked chain's with a zero column."""
+    base, mdp = masked_nchain()
+    from exactrl.datasets import behavior_policy
+
+    for spec in ("uniform", "optimal", "epsilon:0.3", "always:0", "always:2"):
+        expected = insert_zero_column(
+            behavior_policy(base, spec.replace("always:2", "always:1")), 1
+        )
+        np.testing.assert_array_equal(behavior_policy(mdp, spec), expected)
+    with pytest.raises(InvalidInputError, match=r"always:1 .* infeasible in state 0 \(5 such"):
+        behavior_policy(mdp, "always:1")
+
+
+def test_generate_dataset_never_takes_an_infeasible_action():
+    from exactrl.datasets import behavior_policy, generate_dataset
+
+    mdp = quantecon_sa_product(zero_row=False)
+    data = generate_dataset(mdp, behavior_policy(mdp, "uniform"), episodes=50, horizon=40, seed=3)
+    assert mdp.actions[data.s, data.a].all()
+    assert np.isfinite(data.r).all() and (data.s == 2).any()
+    with pytest.raises(InvalidMDPError, match=r"pi_b must put no mass on infeasible.*\(2, 0\)"):
+        generate_dataset(mdp, np.full((3, 2), 0.5), episodes=1, horizon=1, seed=0)
+
+
+def test_empirical_mdp_carries_the_mask():
+    """Infeasible pairs stay infeasible (r = -inf, never 'unseen'); unseen feasible pairs keep the
+    zero-reward self-loop; a state never left gets pi_b uniform over its feasible actions."""
+    from exactrl.datasets import Dataset, empirical_mdp
+
+    mask = np.array([[True, True, False], [False, True, True], [True, False, True]])
+    # (0, 0) -> 1 -> (1, 2) -> 0; state 2 is never left; (0, 1) and (1, 1) are never seen.
+    data = Dataset(
+        s=[0, 1], a=[0, 2], r=[1.0, 2.0], s_next=[1, 0], done=[False, False], episode=[0, 0],
+        num_states=3, num_actions=3,
+    )  # fmt: skip
+    model = empirical_mdp(data, gamma=0.9, actions=mask)
+    assert model.mdp.actions.tolist() == mask.tolist()
+    assert model.mdp.r.tolist() == [[1.0, 0.0, -np.inf], [-np.inf, 0.0, 2.0], [0.0, -np.inf, 0.0]]
+    assert model.unseen.tolist() == [
+        [False, True, False],
+        [False, True, False],
+        [True, False, True],
+    ]
+    assert model.pi_b.tolist() == [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.5, 0.0, 0.5]]
+    assert model.mdp.dense_P()[0, 1].tolist() == [1.0, 0.0, 0.0]  # the unseen self-loop
+    plain = empirical_mdp(data, gamma=0.9)  # without the mask: as before
+    assert plain.mdp.actions.all() and plain.pi_b[2].tolist() == [1 / 3] * 3
+    bad = Dataset(
+        s=[0], a=[2], r=[0.0], s_next=[1], done=[False], episode=[0], num_states=3, num_actions=3
+    )
+    with pytest.raises(InvalidInputError, match=r"transition 0 takes action a = 2 in state s = 0"):
+        empirical_mdp(bad, gamma=0.9, actions=mask)
+
+
+# --------------------------------------------------------------------------------------------
+# offline: IQL, EIQL, CQL equal their values on the re-indexed MDP
+# --------------------------------------------------------------------------------------------
+
+
+@st.composite
+def reindexed_problems(draw):
+    """(masked MDP, pi_b, k, base MDP, base pi_b): action k infeasible in every state of the
+    masked MDP; deleting column k gives the base problem (a different MDP, the same answer)."""
+    from tests.strategies import mdps
+
+    base = draw(mdps(max_states=6, max_actions=3, max_gamma=0.95))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    k = draw(st.integers(0, base.num_actions))
+    mdp = with_infeasible_column(base, k, rng, draw(st.booleans()), draw(st.booleans()))
+    weights = rng.exponential(size=base.r.shape) * (rng.random(base.r.shape) < 0.7)
+    weights[np.arange(base.num_states), rng.integers(base.num_actions, size=base.num_states)] = 1
+    pi_b_base = weights / weights.sum(axis=1, keepdims=True)
+    return mdp, insert_zero_column(pi_b_base, k), k, base, pi_b_base
+
+
+def assert_same_offline_answer(masked, plain, k, atol=AGREEMENT_ATOL):
+    np.testing.assert_allclose(masked.V, plain.V, atol=atol, rtol=0)
+    np.testing.assert_allclose(drop(masked.Q, k), plain.Q, atol=atol, rtol=0)
+    assert np.all(masked.Q[:, k] == -np.inf)
+    assert np.all(masked.policy[:, k] == 0.0)
+    np.testing.assert_allclose(drop(masked.policy, k), plain.policy, atol=1e-9, rtol=0)
+
+
+@EXAMPLES
+@given(reindexed_problems())
+def test_offline_fixed_points_equal_the_reindexed_mdp(problem):
+    """Property: IQL, EIQL (every unseen rule; greedy) and CQL(H), CQL-Bohn (actions="all") on
+    the masked MDP put no mass on the infeasible action, have Q = -inf there, and equal their
+    answers on the MDP with that action removed by re-indexing; oracle: the re-indexed MDP."""
+    from exactrl.cql import cql, cql_bohn
+    from exactrl.eiql import eiql
+    from exactrl.iql import iql
+
+    mdp, pi_b, k, base, pi_b_base = problem
+    assert_same_offline_answer(
+        iql(mdp, pi_b, tau=0.8, beta=2.0), iql(base, pi_b_base, tau=0.8, beta=2.0), k
+    )
+    for unseen, extra in (("model", {}), ("support", {}), ("initial", {"q_init": 1e3})):
+        options = {"p": 0.3, "tau": 0.8, "unseen": unseen, **extra}
+        assert_same_offline_answer(eiql(mdp, pi_b, **options), eiql(base, pi_b_base, **options), k)
+    assert_same_offline_answer(cql(mdp, pi_b, alpha=1.0), cql(base, pi_b_base, alpha=1.0), k)
+    bohn = {"alpha": 1.0, "anchor": "fixed", "actions": "all"}
+    assert_same_offline_answer(cql_bohn(mdp, pi_b, **bohn), cql_bohn(base, pi_b_base, **bohn), k)
+
+
+def test_eiql_softmax_ranges_over_feasible_actions():
+    """The softmax out-of-sample policy with q_init above every value: on the masked chain it
+    equals the unmasked chain's (re-indexed), and gives the infeasible action no weight."""
+    from exactrl.eiql import eiql
+
+    base, mdp = masked_nchain()
+    pi_b_base = np.tile([1.0, 0.0], (base.num_states, 1))  # action 1 unseen everywhere
+    options = {"p": 0.2, "tau": 0.7, "policy": "softmax", "beta": 0.5, "unseen": "initial"}
+    options["q_init"] = 50.0
+    masked = eiql(mdp, insert_zero_column(pi_b_base, 1), **options)
+    plain = eiql(base, pi_b_base, **options)
+    assert_same_offline_answer(masked, plain, 1, atol=1e-8)
+    assert np.all(masked.policy[:, 2] > 0.0)  # the feasible unseen action does get weight
+
+
+def test_offline_on_data_from_a_masked_mdp_equals_the_reindexed_data():
+    """End to end: data from the masked chain, its empirical MDP with the mask, exact and sampled
+    IQL/EIQL/CQL, against the same data with actions re-indexed on the unmasked chain."""
+    from exactrl import sampled_offline
+    from exactrl.cql import cql
+    from exactrl.datasets import Dataset, behavior_policy, empirical_mdp, generate_dataset
+    from exactrl.eiql import eiql
+    from exactrl.iql import iql
+
+    base, mdp = masked_nchain()
+    data = generate_dataset(mdp, behavior_policy(mdp, "uniform"), episodes=20, horizon=15, seed=1)
+    assert not np.any(data.a == 1)
+    fields = {f: getattr(data, f) for f in ("s", "r", "s_next", "done", "episode")}
+    data_base = Dataset(a=np.where(data.a > 1, data.a - 1, data.a), **fields, num_states=5,
+                        num_actions=2)  # fmt: skip
+    emp = empirical_mdp(data, gamma=0.9, nu0=mdp.nu0, actions=mdp.actions)
+    emp_base = empirical_mdp(data_base, gamma=0.9, nu0=base.nu0)
+    np.testing.assert_array_equal(emp.pi_b, insert_zero_column(emp_base.pi_b, 1))
+    solvers = (
+        (iql, sampled_offline.sampled_iql, {"tau": 0.7}),
+        (eiql, sampled_offline.sampled_eiql, {"p": 0.3, "tau": 0.7, "unseen": "initial"}),
+        (cql, sampled_offline.sampled_cql, {"alpha": 1.0}),
+    )
+    for exact, sampled, options in solvers:
+        assert_same_offline_answer(
+            exact(emp.mdp, emp.pi_b, **options), exact(emp_base.mdp, emp_base.pi_b, **options), 1
+        )
+        run = sampled(data, gamma=0.9, steps=300, seed=0, actions=mdp.actions, **options)
+        run_base = sampled(data_base, gamma=0.9, steps=300, seed=0, **options)
+        assert_same_offline_answer(run, run_base, 1, atol=1e-10)
+
+
+def test_sampled_offline_on_a_state_never_left_avoids_the_infeasible_action():
+    """A state never left gets pi_b uniform over its feasible actions in the sampled methods too:
+    without the mask the AWR policy there would put 1/A on the infeasible action."""
+    from exactrl import sampled_offline
+    from exactrl.datasets import Dataset
+
+    mask = np.array([[True, True], [False, True]])
+    data = Dataset(
+        s=[0, 0], a=[0, 1], r=[1.0, 0.0], s_next=[1, 0], done=[False, False], episode=[0, 1],
+        num_states=2, num_actions=2,
+    )  # fmt: skip
+    for run in (sampled_offline.sampled_iql, sampled_offline.sampled_eiql):
+        result = run(data, gamma=0.9, steps=50, seed=0, actions=mask)
+        assert result.policy[1].tolist() == [0.0, 1.0] and result.Q[1, 0] == -np.inf
+    result = sampled_offline.sampled_cql(data, gamma=0.9, steps=50, seed=0, actions=mask)
+    assert result.policy[1].tolist() == [0.0, 1.0] and result.Q[1, 0] == -np.inf
+    with pytest.raises(InvalidInputError, match="state s = 1, which is infeasible"):
+        sampled_offline.sampled_iql(
+            Dataset(s=[1], a=[0], r=[0.0], s_next=[0], done=[False], episode=[0], num_states=2,
+                    num_actions=2),
+            gamma=0.9, steps=1, actions=mask,
+        )  # fmt: skip
+
+
+@pytest.mark.parametrize("source", [("--behavior", "uniform"), ("--dataset", "uniform,episodes=5")])
+@pytest.mark.parametrize("algorithm", ["iql", "eiql", "cql"])
+def test_cli_offline_on_a_masked_npz(tmp_path, capsys, algorithm, source):
+    _, mdp = masked_nchain()
+    path = tmp_path / "masked_chain.npz"
+    save_npz(mdp, path)
+    status = cli.main(["solve", algorithm, str(path), *source, "--json"])
+    out, err = capsys.readouterr()
+    assert status == 0, err
+    record = json.loads(out)
+    assert all(row[1] is None for row in record["Q"])
+    assert all(row[1] == 0.0 for row in record["policy"])
+    assert "RuntimeWarning" not in err
