@@ -283,6 +283,9 @@ def test_npz_round_trip_keeps_the_mask(tmp_path, compress):
     loaded = load_npz(path)
     assert loaded.actions.tolist() == mdp.actions.tolist() and loaded.has_infeasible
     assert np.array_equal(loaded.r, mdp.r) and (loaded.P != mdp.P).nnz == 0
+    # exactrl export writes it too.
+    assert cli.main(["export", str(path), str(tmp_path / "exported.npz")]) == 0
+    assert load_npz(tmp_path / "exported.npz").actions.tolist() == mdp.actions.tolist()
     # An MDP without infeasible actions writes no mask (files stay as they were).
     save_npz(envs.make("nchain"), tmp_path / "plain.npz")
     with np.load(tmp_path / "plain.npz", allow_pickle=False) as archive:
@@ -446,7 +449,16 @@ def assert_same_offline_answer(masked, plain, k, atol=AGREEMENT_ATOL):
     np.testing.assert_allclose(drop(masked.Q, k), plain.Q, atol=atol, rtol=0)
     assert np.all(masked.Q[:, k] == -np.inf)
     assert np.all(masked.policy[:, k] == 0.0)
-    np.testing.assert_allclose(drop(masked.policy, k), plain.policy, atol=1e-9, rtol=0)
+    policy, reference = drop(masked.policy, k), plain.policy
+    if np.all((reference == 0.0) | (reference == 1.0)):
+        # Greedy policies: near-ties may break either way between the two roundoffs; each
+        # choice must be as good (to atol) as the other in the other's Q.
+        rows, Q = np.arange(len(policy)), drop(masked.Q, k)
+        mine, theirs = policy.argmax(axis=1), reference.argmax(axis=1)
+        assert np.all(plain.Q[rows, mine] >= plain.Q[rows, theirs] - atol)
+        assert np.all(Q[rows, theirs] >= Q[rows, mine] - atol)
+    else:
+        np.testing.assert_allclose(policy, reference, atol=1e-9, rtol=0)
 
 
 @EXAMPLES
