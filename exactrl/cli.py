@@ -763,7 +763,9 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
                 f"             {parameter}={meta['default']} ({meta['type']}): {meta['help']}"
             )
     lines.append("  gym:ID     a gymnasium toy-text env exposing P (e.g. gym:FrozenLake-v1)")
-    lines.append("  PATH.npz   an MDP file (r, P or P_data/P_indices/P_indptr, nu0, gamma)")
+    lines.append(
+        "  PATH.npz   an MDP file (r, P or P_data/P_indices/P_indptr, nu0, gamma, action_mask)"
+    )
     stdout.write("\n".join(lines) + "\n")
     return EXIT_OK
 
