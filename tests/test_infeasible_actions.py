@@ -232,8 +232,9 @@ def masked_maze(size: int, slip: float) -> tuple[TabularMDP, TabularMDP]:
     """``gridmaze:size=N`` and the same maze with every move into a wall infeasible (the moves
     whose P(s | s, a) = 1, except at the terminal state, whose actions all stay)."""
     maze = envs.make(f"gridmaze:size={size},slip={slip}", gamma=0.99)
-    S = maze.num_states
-    mask = maze.dense_P()[np.arange(S), :, np.arange(S)] < 1.0
+    S, A = maze.num_states, maze.num_actions
+    stay = np.asarray(maze.P[np.arange(S * A), np.repeat(np.arange(S), A)]).reshape(S, A)
+    mask = stay < 1.0
     mask[-1] = True
     assert mask.any(axis=1).all() and not mask.all()
     return maze, maze.replace(actions=mask)
@@ -251,10 +252,16 @@ def test_gauss_seidel_kernel_on_a_masked_maze(method):
     solution = gauss_seidel_solve(masked, SOLVER_TOL, 100_000, None, method)
     np.testing.assert_allclose(solution.V, reference, atol=AGREEMENT_ATOL, rtol=0)
     assert_respects_mask(masked, solution)
-    default = dp.modified_policy_iteration(masked, tol=SOLVER_TOL)
-    assert default.solver == "numba-gauss-seidel"
-    np.testing.assert_allclose(default.V, reference, atol=AGREEMENT_ATOL, rtol=0)
-    assert_respects_mask(masked, default)
+
+
+def test_default_mpi_on_a_large_masked_maze_uses_the_gauss_seidel_kernel():
+    """mpi's default backend on a 2661-state maze (deep: Gauss-Seidel sweeps), oracle as above."""
+    maze, masked = masked_maze(60, 0.0)
+    reference = dp.policy_iteration(maze, tol=SOLVER_TOL).V
+    solution = dp.modified_policy_iteration(masked, tol=SOLVER_TOL)
+    assert solution.solver == "numba-gauss-seidel" and solution.extras["sweep"] == "gauss-seidel"
+    np.testing.assert_allclose(solution.V, reference, atol=AGREEMENT_ATOL, rtol=0)
+    assert_respects_mask(masked, solution)
 
 
 def test_gauss_seidel_kernel_on_a_slippery_masked_maze():
