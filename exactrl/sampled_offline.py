@@ -328,7 +328,7 @@ class _Data:
     discount: np.ndarray  # gamma * (1 - done)
     seen: np.ndarray  # (S, A)
     left: np.ndarray  # (S,)
-    pi_b: np.ndarray  # count-based; uniform (over feasible actions) never left, as empirical_mdp
+    pi_b: np.ndarray  # count-based; uniform over the feasible actions of a state never left
     feasible: np.ndarray  # (S, A): the actions mask of the MDP the data come from
     has_infeasible: bool
 
