@@ -39,11 +39,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from exactrl import dp
-from exactrl.errors import InvalidInputError, SolverError
-from exactrl.mdp import TabularMDP
+from exactrl.errors import InvalidInputError, InvalidMDPError, SolverError
+from exactrl.mdp import TabularMDP, check_policy_support
 
 __all__ = [
     "BLACKWELL_GAMMA",
+    "CONVERGED_ATOL",
+    "CONVERGED_RTOL",
     "LOG_NORMALIZATION_ATOL",
     "NEWTON_MAX_STEPS",
     "NEWTON_START_TOL",
@@ -55,6 +57,9 @@ __all__ = [
     "check_log_distribution",
     "check_log_policy",
     "check_policy0",
+    "check_reference_support",
+    "convergence",
+    "default_log_pi0",
     "demanded_states",
     "gauge_direction",
     "kl_divergence",
@@ -63,6 +68,8 @@ __all__ = [
     "minimize_dual",
     "newton_polish",
     "optimal_reference",
+    "policy_from_log",
+    "row_log_softmax",
     "row_logsumexp",
     "safe_log",
     "segment_logsumexp",
@@ -118,6 +125,46 @@ def row_logsumexp(x: np.ndarray) -> np.ndarray:
     array([0., 0.])
     """
     return logsumexp(x, axis=1)
+
+
+def row_log_softmax(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""``(L, log_pi)``: each row's log-sum-exp and the log-softmax :math:`z - L`, shape (S, A).
+
+    ``log_pi`` is formed as :math:`(z - m) - \log\sum e^{z - m}` with :math:`m` the row maximum,
+    never as ``z - L``: for :math:`z = \alpha Q` with :math:`\alpha = 10^6` and Q of a few
+    hundred, L is a float of size 3e8 and carries an absolute rounding error of ~3e-8, which
+    ``z - L`` would pass on to every row sum of :math:`e^{\log\pi}` (a "policy" that misses 1 by
+    1e-8). Here the error is a few float64 roundoffs of :math:`\log\pi` itself, whatever the scale
+    of z. A row of ``-inf`` only gives ``L = -inf`` and a row of ``-inf``.
+
+    >>> z = np.array([[3e8, 3e8 + 1.0, 3e8 - 2.0], [0.0, -np.inf, -np.inf]])
+    >>> L, log_pi = row_log_softmax(z)
+    >>> bool(np.all(np.abs(np.exp(log_pi).sum(axis=1) - 1.0) < 1e-15))
+    True
+    >>> np.exp(log_pi[1]).tolist()
+    [1.0, 0.0, 0.0]
+    """
+    z = np.asarray(z, dtype=np.float64)
+    m = np.max(z, axis=1, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    shifted = z - m
+    with np.errstate(divide="ignore"):
+        log_sum = np.log(np.sum(np.exp(shifted), axis=1, keepdims=True))
+    return (log_sum + m)[:, 0], shifted - log_sum
+
+
+def policy_from_log(log_pi: np.ndarray) -> np.ndarray:
+    r""":math:`e^{\log\pi}` with each row divided by its sum: row sums are 1 to float64 roundoff.
+
+    The solvers' policies pass :func:`exactrl.dp.policy_value`'s row check (1e-9) for any
+    temperature; the division changes an accurate :math:`\log\pi` (:func:`row_log_softmax`) by
+    a few roundoffs only.
+
+    >>> policy_from_log(safe_log(np.array([[0.25, 0.75], [1.0, 0.0]]))).round(12).tolist()
+    [[0.25, 0.75], [1.0, 0.0]]
+    """
+    policy = np.exp(np.asarray(log_pi, dtype=np.float64))
+    return policy / policy.sum(axis=1, keepdims=True)
 
 
 def softmax_weights(z: np.ndarray) -> tuple[np.ndarray, float]:
@@ -586,7 +633,7 @@ def reference_tol(mdp: TabularMDP) -> float:
     >>> print(f"{reference_tol(envs.make('nchain', gamma=0.9999)):.3g}")
     8.4e-07
     """
-    r_max = max(1.0, float(np.max(np.abs(mdp.r), initial=0.0)))
+    r_max = max(1.0, float(np.max(np.abs(mdp.finite_r), initial=0.0)))
     return max(1e-10, 1e-15 * r_max / (1.0 - mdp.gamma) ** 2)
 
 
@@ -610,6 +657,44 @@ def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     return dp.policy_value(mdp, policy), policy
 
 
+#: The iterates of REPS/Q-REPS count as converged (``converged``) when
+#: :math:`J^* - J(\pi_K) \le` ``CONVERGED_RTOL`` :math:`|J^*| +` ``CONVERGED_ATOL``: π_K is
+#: optimal to 6 significant digits of J*. The absolute term is the accuracy of the reference
+#: J* itself (:func:`reference_tol`'s floor), so that J* = 0 with a gap of 1e-16 converges.
+CONVERGED_RTOL = 1e-6
+CONVERGED_ATOL = 1e-10
+
+
+def convergence(
+    J_star: float, J_last: float, step_statuses: list[str]
+) -> tuple[dict[str, Any], str]:
+    r"""Where the iterates of REPS/Q-REPS stand: ``(extras, status)``.
+
+    Two different statements, kept apart:
+
+    - ``steps_status`` (and the Solution's ``status``, which equals it): ``"optimal"`` when each
+      of the K exact steps was solved and certified (its own stopping rule met), else the first
+      other status of a step (``"inaccurate"``). It says nothing about π_K.
+    - ``converged``: whether π_K reached an optimal policy, :math:`J^* - J(\pi_K) \le
+      \text{tol} =` :data:`CONVERGED_RTOL` :math:`|J^*| +` :data:`CONVERGED_ATOL`
+      (``convergence_tol``); the gap itself is the certificate's ``policy_gap``.
+
+    >>> extras, status = convergence(1.437, 2.5e-17, ["optimal"] * 20)
+    >>> status, extras["steps_status"], extras["converged"]
+    ('optimal', 'optimal', False)
+    >>> convergence(354.768, 354.768, ["optimal", "inaccurate"])[0]["converged"]
+    True
+    """
+    steps_status = next((s for s in step_statuses if s != "optimal"), "optimal")
+    tol = CONVERGED_RTOL * abs(J_star) + CONVERGED_ATOL
+    extras = {
+        "steps_status": steps_status,
+        "converged": bool(J_star - J_last <= tol),
+        "convergence_tol": float(tol),
+    }
+    return extras, steps_status
+
+
 def check_iterations(iterations) -> int:
     """A positive number of mirror-descent steps."""
     if (
@@ -624,10 +709,39 @@ def check_iterations(iterations) -> int:
 
 
 def check_policy0(mdp: TabularMDP, pi0) -> np.ndarray:
-    """The start policy: uniform by default, else a validated ``(S, A)`` row-stochastic array."""
+    """The start policy: uniform over the feasible actions by default
+    (:meth:`~exactrl.mdp.TabularMDP.uniform_policy`), else a validated ``(S, A)``
+    row-stochastic array with no mass on an infeasible action."""
     if pi0 is None:
-        return np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions)
-    return dp._check_policy(mdp, pi0, "pi0")
+        return mdp.uniform_policy()
+    policy = dp._check_policy(mdp, pi0, "pi0")
+    check_policy_support(mdp, policy, "pi0")
+    return policy
+
+
+def default_log_pi0(mdp: TabularMDP) -> np.ndarray:
+    r""":math:`\log\pi_0` of the default reference policy: uniform over the feasible actions,
+    ``-inf`` on infeasible pairs.
+
+    >>> default_log_pi0(TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, -np.inf]], gamma=0.5)).tolist()
+    [[0.0, -inf]]
+    """
+    return safe_log(mdp.uniform_policy())
+
+
+def check_reference_support(mdp: TabularMDP, log_x: np.ndarray, name: str) -> None:
+    """Raise :class:`~exactrl.errors.InvalidMDPError` when the log-distribution (or log-policy)
+    ``log_x`` (S, A) is finite on an infeasible pair: a reference must leave those out."""
+    if not mdp.has_infeasible:
+        return
+    bad = np.argwhere(np.isfinite(log_x) & ~mdp.actions)
+    if bad.size:
+        s, a = (int(i) for i in bad[0])
+        raise InvalidMDPError(
+            f"{name} must be -inf (no mass) on infeasible actions: violated for (s, a) = "
+            f"({s}, {a}), {name}[s, a] = {log_x[s, a]:g} ({bad.shape[0]} such pairs); action {a} "
+            f"is not available in state {s}"
+        )
 
 
 def log_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:

@@ -185,7 +185,8 @@ from exactrl._duals import (
     minimize_dual,
     newton_polish,
     optimal_reference,
-    row_logsumexp,
+    policy_from_log,
+    row_log_softmax,
     safe_log,
     segment_logsumexp,
     softmax_weights,
@@ -257,8 +258,8 @@ class _LBE:
     def parts(self, theta: np.ndarray) -> dict:
         Q = self.Q(theta)
         z = self.log_pi0 + self.alpha * Q  # -inf where pi0 = 0
-        V = row_logsumexp(z) / self.alpha
-        log_pi = z - self.alpha * V[:, None]
+        L, log_pi = row_log_softmax(z)  # log_pi accurate for any alpha (not z - alpha V)
+        V = L / self.alpha
         Delta = self.mdp.r + self.gamma * (self.mdp.P @ V).reshape(self.S, self.A) - Q
         logits = self.log_p0 + self.eta * Delta.ravel()
         p, lse = softmax_weights(logits)
@@ -957,7 +958,7 @@ def _qreps_step(
 
     p = parts["p"].reshape(S, A)
     log_p = (parts["logits"] - parts["lse"]).reshape(S, A)
-    policy = np.exp(parts["log_pi"])
+    policy = policy_from_log(parts["log_pi"])
     kl = kl_divergence(p.ravel(), log_p.ravel(), problem.log_p0)
     d = parts["d"]
     pos = d > 0

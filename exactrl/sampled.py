@@ -108,6 +108,8 @@ from exactrl._duals import (
     check_policy0,
     gauge_direction,
     minimize_dual,
+    policy_from_log,
+    row_log_softmax,
     safe_log,
 )
 from exactrl.errors import InvalidInputError
@@ -281,9 +283,8 @@ def _theta0(theta0, m: int) -> np.ndarray:
 
 def _soft(Q: np.ndarray, log_pi0: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
     r""":math:`V_\theta` (S,) and :math:`\log\pi_\theta` (S, A) of ``Q`` under the prior."""
-    logits = log_pi0 + alpha * Q
-    lse = logsumexp(logits, axis=1)
-    return lse / alpha, logits - lse[:, None]
+    lse, log_policy = row_log_softmax(log_pi0 + alpha * Q)  # accurate for any alpha
+    return lse / alpha, log_policy
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -637,7 +638,7 @@ def _minimize_lbe(data, mdp, phi, log_pi0, eta, alpha, theta0, tol, max_iter, ex
         Q=Q,
         V=V,
         p=p,
-        policy=np.exp(log_policy),
+        policy=policy_from_log(log_policy),
         weights=z,
         objective=value,
         certificate=certificate,
@@ -979,7 +980,7 @@ def minmax_qreps_step(
         Q=Q,
         V=V,
         p=np.bincount(pair, weights=z, minlength=S * A).reshape(S, A),
-        policy=np.exp(log_policy),
+        policy=policy_from_log(log_policy),
         weights=z,
         objective=value,
         certificate={

@@ -121,6 +121,8 @@ from exactrl._duals import (
     check_log_policy,
     gauge_direction,
     kl_divergence,
+    policy_from_log,
+    row_log_softmax,
     safe_log,
 )
 from exactrl.errors import SolverError
@@ -168,16 +170,15 @@ def _lbe_values(mdp, phi, theta, log_pi0, log_p0, eta, alpha):
     r"""The NumPy route at θ: Q, V, p_θ, π_θ, d_θ, log Z and G (module docstring)."""
     S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
     Q = np.asarray(phi @ theta, dtype=np.float64).reshape(S, A)
-    logits_pi = alpha * Q + log_pi0
-    V = logsumexp(logits_pi, axis=1) / alpha
-    log_policy = logits_pi - alpha * V[:, None]
+    L, log_policy = row_log_softmax(alpha * Q + log_pi0)  # accurate for any alpha
+    V = L / alpha
     Delta = mdp.r + gamma * (mdp.P @ V).reshape(S, A) - Q
     with np.errstate(invalid="ignore"):
         logits_p = np.where(np.isneginf(log_p0), -np.inf, eta * Delta + log_p0)
     log_z = float(logsumexp(logits_p))
     log_p = logits_p - log_z
     p = np.exp(log_p)
-    policy = np.exp(log_policy)
+    policy = policy_from_log(log_policy)
     inflow = gamma * (mdp.P.T @ p.ravel()) + (1.0 - gamma) * mdp.nu0
     d = policy * inflow[:, None]
     G = log_z / eta + (1.0 - gamma) * float(mdp.nu0 @ V)
@@ -287,7 +288,8 @@ def qreps_step_cvxpy(
     p_support = np.flatnonzero(flat_log_p0 > -np.inf)
     d_support = np.flatnonzero(flat_log_pi0 > -np.inf)
     r_flat = np.asarray(mdp.r, dtype=np.float64).ravel()
-    p0_supp = np.exp(flat_log_p0[p_support])
+    # log p0 and log π0 enter as they are (exp underflows to 0 below 1e-308; iterates get there).
+    log_p0_supp = flat_log_p0[p_support]
     fallback = "the L-BFGS version (exactrl.qreps.qreps_step)"
 
     # --- Primal: p on the support of p0, d on the support of π0. ---
@@ -299,9 +301,10 @@ def qreps_step_cvxpy(
         shape=(d_support.size, S),
     )
     state_mass = E_d @ (E_d.T @ d_var)
-    pi0_d = np.exp(flat_log_pi0[d_support])
-    conditional_kl = cp.sum(cp.rel_entr(d_var, cp.multiply(pi0_d, state_mass)))
-    kl = cp.sum(cp.rel_entr(p_var, p0_supp))
+    # H(d || π0) = Σ d log(d / (π0 m)) = Σ rel_entr(d, m) - <d, log π0>, m the state mass;
+    # KL(p || p0) = Σ p log p - <p, log p0>: both linear in the logs of the references.
+    conditional_kl = cp.sum(cp.rel_entr(d_var, state_mass)) - flat_log_pi0[d_support] @ d_var
+    kl = -cp.sum(cp.entr(p_var)) - log_p0_supp @ p_var
     P_p = mdp.P[p_support]  # (n_p, S)
     constraints = [
         E_d.T @ d_var == gamma * (P_p.T @ p_var) + (1.0 - gamma) * mdp.nu0,
@@ -340,7 +343,7 @@ def qreps_step_cvxpy(
         if w is None or gamma == 1.0:
             raise
         # Module docstring, "Dual forms": the same minimum without the outer log-sum-exp.
-        exp_sum = cp.sum(cp.multiply(p0_supp, cp.exp(eta * Delta_supp)))
+        exp_sum = cp.sum(cp.exp(eta * Delta_supp + log_p0_supp))
         dual = cp.Problem(cp.Minimize((exp_sum - 1.0) / eta + nu_term))
         more, dual_tol = solve_ladder(dual, name, opts, "Q-REPS dual (exp-sum form)", fallback)
     iterations += more

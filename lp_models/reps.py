@@ -382,7 +382,9 @@ def reps_step_cvxpy(
         r=np.asarray(mdp.r, dtype=np.float64).ravel(),
         nu0=mdp.nu0,
     )
-    p0_supp = np.exp(flat_log_p0[support])
+    # log p0 enters every expression as it is: exp(log p0) underflows to 0 (log 0 = -inf) on
+    # pairs of mass below 1e-308, which an occupancy reaches after a few steps or at gamma = 1.
+    log_p0_supp = flat_log_p0[support]
     r_supp = data.r[support]
     B_supp = data.B[support]  # (n, S): δ on the support = r_supp - B_supp V
     rhs = (1.0 - gamma) * (psi_m.T @ mdp.nu0)
@@ -391,7 +393,8 @@ def reps_step_cvxpy(
 
     # --- Primal: p on the support of p0. ---
     p_var = cp.Variable(support.size, nonneg=True)
-    kl = cp.sum(cp.rel_entr(p_var, p0_supp))
+    # KL(p || p0) = sum p log p - <p, log p0> (Σ p = 1), linear in log p0.
+    kl = -cp.sum(cp.entr(p_var)) - log_p0_supp @ p_var
     constraints = [(psi_m.T @ B_supp.T) @ p_var == rhs, cp.sum(p_var) == 1.0]
     if regularized:
         primal = cp.Problem(cp.Maximize(r_supp @ p_var - kl / temperature), constraints)
@@ -420,16 +423,19 @@ def reps_step_cvxpy(
     states = np.unique(support // A)
     gauge = [] if w is None else [_row_mean(psi_m, states) @ theta_var == 0.0]
     if regularized:
-        objective = cp.log_sum_exp(temperature * delta_supp + np.log(p0_supp)) / temperature
+        objective = cp.log_sum_exp(temperature * delta_supp + log_p0_supp) / temperature
         dual = cp.Problem(cp.Minimize(objective + linear), gauge)
     else:
-        # t >= η log Σ p0 exp(δ/η)  <=>  η exp((δ - t)/η) <= u,  Σ p0 u <= η  (perspective).
+        # t >= η log Σ p0 exp(δ/η)  <=>  η exp((δ - t)/η + log p0) <= u,  Σ u <= η
+        # (perspective; η log p0 is affine in η, so log p0 needs no exponentiation).
         eta_var = cp.Variable(nonneg=True)
         t_var = cp.Variable()
         u_var = cp.Variable(support.size)
         cones = [
-            cp.constraints.ExpCone(delta_supp - t_var, eta_var * np.ones(support.size), u_var),
-            p0_supp @ u_var <= eta_var,
+            cp.constraints.ExpCone(
+                delta_supp - t_var + eta_var * log_p0_supp, eta_var * np.ones(support.size), u_var
+            ),
+            cp.sum(u_var) <= eta_var,
         ]
         dual = cp.Problem(cp.Minimize(bound * eta_var + t_var + linear), [*cones, *gauge])
     more, dual_tol = solve_ladder(dual, name, opts, f"REPS ({label}) dual", fallback)
