@@ -723,10 +723,12 @@ def default_log_pi0(mdp: TabularMDP) -> np.ndarray:
     r""":math:`\log\pi_0` of the default reference policy: uniform over the feasible actions,
     ``-inf`` on infeasible pairs.
 
-    >>> default_log_pi0(TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, -np.inf]], gamma=0.5)).tolist()
-    [[0.0, -inf]]
+    >>> log_pi0 = default_log_pi0(TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, -np.inf]], gamma=0.5))
+    >>> np.exp(log_pi0).tolist()
+    [[1.0, 0.0]]
     """
-    return safe_log(mdp.uniform_policy())
+    count = mdp.actions.sum(axis=1)
+    return np.where(mdp.actions, -np.log(count)[:, None], -np.inf)  # -log A: as before masks
 
 
 def check_reference_support(mdp: TabularMDP, log_x: np.ndarray, name: str) -> None:

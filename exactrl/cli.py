@@ -482,20 +482,29 @@ def _insert_after_policy_value(table: str, extra: list[str]) -> str:
 
 
 def _iterated_lines(table: str, solution: Solution) -> str:
-    """REPS/Q-REPS: J(pi_k) along the steps and J* (= J(pi_K) + the certified policy gap)."""
+    """REPS/Q-REPS: J(pi_k) along the steps, J* (= J(pi_K) + the certified policy gap), and
+    whether pi_K converged (``status`` is that of the exact steps, not of pi_K)."""
     history = [float(v) for v in solution.extras["history"]]
     shown = [f"{v:.10g}" for v in history[:HISTORY_SHOWN]]
     if len(history) > HISTORY_SHOWN:
         shown += ["...", f"{history[-1]:.10g}"]
-    optimal = history[-1] + solution.certificate["policy_gap"]
-    return _insert_after_policy_value(
-        table,
-        [
-            f"  J(pi_k)      {' -> '.join(shown)}   (k = 0..{len(history) - 1})",
-            f"  optimal      {optimal:.10g}   (J* of the MDP, exact; gap "
-            f"{solution.certificate['policy_gap']:.3g})",
-        ],
-    )
+    gap = solution.certificate["policy_gap"]
+    optimal = history[-1] + gap
+    lines = [
+        f"  J(pi_k)      {' -> '.join(shown)}   (k = 0..{len(history) - 1})",
+        f"  optimal      {optimal:.10g}   (J* of the MDP, exact; gap {gap:.3g})",
+    ]
+    if "converged" in solution.extras:
+        steps = len(history) - 1
+        tol = solution.extras["convergence_tol"]
+        lines.append(
+            f"  converged    yes: J* - J(pi_K) = {gap:.3g} <= {tol:.3g} (status: the {steps} "
+            "exact steps)"
+            if solution.extras["converged"]
+            else f"  converged    NO: J* - J(pi_K) = {gap:.3g} > {tol:.3g}; status "
+            f"{solution.status!r} is that of the {steps} exact steps, not of pi_K"
+        )
+    return _insert_after_policy_value(table, lines)
 
 
 def _offline_lines(table: str, entries: dict[str, Any]) -> str:

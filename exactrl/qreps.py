@@ -178,6 +178,9 @@ from exactrl._duals import (
     check_log_distribution,
     check_log_policy,
     check_policy0,
+    check_reference_support,
+    convergence,
+    default_log_pi0,
     demanded_states,
     gauge_direction,
     kl_divergence,
@@ -299,18 +302,18 @@ def _prepare(mdp, phi, log_p0, log_pi0, eta, alpha):
             )
     phi = None if phi is None else check_phi(phi, mdp)
     if log_pi0 is None:
-        log_pi0 = np.full((S, A), -np.log(A))
+        log_pi0 = default_log_pi0(mdp)
     else:
         log_pi0 = check_log_policy("log_pi0", log_pi0, S, A)
+        check_reference_support(mdp, log_pi0, "log_pi0")
     if log_p0 is None:
-        p0 = dp.occupancy_measure(mdp, np.exp(log_pi0))
-        log_p0 = safe_log(p0)
-        log_p0 -= float(np.log(p0.sum()))
+        log_p0 = log_occupancy(mdp, np.exp(log_pi0))
     else:
         log_p0 = np.asarray(log_p0, dtype=np.float64)
         if log_p0.shape == (S * A,):
             log_p0 = log_p0.reshape(S, A)
         log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+        check_reference_support(mdp, log_p0, "log_p0")
     return phi, log_p0, log_pi0
 
 
@@ -841,7 +844,11 @@ def qreps_step(
     Returns
     -------
     DualStep
-        ``certificate``: ``flow_residual`` (log space, on the support), ``feature_residual``
+        ``certificate``: ``flow_residual``, the residual of the step's flow constraint at the
+        :math:`(p_\theta, d_\theta)` of :math:`\theta^*` (tabular features: :math:`d = p`, as
+        :math:`\max|\log d_\theta - \log p_\theta|` over the support; with features:
+        :math:`\phi^\top d = \phi^\top p`, as :math:`\|\phi^\top(d_\theta - p_\theta)\|_\infty`,
+        since d and p differ there), ``feature_residual``
         (:math:`\|\phi^\top(d-p)\|_\infty`, the gradient), ``grad_norm`` (its 2-norm),
         ``duality_gap`` (dual minus primal value), ``gauge`` (the shift c applied to Q), ``kl``
         (:math:`D(p^*\|p_0)`), ``conditional_kl`` (:math:`H(d^*\|\pi_0)`).
@@ -963,10 +970,14 @@ def _qreps_step(
     d = parts["d"]
     pos = d > 0
     conditional_kl = float(np.sum(d[pos] * (parts["log_pi"][pos] - log_pi0[pos])))
-    primal = float(np.sum(p * mdp.r)) - kl / eta - conditional_kl / alpha
+    primal = float(np.sum(p * mdp.finite_r)) - kl / eta - conditional_kl / alpha
+    feature_residual = float(np.max(np.abs(grad), initial=0.0))
     certificate = {
-        "flow_residual": _flow_residual(problem, parts, kernel),
-        "feature_residual": float(np.max(np.abs(grad), initial=0.0)),
+        # One meaning on every route (README, "Certificates"): the flow constraint of the step
+        # at the point theta* implies; tabular d = p in log space, with features phi^T d = phi^T p
+        # (d != p there, so max|log d - log p| would measure nothing the step enforces).
+        "flow_residual": _flow_residual(problem, parts, kernel) if tabular else feature_residual,
+        "feature_residual": feature_residual,
         "grad_norm": float(np.linalg.norm(grad)),
         "duality_gap": value - primal,
         "gauge": shift,
@@ -976,7 +987,7 @@ def _qreps_step(
     newton = info["route"] == "newton"
     return DualStep(
         theta=theta,
-        Q=parts["Q"],
+        Q=np.where(mdp.actions, parts["Q"], -np.inf),  # no Q for an infeasible action
         V=parts["V"],
         p=p,
         policy=policy,
@@ -1097,10 +1108,11 @@ def qreps(
 ) -> Solution:
     r"""Iterated Q-REPS: K exact steps, each from the last step's policy and occupancy.
 
-    Starts from :math:`\pi_0` (uniform by default) and its occupancy measure :math:`p_0`
-    (:func:`exactrl.dp.occupancy_measure`), then for :math:`k = 0, \dots, K-1` runs
-    ``step(mdp, eta=eta, alpha=alpha, phi=phi, log_p0=log p_k, log_pi0=log pi_k, theta0=theta_k,
-    tol=tol)`` and sets :math:`\pi_{k+1} = \pi^*_k`, :math:`p_{k+1} = p^*_k` (DESIGN.md).
+    Starts from :math:`\pi_0` (uniform over the feasible actions by default) and its occupancy
+    measure :math:`p_0` (:func:`exactrl.dp.occupancy_measure`), then for
+    :math:`k = 0, \dots, K-1` runs ``step(mdp, eta=eta, alpha=alpha, phi=phi, log_p0=log p_k,
+    log_pi0=log pi_k, theta0=theta_k, tol=tol)`` and sets :math:`\pi_{k+1} = \pi^*_k`,
+    :math:`p_{k+1} = p^*_k` (DESIGN.md).
 
     Defaults (measured on NChain, γ = 0.99, 2 shared cores): :math:`\eta = \alpha = 10` and
     ``K = 20`` reach the optimal policy (greedy of every iterate from k = 1 is "always forward";
@@ -1119,7 +1131,8 @@ def qreps(
     phi : sparse or ndarray, shape (S*A, m), optional
         State-action features (default tabular).
     pi0 : ndarray, shape (S, A), optional
-        Start policy (default uniform).
+        Start policy (default uniform over the feasible actions; it must put no mass on an
+        infeasible one).
     tol : float
         Passed to each step.
     step : callable
@@ -1128,12 +1141,18 @@ def qreps(
     Returns
     -------
     Solution
-        ``algorithm="qreps"``; ``V``, ``Q``, ``policy``, ``objective`` of the last step;
+        ``algorithm="qreps"``; ``V``, ``Q`` (``-inf`` on infeasible pairs), ``policy``,
+        ``objective`` of the last step; ``status`` = ``extras["steps_status"]``: ``"optimal"``
+        when every one of the K steps was solved and certified, **not** that π_K is optimal
+        (that is ``extras["converged"]``, :func:`exactrl._duals.convergence`);
         ``certificate``: the last step's, plus ``policy_gap`` :math:`= J^* - J(\pi_K)` (exact, by
-        :mod:`exactrl.dp`) and ``gap_bound``
+        :mod:`exactrl.dp`) and, with tabular features only, ``gap_bound``
         :math:`= [D(p^\star\|p_0)/\eta + H(p^\star\|p_0)/\alpha]/K` in the same units (divided by
-        :math:`1-\gamma` for γ < 1, since :math:`\langle p, r\rangle = (1-\gamma)J`);
-        ``extras``: ``history`` (:math:`J(\pi_k)`, k = 0..K), ``eta``, ``alpha``, ``steps`` (K),
+        :math:`1-\gamma` for γ < 1, since :math:`\langle p, r\rangle = (1-\gamma)J`): the
+        proximal-point bound of exact LP steps, which features break (their p_k is no occupancy
+        measure), so it is left out there;
+        ``extras``: ``steps_status``, ``converged``, ``convergence_tol``,
+        ``history`` (:math:`J(\pi_k)`, k = 0..K), ``eta``, ``alpha``, ``steps`` (K),
         ``p`` (the last :math:`p^*`), ``lbfgs_iterations`` and ``newton_steps`` (summed over
         the steps), ``routes`` (the routes of :func:`qreps_step` the steps took).
 
@@ -1155,6 +1174,7 @@ def qreps(
     theta = None
     total = newton_steps = 0
     routes: set[str] = set()
+    statuses: list[str] = []
     last = None
     for _ in range(K):
         last = step(
@@ -1173,29 +1193,36 @@ def qreps(
         total += int(last.extras.get("lbfgs_iterations", last.iterations))
         newton_steps += int(last.extras.get("newton_steps", 0))
         routes.add(last.extras.get("route", "custom"))
+        statuses.append(last.status)
         history.append(dp.policy_value(mdp, last.policy))
-    p_star = dp.occupancy_measure(mdp, pi_star)
-    D = kl_divergence(p_star.ravel(), safe_log(p_star).ravel(), log_p_start.ravel())
-    on = p_star > 0
-    H = float(np.sum(p_star[on] * (safe_log(pi_star)[on] - log_pi_start[on])))
-    units = 1.0 if mdp.gamma == 1.0 else 1.0 / (1.0 - mdp.gamma)
     certificate = dict(last.certificate)
     certificate["policy_gap"] = J_star - history[-1]
-    certificate["gap_bound"] = units * (D / eta + H / alpha) / K
+    if phi is None or is_identity(check_phi(phi, mdp)):
+        # The proximal-point bound holds for exact tabular steps only: with features p_k is not
+        # an occupancy measure and the step is not one on the LP (umaze, coarse:2: gap 8.59
+        # against a "bound" of 2.45), so no bound is reported there.
+        p_star = dp.occupancy_measure(mdp, pi_star)
+        D = kl_divergence(p_star.ravel(), safe_log(p_star).ravel(), log_p_start.ravel())
+        on = p_star > 0
+        H = float(np.sum(p_star[on] * (safe_log(pi_star)[on] - log_pi_start[on])))
+        units = 1.0 if mdp.gamma == 1.0 else 1.0 / (1.0 - mdp.gamma)
+        certificate["gap_bound"] = units * (D / eta + H / alpha) / K
+    summary, status = convergence(J_star, history[-1], statuses)
     return Solution(
         algorithm="qreps",
         V=last.V,
-        Q=last.Q,
+        Q=np.where(mdp.actions, last.Q, -np.inf),  # -inf on infeasible pairs, on every route
         policy=last.policy,
         objective=last.objective,
         certificate=certificate,
         solver=_solver_name(routes)
         if step is qreps_step
         else getattr(step, "__module__", "custom"),
-        status=last.status,
+        status=status,
         iterations=K,
         time_s=time.perf_counter() - t0,
         extras={
+            **summary,
             "history": np.array(history),
             "eta": float(eta),
             "alpha": float(alpha),

@@ -125,6 +125,8 @@ from exactrl._duals import (
     check_iterations,
     check_log_distribution,
     check_policy0,
+    check_reference_support,
+    convergence,
     demanded_states,
     gauge_direction,
     kl_divergence,
@@ -280,7 +282,8 @@ def reps_constrained_dual(
     V, delta, _, p, lse = _parts(theta, mdp, psi, log_p0, 1.0 / eta)
     grad, _ = _flow_gradient(mdp, psi, p)
     value = eta * epsilon + eta * lse + (1.0 - mdp.gamma) * float(mdp.nu0 @ V)
-    grad_eta = epsilon + lse - float(p @ delta.ravel()) / eta
+    # delta is -inf on infeasible pairs, where p = 0: leave them out of <p, delta>.
+    grad_eta = epsilon + lse - float(p @ np.where(p > 0.0, delta.ravel(), 0.0)) / eta
     return value, np.append(grad, grad_eta)
 
 
@@ -699,12 +702,13 @@ def _reps_step(
         psi = None
     tabular = psi is None
     if log_p0 is None:
-        log_p0 = log_occupancy(mdp, np.full((S, A), 1.0 / A))
+        log_p0 = log_occupancy(mdp, mdp.uniform_policy())
     else:
         log_p0 = np.asarray(log_p0, dtype=np.float64)
         if log_p0.shape == (S * A,):
             log_p0 = log_p0.reshape(S, A)
         log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+        check_reference_support(mdp, log_p0, "log_p0")
     if tabular:
         supported = np.isfinite(log_p0)
         demand = demanded_states(mdp, supported.ravel())
@@ -860,7 +864,7 @@ def _reps_step(
             f"{tried}; try a smaller eta or a p0 with more mass where the flow goes"
         )
     kl = kl_divergence(p, log_p, log_p0.ravel())
-    reward = float(p @ mdp.r.ravel())
+    reward = float(p @ mdp.finite_r.ravel())
     if constrained:
         objective = eta_used * epsilon + eta_used * lse + (1.0 - mdp.gamma) * float(mdp.nu0 @ V)
         primal = reward
@@ -917,7 +921,8 @@ def reps(
     :math:`\pi_{k+1} \propto p_{k+1}`.
 
     Regularized with ``eta`` (default :data:`DEFAULT_ETA` when neither is given) or constrained
-    with ``epsilon``. Starts from :math:`\pi_0` (uniform) and its occupancy measure.
+    with ``epsilon``. Starts from :math:`\pi_0` (uniform over the feasible actions, or ``pi0``,
+    which must put no mass on an infeasible action) and its occupancy measure.
 
     Defaults (measured on NChain, γ = 0.99, this machine): η = 10, K = 20 reach the optimal
     policy with :math:`J(\pi_K) = V^*(\nu_0)` to about 1e-12 relative in about 0.1 s (the gap is
@@ -926,13 +931,17 @@ def reps(
     Returns
     -------
     Solution
-        ``algorithm="reps"``, ``Q = r + γ P V`` of the last step's V (REPS has no Q of its own),
-        ``V``, ``policy``, ``objective`` of the last step; ``certificate``: the last step's plus
-        ``policy_gap`` :math:`= J^* - J(\pi_K)` and, regularized, ``gap_bound``
-        :math:`= D(p^\star\|p_0)/(\eta K)` in J units (tabular ψ: each step is the proximal point
-        step of the LP); ``extras``: ``history``, ``eta`` (the last, learned if constrained),
-        ``epsilon``, ``steps``, ``p``, ``lbfgs_iterations``, ``routes`` (the routes of
-        :func:`reps_step` the steps took).
+        ``algorithm="reps"``, ``Q = r + γ P V`` of the last step's V (REPS has no Q of its own;
+        ``-inf`` on infeasible pairs), ``V``, ``policy``, ``objective`` of the last step;
+        ``status`` = ``extras["steps_status"]``: ``"optimal"`` when every step was solved and
+        certified, not that π_K is optimal (``extras["converged"]``,
+        :func:`exactrl._duals.convergence`); ``certificate``: the last step's plus
+        ``policy_gap`` :math:`= J^* - J(\pi_K)` and, regularized with tabular ψ only,
+        ``gap_bound`` :math:`= D(p^\star\|p_0)/(\eta K)` in J units (each step is then the
+        proximal point step of the LP; with features it is not, and no bound is reported);
+        ``extras``: ``steps_status``, ``converged``, ``convergence_tol``, ``history``, ``eta``
+        (the last, learned if constrained), ``epsilon``, ``steps``, ``p``, ``lbfgs_iterations``,
+        ``routes`` (the routes of :func:`reps_step` the steps took).
 
     Examples
     --------
@@ -957,6 +966,7 @@ def reps(
     theta, last, total = None, None, 0
     stopped = None
     routes: set[str] = set()
+    statuses: list[str] = []
     for k in range(K):
         try:
             current = step(
@@ -968,6 +978,7 @@ def reps(
             stopped = k  # the KL ball around p_k holds the LP optimum: converged
             break
         last = current
+        statuses.append(last.status)
         routes.add(last.extras.get("route", "custom"))
         log_p = last.log_p if last.log_p is not None else safe_log(last.p)
         theta = np.asarray(last.theta)
@@ -975,12 +986,15 @@ def reps(
         history.append(dp.policy_value(mdp, last.policy))
     certificate = dict(last.certificate)
     certificate["policy_gap"] = J_star - history[-1]
-    if epsilon is None:
+    if epsilon is None and (psi is None or is_identity(check_psi(psi, mdp))):
+        # The proximal-point bound of exact LP steps: tabular psi only (with features p_k is
+        # not an occupancy measure and the bound fails), so it is not reported there.
         p_star = dp.occupancy_measure(mdp, pi_star)
         D = kl_divergence(p_star.ravel(), safe_log(p_star).ravel(), log_p_start.ravel())
         units = 1.0 if mdp.gamma == 1.0 else 1.0 / (1.0 - mdp.gamma)
         certificate["gap_bound"] = units * D / (eta * K)
     V = np.asarray(last.V)
+    summary, status = convergence(J_star, history[-1], statuses)
     return Solution(
         algorithm="reps",
         V=V,
@@ -989,10 +1003,11 @@ def reps(
         objective=last.objective,
         certificate=certificate,
         solver=_solver_name(routes) if step is reps_step else getattr(step, "__module__", "custom"),
-        status=last.status,
+        status=status,
         iterations=K,
         time_s=time.perf_counter() - t0,
         extras={
+            **summary,
             "history": np.array(history),
             "eta": float(last.eta),
             "epsilon": float("nan") if epsilon is None else float(epsilon),

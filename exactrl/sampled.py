@@ -106,6 +106,8 @@ from exactrl._duals import (
     check_log_distribution,
     check_log_policy,
     check_policy0,
+    check_reference_support,
+    default_log_pi0,
     gauge_direction,
     minimize_dual,
     policy_from_log,
@@ -253,8 +255,10 @@ def _check_rng(rng) -> np.random.Generator:
 def _log_pi0(log_pi0, mdp: TabularMDP) -> np.ndarray:
     S, A = mdp.num_states, mdp.num_actions
     if log_pi0 is None:
-        return np.full((S, A), -math.log(A))
-    return check_log_policy("log_pi0", log_pi0, S, A)
+        return default_log_pi0(mdp)  # uniform over the feasible actions
+    log_pi0 = check_log_policy("log_pi0", log_pi0, S, A)
+    check_reference_support(mdp, log_pi0, "log_pi0")
+    return log_pi0
 
 
 def _phi(phi, mdp: TabularMDP):
@@ -344,7 +348,9 @@ def _p0_from(mdp: TabularMDP, log_p0, log_pi0) -> np.ndarray:
     S, A = mdp.num_states, mdp.num_actions
     if log_p0 is None:
         return dp.occupancy_measure(mdp, np.exp(log_pi0))
-    return np.exp(check_log_distribution("log_p0", log_p0, (S, A)))
+    log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+    check_reference_support(mdp, log_p0, "log_p0")
+    return np.exp(log_p0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -635,7 +641,7 @@ def _minimize_lbe(data, mdp, phi, log_pi0, eta, alpha, theta0, tol, max_iter, ex
     certificate.update(extra)
     return SampledStep(
         theta=theta,
-        Q=Q,
+        Q=np.where(mdp.actions, Q, -np.inf),  # no Q for an infeasible action
         V=V,
         p=p,
         policy=policy_from_log(log_policy),
@@ -977,7 +983,7 @@ def minmax_qreps_step(
     saddle = float(z @ (delta - (math.log(N) + log_z) / eta)) + (1.0 - gamma) * float(mdp.nu0 @ V)
     return SampledStep(
         theta=theta_out,
-        Q=Q,
+        Q=np.where(mdp.actions, Q, -np.inf),  # no Q for an infeasible action
         V=V,
         p=np.bincount(pair, weights=z, minlength=S * A).reshape(S, A),
         policy=policy_from_log(log_policy),

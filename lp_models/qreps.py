@@ -117,8 +117,11 @@ from scipy.special import logsumexp
 
 from exactrl._duals import (
     DualStep,
+    LogKernel,
     check_log_distribution,
     check_log_policy,
+    check_reference_support,
+    default_log_pi0,
     gauge_direction,
     kl_divergence,
     policy_from_log,
@@ -128,12 +131,13 @@ from exactrl._duals import (
 from exactrl.errors import SolverError
 from exactrl.features import check_phi, is_identity
 from exactrl.mdp import TabularMDP
+from exactrl.qreps import _LBE, _flow_residual
 from lp_models.occupancy import _resolve_solver, solve_ladder
 from lp_models.reps import (
     _row_mean,
     check_temperature,
     default_log_p0,
-    default_log_pi0,
+    relative_entropy,
     solver_options,
 )
 
@@ -237,12 +241,18 @@ def qreps_step_cvxpy(
         :math:`\pi_0 e^{\alpha(Q - V)}` implied by it (``log_p``, ``log_policy`` too);
         ``objective`` :math:`G(\theta^*)`; ``primal_value`` the primal objective at the primal
         problem's (p*, d*); ``eta`` the given η; ``iterations`` summed over both problems.
-        ``certificate``: ``duality_gap``, ``flow_residual`` (the primal's constraints),
+        ``certificate``: ``duality_gap``, ``flow_residual`` (as in
+        :func:`exactrl.qreps.qreps_step`: the flow constraint at the :math:`(p_\theta, d_\theta)`
+        of the dual's θ*; tabular φ: :math:`\max|\log d_\theta - \log p_\theta|` over the whole
+        support, where an interior-point θ resolves a pair of mass m only to about
+        tolerance / m; else :math:`\|\Phi^\top(d_\theta - p_\theta)\|_\infty`),
+        ``primal_flow_residual`` (the primal problem's constraints at its (p*, d*)),
         ``dual_flow_residual`` = ``grad_norm`` (:math:`\|\Phi^\top(d_\theta - p_\theta)\|_\infty`),
         ``log_flow_residual`` (tabular φ: :math:`\max|\log d_\theta - \log p_\theta|` over pairs
         with :math:`p_\theta \ge` :data:`LOG_FLOW_MASS_TOL`; else 0), ``p_gap`` (primal p* vs
-        :math:`p_\theta`), ``policy_gap`` (:math:`\pi_{d^*}` vs :math:`\pi_\theta` on states with
-        mass), ``gauge``, ``kl``, ``conditional_kl``. ``extras``: ``p_primal``, ``d_primal``,
+        :math:`p_\theta`), ``primal_policy_gap`` (:math:`\pi_{d^*}` vs :math:`\pi_\theta` on
+        states with mass; not the iterated algorithm's ``policy_gap``), ``gauge``, ``kl``,
+        ``conditional_kl``. ``extras``: ``p_primal``, ``d_primal``,
         ``solver``, ``time_s``.
 
     Raises
@@ -280,14 +290,16 @@ def qreps_step_cvxpy(
     log_pi0 = (
         default_log_pi0(mdp) if log_pi0 is None else check_log_policy("log_pi0", log_pi0, S, A)
     )
+    check_reference_support(mdp, log_pi0, "log_pi0")
     if log_p0 is None:
         log_p0 = default_log_p0(mdp, log_pi0)
     else:
         log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+    check_reference_support(mdp, log_p0, "log_p0")
     flat_log_p0, flat_log_pi0 = log_p0.ravel(), log_pi0.ravel()
     p_support = np.flatnonzero(flat_log_p0 > -np.inf)
     d_support = np.flatnonzero(flat_log_pi0 > -np.inf)
-    r_flat = np.asarray(mdp.r, dtype=np.float64).ravel()
+    r_flat = mdp.finite_r.ravel()  # 0 on infeasible pairs (outside both supports)
     # log p0 and log π0 enter as they are (exp underflows to 0 below 1e-308; iterates get there).
     log_p0_supp = flat_log_p0[p_support]
     fallback = "the L-BFGS version (exactrl.qreps.qreps_step)"
@@ -301,10 +313,9 @@ def qreps_step_cvxpy(
         shape=(d_support.size, S),
     )
     state_mass = E_d @ (E_d.T @ d_var)
-    # H(d || π0) = Σ d log(d / (π0 m)) = Σ rel_entr(d, m) - <d, log π0>, m the state mass;
-    # KL(p || p0) = Σ p log p - <p, log p0>: both linear in the logs of the references.
-    conditional_kl = cp.sum(cp.rel_entr(d_var, state_mass)) - flat_log_pi0[d_support] @ d_var
-    kl = -cp.sum(cp.entr(p_var)) - log_p0_supp @ p_var
+    # H(d || π0) = Σ d log(d / (π0 m)), m the state mass; KL(p || p0) (both from the logs).
+    conditional_kl = relative_entropy(d_var, flat_log_pi0[d_support], state_mass)
+    kl = relative_entropy(p_var, log_p0_supp)
     P_p = mdp.P[p_support]  # (n_p, S)
     constraints = [
         E_d.T @ d_var == gamma * (P_p.T @ p_var) + (1.0 - gamma) * mdp.nu0,
@@ -380,20 +391,25 @@ def qreps_step_cvxpy(
     ]
     dual_flow = float(np.max(np.abs(phi_m.T @ (d - p).ravel())))
     log_flow = 0.0
+    flow = dual_flow  # features: the constraint phi^T d = phi^T p at theta*
     if tabular:
         heavy = p >= LOG_FLOW_MASS_TOL
         log_flow = float(np.max(np.abs(safe_log(d[heavy]) - safe_log(p[heavy])), initial=0.0))
+        # d = p at theta*, in log space over the whole support: what exactrl.qreps certifies.
+        lbe = _LBE(mdp, None, flat_log_p0, log_pi0, eta, alpha)
+        flow = _flow_residual(lbe, lbe.parts(Q.ravel()), LogKernel(mdp.P))
     visited = d_state > LOG_FLOW_MASS_TOL
     pi_d = np.zeros((S, A))
     pi_d[visited] = d_primal.reshape(S, A)[visited] / d_state[visited, None]
     certificate = {
         "duality_gap": abs(primal_value - G),
-        "flow_residual": float(max(residuals)),
+        "flow_residual": flow,
+        "primal_flow_residual": float(max(residuals)),
         "dual_flow_residual": dual_flow,
         "grad_norm": dual_flow,
         "log_flow_residual": log_flow,
         "p_gap": float(np.max(np.abs(p.ravel() - p_primal))),
-        "policy_gap": float(np.max(np.abs(pi_d - policy)[visited], initial=0.0)),
+        "primal_policy_gap": float(np.max(np.abs(pi_d - policy)[visited], initial=0.0)),
         "gauge": shift,
         "gauge_residual": gauge_residual,
         "kl": kl_value,

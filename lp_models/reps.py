@@ -106,14 +106,19 @@ from scipy.special import logsumexp
 
 from exactrl._duals import (
     DualStep,
+    LogKernel,
     check_log_distribution,
+    check_reference_support,
+    default_log_pi0,
     gauge_direction,
     kl_divergence,
+    log_occupancy,
     safe_log,
 )
 from exactrl.errors import InvalidInputError, SolverError
-from exactrl.features import check_psi
+from exactrl.features import check_psi, is_identity
 from exactrl.mdp import TabularMDP
+from exactrl.reps import _log_flow_residual
 from lp_models.occupancy import _resolve_solver, solve_ladder
 
 __all__ = [
@@ -121,8 +126,10 @@ __all__ = [
     "FALLBACK_TOLERANCES",
     "GAUGE_SPAN_TOL",
     "KL_ACTIVE_RTOL",
+    "LOG_NORMAL_MIN",
     "MEASURED_SECONDS",
     "STATIC_REGULARIZATION",
+    "relative_entropy",
     "reps_step_cvxpy",
 ]
 
@@ -178,20 +185,10 @@ def check_temperature(name: str, value: Any) -> float:
     return value
 
 
-def default_log_pi0(mdp: TabularMDP) -> np.ndarray:
-    """The log of the uniform policy, shape (S, A)."""
-    return np.full((mdp.num_states, mdp.num_actions), -np.log(mdp.num_actions))
-
-
 def default_log_p0(mdp: TabularMDP, log_pi0: np.ndarray) -> np.ndarray:
     r"""The log of the occupancy measure of :math:`\pi_0` (``DESIGN.md``: :math:`p_0` = occupancy
     of :math:`\pi_0`); -inf on pairs it never visits."""
-    from exactrl.dp import occupancy_measure
-
-    p0 = occupancy_measure(mdp, np.exp(log_pi0))
-    p0 = p0 / p0.sum()
-    with np.errstate(divide="ignore"):
-        return np.log(p0)
+    return log_occupancy(mdp, np.exp(log_pi0))
 
 
 def solver_options(
@@ -215,6 +212,38 @@ def solver_options(
     if static_first:
         tight.reverse()
     return [{**tolerances, **user} for tolerances in [*tight, FALLBACK_TOLERANCES]]
+
+
+#: The smallest log of a normal float64 (log 2.2e-308): references below it underflow when
+#: exponentiated, so the models take them in log form (:func:`relative_entropy`).
+LOG_NORMAL_MIN = float(np.log(np.finfo(np.float64).tiny))
+
+
+def relative_entropy(x, log_ref: np.ndarray, scale=None):
+    r""":math:`\sum_i x_i \log\big(x_i / (\text{ref}_i\, \text{scale}_i)\big)`, a CVXPY expression,
+    with the reference given by its logarithm (``scale``: an optional nonnegative affine
+    expression, the state mass of the conditional entropy).
+
+    Where :math:`\text{ref}_i = e^{\log \text{ref}_i}` is a normal float64 it is
+    ``rel_entr(x, ref * scale)``; where it would underflow to 0 (log ref < :data:`LOG_NORMAL_MIN`,
+    reached by occupancies after a few mirror steps or at γ = 1) it is
+    ``rel_entr(x, scale) - log ref * x`` (or ``-entr(x) - log ref * x``), the same function with
+    :math:`\log \text{ref}` as a linear coefficient, so nothing takes the log of an underflowed 0.
+    """
+    import cvxpy as cp
+
+    log_ref = np.asarray(log_ref, dtype=np.float64)
+    normal = np.flatnonzero(log_ref >= LOG_NORMAL_MIN)
+    tiny = np.flatnonzero(log_ref < LOG_NORMAL_MIN)
+    terms = []
+    if normal.size:
+        ref = np.exp(log_ref[normal])
+        target = ref if scale is None else cp.multiply(ref, scale[normal])
+        terms.append(cp.sum(cp.rel_entr(x[normal], target)))
+    if tiny.size:
+        own = -cp.entr(x[tiny]) if scale is None else cp.rel_entr(x[tiny], scale[tiny])
+        terms.append(cp.sum(own) - log_ref[tiny] @ x[tiny])
+    return sum(terms[1:], terms[0]) if terms else cp.Constant(0.0)
 
 
 def _row_mean(features: sp.csr_matrix | np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -324,7 +353,11 @@ def reps_step_cvxpy(
         where it has no mass), ``objective`` the dual value :math:`g(\theta^*)` (``g(θ*, η*)``),
         ``primal_value`` the primal objective at :math:`p^*`, ``eta`` (the given η, or η* of the
         constrained dual), ``iterations`` summed over both problems, ``certificate``:
-        ``duality_gap``, ``flow_residual`` (primal feasibility), ``dual_flow_residual``
+        ``duality_gap``, ``flow_residual`` (as in :func:`exactrl.reps.reps_step`: the flow
+        constraint at the :math:`p_\theta` of the dual's θ*, tabular ψ in log space over the
+        whole support, where an interior-point θ resolves a state of mass m only to about
+        tolerance / m; else ``dual_flow_residual``), ``primal_flow_residual`` (the primal
+        problem's constraints at its p*), ``dual_flow_residual``
         (:math:`\|\psi^\top(F p_\theta - (1-\gamma)\nu_0)\|_\infty`, the dual's gradient),
         ``p_gap`` (:math:`\max|p^* - p_{\theta^*}|`), ``kl``; constrained also ``kl_slack``
         (ε − KL, ≥ 0, 0 when active) and ``eta_gap`` (η* vs the KL multiplier of the primal);
@@ -369,7 +402,9 @@ def reps_step_cvxpy(
     if log_p0 is None:
         flat_log_p0 = default_log_p0(mdp, default_log_pi0(mdp)).ravel()
     else:
-        flat_log_p0 = check_log_distribution("log_p0", log_p0, (S, A)).ravel()
+        flat_log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+        check_reference_support(mdp, flat_log_p0, "log_p0")
+        flat_log_p0 = flat_log_p0.ravel()
     support = np.flatnonzero(flat_log_p0 > -np.inf)
     data = _RepsData(
         S=S,
@@ -379,7 +414,7 @@ def reps_step_cvxpy(
         support=support,
         log_p0=flat_log_p0,
         B=(state_action_matrix(S, A) - gamma * mdp.P).tocsr(),
-        r=np.asarray(mdp.r, dtype=np.float64).ravel(),
+        r=mdp.finite_r.ravel(),  # 0 on infeasible pairs, which lie outside the support
         nu0=mdp.nu0,
     )
     # log p0 enters every expression as it is: exp(log p0) underflows to 0 (log 0 = -inf) on
@@ -393,8 +428,7 @@ def reps_step_cvxpy(
 
     # --- Primal: p on the support of p0. ---
     p_var = cp.Variable(support.size, nonneg=True)
-    # KL(p || p0) = sum p log p - <p, log p0> (Σ p = 1), linear in log p0.
-    kl = -cp.sum(cp.entr(p_var)) - log_p0_supp @ p_var
+    kl = relative_entropy(p_var, log_p0_supp)
     constraints = [(psi_m.T @ B_supp.T) @ p_var == rhs, cp.sum(p_var) == 1.0]
     if regularized:
         primal = cp.Problem(cp.Maximize(r_supp @ p_var - kl / temperature), constraints)
@@ -426,16 +460,19 @@ def reps_step_cvxpy(
         objective = cp.log_sum_exp(temperature * delta_supp + log_p0_supp) / temperature
         dual = cp.Problem(cp.Minimize(objective + linear), gauge)
     else:
-        # t >= η log Σ p0 exp(δ/η)  <=>  η exp((δ - t)/η + log p0) <= u,  Σ u <= η
-        # (perspective; η log p0 is affine in η, so log p0 needs no exponentiation).
+        # t >= η log Σ p0 exp(δ/η)  <=>  η exp((δ - t)/η) <= u,  Σ p0 u <= η  (perspective);
+        # on pairs whose p0 underflows, u absorbs p0: η exp((δ - t)/η + log p0) <= u, weight 1
+        # (η log p0 is affine in η, so log p0 needs no exponentiation).
         eta_var = cp.Variable(nonneg=True)
         t_var = cp.Variable()
         u_var = cp.Variable(support.size)
+        normal = log_p0_supp >= LOG_NORMAL_MIN
+        shift = np.where(normal, 0.0, log_p0_supp)
         cones = [
             cp.constraints.ExpCone(
-                delta_supp - t_var + eta_var * log_p0_supp, eta_var * np.ones(support.size), u_var
+                delta_supp - t_var + eta_var * shift, eta_var * np.ones(support.size), u_var
             ),
-            cp.sum(u_var) <= eta_var,
+            np.where(normal, np.exp(np.where(normal, log_p0_supp, 0.0)), 1.0) @ u_var <= eta_var,
         ]
         dual = cp.Problem(cp.Minimize(bound * eta_var + t_var + linear), [*cones, *gauge])
     more, dual_tol = solve_ladder(dual, name, opts, f"REPS ({label}) dual", fallback)
@@ -455,9 +492,16 @@ def reps_step_cvxpy(
         dual_value = temperature * (bound + log_z) + linear_value
         primal_value = float(data.r @ p)
     dual_flow = _feature_flow_residual(data, p_theta)
+    log_p = np.full(S * A, -np.inf)
+    log_p[support] = kappa * (data.r - data.B @ V)[support] + flat_log_p0[support] - log_z
+    # As in exactrl.reps.reps_step: the flow constraint at the p_theta of theta*, in log space
+    # over the whole support with tabular psi, as the feature flow residual otherwise.
+    tabular = is_identity(psi_m)
+    flow = _log_flow_residual(mdp, log_p, LogKernel(mdp.P)) if tabular else dual_flow
     certificate = {
         "duality_gap": abs(primal_value - dual_value),
-        "flow_residual": _feature_flow_residual(data, p),
+        "flow_residual": flow,
+        "primal_flow_residual": _feature_flow_residual(data, p),
         "dual_flow_residual": dual_flow,
         "grad_norm": dual_flow,
         "p_gap": float(np.max(np.abs(p - p_theta))),  # primal route vs dual route
@@ -470,8 +514,6 @@ def reps_step_cvxpy(
         certificate["kl_slack"] = bound - kl_value
         certificate["eta_gap"] = abs(temperature - float(kl_constraint.dual_value))
     p_sa = p_theta.reshape(S, A)
-    log_p = np.full(S * A, -np.inf)
-    log_p[support] = kappa * (data.r - data.B @ V)[support] + flat_log_p0[support] - log_z
     return DualStep(
         theta=theta,
         Q=None,
