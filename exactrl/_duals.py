@@ -563,8 +563,11 @@ class DualStep:
     primal_value : float
         The primal objective at the implied primal point.
     certificate : Mapping[str, float]
-        ``flow_residual`` (log space, on the support), ``duality_gap``, ``grad_norm``, ``gauge``
-        and the solver-specific entries.
+        ``flow_residual`` (one meaning on every route: the step's flow constraint at the
+        point θ* implies; tabular features: :math:`\max|\log d_\theta - \log p_\theta|` over the
+        support, log space; with features the feature flow :math:`\|\phi^\top(d_\theta -
+        p_\theta)\|_\infty`), ``duality_gap``, ``grad_norm``, ``gauge`` and the solver-specific
+        entries.
     iterations : int
         L-BFGS-B iterations (over all restarts).
     eta : float
@@ -573,7 +576,8 @@ class DualStep:
         :math:`\log p^*` and :math:`\log\pi^*`, exact where ``p`` underflows (the iterated
         algorithms feed these to the next step).
     status : str
-        ``"optimal"`` when the stopping rule was met.
+        ``"optimal"`` when the stopping rule was met (the step is solved and certified; for an
+        iterated algorithm this becomes ``steps_status``, see :func:`convergence`).
     """
 
     theta: np.ndarray

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from exactrl import TabularMDP, cli, envs
+from exactrl import TabularMDP, cli, dp, envs
 from exactrl._duals import CONVERGED_ATOL, CONVERGED_RTOL, optimal_reference
-from exactrl.errors import InvalidMDPError
+from exactrl.errors import InvalidMDPError, SolverError
 from exactrl.features import gridmaze_coarse
 from exactrl.qreps import FLOW_TOL, _qreps_step, qreps, qreps_step
 from exactrl.reps import reps
@@ -264,12 +264,28 @@ def _brute_force(mdp: TabularMDP, actions: np.ndarray) -> float:
     return best
 
 
+def _dp_has_masks() -> bool:
+    """Whether exactrl.dp evaluates stochastic policies on an MDP with infeasible actions (the
+    iterated algorithms report J(pi_k) through it; added to dp on a parallel branch)."""
+    mdp, _ = _masked_mdp()
+    try:
+        return bool(np.isfinite(dp.policy_value(mdp, mdp.uniform_policy())))
+    except SolverError:
+        return False
+
+
+needs_dp_masks = pytest.mark.skipif(
+    not _dp_has_masks(), reason="exactrl.dp cannot yet evaluate policies on masked MDPs"
+)
+
+
 #: Q-REPS/REPS at eta = alpha = 20, K = 30 (conic REPS: eta = 5, K = 10; at eta = 20 Clarabel
 #: stalls at 'optimal_inaccurate' on this MDP's REPS dual) on the 4-state MDP: pi_K within
 #: this of J*.
 MASK_VALUE_RTOL = 1e-6
 
 
+@needs_dp_masks
 @pytest.mark.parametrize("algorithm", ["qreps", "reps", "qreps-cvxpy", "reps-cvxpy"])
 def test_masked_mdp_reaches_the_best_feasible_policy(algorithm):
     mdp, actions = _masked_mdp()
@@ -292,6 +308,7 @@ def test_masked_mdp_reaches_the_best_feasible_policy(algorithm):
     assert optimal_reference(unmasked)[0] > J_feasible + 1.0
 
 
+@needs_dp_masks
 def test_masked_sampled_versions_never_use_an_infeasible_action():
     mdp, actions = _masked_mdp()
     rng = np.random.default_rng(0)
