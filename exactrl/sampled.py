@@ -106,8 +106,12 @@ from exactrl._duals import (
     check_log_distribution,
     check_log_policy,
     check_policy0,
+    check_reference_support,
+    default_log_pi0,
     gauge_direction,
     minimize_dual,
+    policy_from_log,
+    row_log_softmax,
     safe_log,
 )
 from exactrl.errors import InvalidInputError
@@ -251,8 +255,10 @@ def _check_rng(rng) -> np.random.Generator:
 def _log_pi0(log_pi0, mdp: TabularMDP) -> np.ndarray:
     S, A = mdp.num_states, mdp.num_actions
     if log_pi0 is None:
-        return np.full((S, A), -math.log(A))
-    return check_log_policy("log_pi0", log_pi0, S, A)
+        return default_log_pi0(mdp)  # uniform over the feasible actions
+    log_pi0 = check_log_policy("log_pi0", log_pi0, S, A)
+    check_reference_support(mdp, log_pi0, "log_pi0")
+    return log_pi0
 
 
 def _phi(phi, mdp: TabularMDP):
@@ -281,9 +287,8 @@ def _theta0(theta0, m: int) -> np.ndarray:
 
 def _soft(Q: np.ndarray, log_pi0: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
     r""":math:`V_\theta` (S,) and :math:`\log\pi_\theta` (S, A) of ``Q`` under the prior."""
-    logits = log_pi0 + alpha * Q
-    lse = logsumexp(logits, axis=1)
-    return lse / alpha, logits - lse[:, None]
+    lse, log_policy = row_log_softmax(log_pi0 + alpha * Q)  # accurate for any alpha
+    return lse / alpha, log_policy
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -343,7 +348,9 @@ def _p0_from(mdp: TabularMDP, log_p0, log_pi0) -> np.ndarray:
     S, A = mdp.num_states, mdp.num_actions
     if log_p0 is None:
         return dp.occupancy_measure(mdp, np.exp(log_pi0))
-    return np.exp(check_log_distribution("log_p0", log_p0, (S, A)))
+    log_p0 = check_log_distribution("log_p0", log_p0, (S, A))
+    check_reference_support(mdp, log_p0, "log_p0")
+    return np.exp(log_p0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -634,10 +641,10 @@ def _minimize_lbe(data, mdp, phi, log_pi0, eta, alpha, theta0, tol, max_iter, ex
     certificate.update(extra)
     return SampledStep(
         theta=theta,
-        Q=Q,
+        Q=np.where(mdp.actions, Q, -np.inf),  # no Q for an infeasible action
         V=V,
         p=p,
-        policy=np.exp(log_policy),
+        policy=policy_from_log(log_policy),
         weights=z,
         objective=value,
         certificate=certificate,
@@ -976,10 +983,10 @@ def minmax_qreps_step(
     saddle = float(z @ (delta - (math.log(N) + log_z) / eta)) + (1.0 - gamma) * float(mdp.nu0 @ V)
     return SampledStep(
         theta=theta_out,
-        Q=Q,
+        Q=np.where(mdp.actions, Q, -np.inf),  # no Q for an infeasible action
         V=V,
         p=np.bincount(pair, weights=z, minlength=S * A).reshape(S, A),
-        policy=np.exp(log_policy),
+        policy=policy_from_log(log_policy),
         weights=z,
         objective=value,
         certificate={
