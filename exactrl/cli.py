@@ -21,7 +21,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NoReturn, TextIO
 
 import numpy as np
@@ -273,13 +273,25 @@ def _policy_value(mdp: TabularMDP, policy: np.ndarray) -> float:
 
 
 def _to_json_value(value: Any) -> Any:
-    """numpy → JSON: arrays to lists, non-finite floats (unreachable, -inf) to null."""
+    """numpy → JSON: arrays to lists, non-finite floats (unreachable, -inf) to null.
+
+    A float array is converted whole, not value by value: ``tolist`` (in C) after its non-finite
+    entries are replaced by ``None`` through an object array, so the 3.2·10^6 Q values of
+    ``gridmaze:size=1000`` take a fraction of a second, not ~15 s. The result is the same as the
+    value-by-value route (``tests/test_cli_output.py`` checks it against that route).
+    """
     if isinstance(value, np.ndarray):
-        return (
-            [_to_json_value(v) for v in value.tolist()]
-            if value.ndim
-            else _to_json_value(value.item())
-        )
+        if value.ndim == 0:
+            return _to_json_value(value.item())
+        if value.dtype.kind == "f":
+            finite = np.isfinite(value)
+            if not finite.all():
+                value = value.astype(object)
+                value[~finite] = None
+            return value.tolist()
+        if value.dtype.kind in "biuU":  # tolist gives bool, int, str: JSON as they are
+            return value.tolist()
+        return [_to_json_value(v) for v in value.tolist()]
     if isinstance(value, list | tuple):
         return [_to_json_value(v) for v in value]
     if isinstance(value, dict):
@@ -291,10 +303,68 @@ def _to_json_value(value: Any) -> Any:
     return value
 
 
+def _json_line(record: dict[str, Any]) -> str:
+    """The JSON text of ``record`` on one line (strict JSON: no NaN or Infinity can remain).
+
+    Floats are written by ``float.__repr__`` (the shortest text that reads back to the same
+    float64), so values round-trip exactly.
+    """
+    return json.dumps(_to_json_value(record), allow_nan=False)
+
+
+def _npz_arrays(record: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    """``record`` as named arrays that ``np.load(allow_pickle=False)`` reads (no object arrays).
+
+    Arrays stay as they are (non-finite values included: -inf stays -inf); numbers become 0-d
+    arrays, strings 0-d unicode arrays; a nested mapping's entries become ``KEY.NAME``; anything
+    else (a ragged list, None) becomes its JSON text, a 0-d string.
+    """
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in record.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            arrays.update(_npz_arrays(value, f"{name}."))
+            continue
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError, OverflowError):  # ragged or unconvertible
+            array = np.asarray(None)
+        if array.dtype.kind == "O":
+            array = np.asarray(_json_line(value))
+        arrays[name] = array
+    return arrays
+
+
+def _is_npz(path: str) -> bool:
+    """Whether a path ends in ``.npz`` (any case), the test :func:`exactrl.envs.make` applies."""
+    return path.strip().lower().endswith(".npz")
+
+
+def _check_out(path: str | None) -> None:
+    """Refuse an ``--out`` that cannot be written before the solve, not after it."""
+    if path is None:
+        return
+    if not path.strip():
+        raise InvalidInputError(
+            f"--out needs a file name: PATH.npz (V, Q, policy and the scalars as arrays) or "
+            f"PATH.json (the JSON record); got {path!r}"
+        )
+    if os.path.isdir(path) or path.endswith(os.sep):
+        raise InvalidInputError(
+            f"--out {path!r} names a folder; give a file name in it, e.g. "
+            f"{os.path.join(path, 'result.npz')!r}"
+        )
+
+
 def solution_record(
     solution: Solution, mdp: TabularMDP, env: str, policy_value: float
 ) -> dict[str, Any]:
-    """The JSON object of ``DESIGN.md``: the contract's keys first, then the algorithm's extras."""
+    """The JSON object of ``DESIGN.md``: the contract's keys first, then the algorithm's extras.
+
+    The arrays stay numpy arrays (no copy: building the record costs nothing, whatever S);
+    :func:`_json_line` turns it into the JSON text, :func:`_npz_arrays` into the ``.npz`` file,
+    and only when ``--json`` or ``--out`` asks for them.
+    """
     record: dict[str, Any] = {
         "algorithm": solution.algorithm,
         "env": env,
@@ -314,7 +384,7 @@ def solution_record(
     }
     for key, value in solution.extras.items():
         record.setdefault(key, value)
-    return _to_json_value(record)
+    return record
 
 
 def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: float) -> str:
@@ -427,7 +497,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         if spec.offline:
             entries["optimal_value"] = _optimal_value(mdp)
     record = solution_record(solution, mdp, args.env, policy_value)
-    record.update(_to_json_value(entries))
+    record.update(entries)
 
     def table() -> str:
         text = _format_table(solution, mdp, args.env, policy_value)
@@ -443,10 +513,20 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
 def _emit(
     args: argparse.Namespace, record: dict[str, Any], stdout: TextIO, text: Callable[[], str]
 ) -> int:
-    """Write the JSON record to ``--out`` (atomically), then print it (``--json``) or ``text()``."""
-    line = json.dumps(_to_json_value(record))
-    if args.out:
-        with atomic_open(args.out, "w") as handle:
+    """Write ``record`` to ``--out``, then print it (``--json``) or ``text()``.
+
+    ``--out PATH.npz`` writes the arrays (:func:`_npz_arrays`), any other name the JSON line; both
+    atomically. The record is converted only for what is asked: the table converts nothing.
+    """
+    out = getattr(args, "out", None)
+    _check_out(out)
+    line = _json_line(record) if args.json or (out and not _is_npz(out)) else ""
+    if out and _is_npz(out):
+        arrays = _npz_arrays(record)
+        with atomic_open(out, "wb") as handle:
+            np.savez(handle, **arrays)
+    elif out:
+        with atomic_open(out, "w") as handle:
             handle.write(line + "\n")
     stdout.write((line if args.json else text()) + "\n")
     return EXIT_OK
@@ -613,7 +693,6 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         exact={"objective": exact.objective, "policy_value": exact_value},
         **extra,
     )
-    record = _to_json_value(record)
     return _emit(args, record, stdout, lambda: _sampled_lines(spec, args, mdp, record, exact))
 
 
@@ -767,6 +846,11 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
 
 
 def _export(args: argparse.Namespace, stdout: TextIO) -> int:
+    if not _is_npz(args.path):
+        raise InvalidInputError(
+            f"export: OUT must end in .npz (an ENV is read as a file by that suffix); got "
+            f"{args.path!r}; use {args.path + '.npz'!r}"
+        )
     mdp = envs.make(args.env, gamma=args.gamma)
     envs.save_npz(mdp, args.path)
     stdout.write(f"wrote {args.path}: {mdp.describe()}\n")
@@ -778,6 +862,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stdout, stderr = sys.stdout, sys.stderr
     try:
         args = _build_parser().parse_args(argv)
+        _check_out(getattr(args, "out", None))  # before the solve, not after it
         if args.command == "solve":
             return _solve(args, stdout, stderr)
         if args.command == "sample":
