@@ -6,6 +6,7 @@ import importlib
 import multiprocessing as mp
 import os
 import platform
+import re
 import time
 import traceback
 from collections.abc import Callable
@@ -71,3 +72,38 @@ def machine(*packages: str) -> list[str]:
         f"load average at start {load:.2f}",
         f"- Python {platform.python_version()}, {versions}",
     ]
+
+
+def _markers(name: str) -> tuple[str, str]:
+    return f"<!-- {name} -->", f"<!-- /{name} -->"
+
+
+def update_section(path: str, name: str, lines: list[str]) -> None:
+    """Put ``lines`` into the Markdown file ``path`` between the markers of section ``name``.
+
+    An existing section of that name is replaced, else the section is appended; the rest of the
+    file is kept (several benchmark scripts share ``results.md``).
+    """
+    begin, end = _markers(name)
+    block = "\n".join([begin, *lines, end])
+    text = ""
+    if os.path.exists(path):
+        with open(path) as f:
+            text = f.read()
+    if begin in text and end in text:
+        head, _, rest = text.partition(begin)
+        text = head + block + rest.partition(end)[2]
+    else:
+        text = text.rstrip("\n") + ("\n\n" if text else "") + block + "\n"
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def kept_sections(path: str) -> str:
+    """The marked sections (:func:`update_section`) of ``path``, for a script that rewrites it."""
+    if not os.path.exists(path):
+        return ""
+    with open(path) as f:
+        text = f.read()
+    found = re.finditer(r"^<!-- ([\w-]+) -->\n.*?^<!-- /\1 -->$", text, re.DOTALL | re.MULTILINE)
+    return "".join("\n" + match.group(0) + "\n" for match in found)

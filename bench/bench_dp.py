@@ -35,7 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import problems
-from _common import machine, run_capped
+from _common import kept_sections, machine, run_capped
 
 from exactrl import _gauss_seidel as gs
 from exactrl import dp
@@ -304,8 +304,9 @@ def main(argv: list[str] | None = None) -> int:
         "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
         "- The machine is shared and noisy: compare times within this run only.",
     ]
+    kept = kept_sections(args.out)  # the other scripts' sections (bench_cli.py) stay
     with open(args.out, "w") as f:
-        f.write("\n".join(lines) + "\n")
+        f.write("\n".join(lines) + "\n" + kept)
     print("\n".join(lines[-(len(rows) + len(sweep_rows) + 12) :]))
     print(f"wrote {args.out}")
     return 0

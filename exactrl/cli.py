@@ -303,13 +303,58 @@ def _to_json_value(value: Any) -> Any:
     return value
 
 
-def _json_line(record: dict[str, Any]) -> str:
-    """The JSON text of ``record`` on one line (strict JSON: no NaN or Infinity can remain).
+def _array_json(array: np.ndarray) -> str | None:
+    """The JSON text of a numeric array, or None where :func:`json.dumps` should write it.
 
-    Floats are written by ``float.__repr__`` (the shortest text that reads back to the same
-    float64), so values round-trip exactly.
+    Exactly ``json.dumps(_to_json_value(array))``, made by numpy rather than one Python call per
+    value: each distinct value is written once (floats by ``float.__repr__``, the shortest text
+    that reads back to the same float64, which is what :mod:`json` writes; non-finite ones as
+    ``null``), then the values' texts are gathered by index and the brackets added per axis.
+    Distinct is by bit pattern, so ``-0.0`` stays ``-0.0``. Value functions of large MDPs repeat
+    few values (a maze's V depends on the distance to the goal only): 3.2·10^6 Q values of
+    ``gridmaze:size=1000`` hold ~2·10^3 distinct ones.
     """
-    return json.dumps(_to_json_value(record), allow_nan=False)
+    kind = array.dtype.kind
+    if array.ndim == 0 or array.size == 0 or kind not in "biuf" or array.dtype.itemsize > 8:
+        return None
+    if kind == "f":
+        values = np.ascontiguousarray(array, dtype=np.float64).reshape(-1)
+        bits, inverse = np.unique(values.view(np.int64), return_inverse=True)
+        unique = bits.view(np.float64)
+        texts = np.array(list(map(float.__repr__, unique.tolist())), dtype=object)
+        texts[~np.isfinite(unique)] = "null"
+    else:
+        unique, inverse = np.unique(array.reshape(-1), return_inverse=True)
+        if kind == "b":
+            texts = np.where(unique, "true", "false").astype(object)
+        else:
+            texts = np.array(list(map(int.__repr__, unique.tolist())), dtype=object)
+    tokens = texts[inverse.reshape(array.shape)]
+    for axis in range(array.ndim):  # "[" before each run along the axes from `axis` on, "]" after
+        tokens[(slice(None),) * axis + (0,) * (array.ndim - axis)] = (
+            "[" + tokens[(slice(None),) * axis + (0,) * (array.ndim - axis)]
+        )
+        tokens[(slice(None),) * axis + (-1,) * (array.ndim - axis)] = (
+            tokens[(slice(None),) * axis + (-1,) * (array.ndim - axis)] + "]"
+        )
+    return ", ".join(tokens.reshape(-1).tolist())
+
+
+def _json_line(value: Any) -> str:
+    """The JSON text of a record (or any value) on one line; the same text as ``json.dumps``.
+
+    Strict JSON (no NaN or Infinity can remain: non-finite values are ``null``); floats
+    round-trip exactly. Numeric arrays, also inside nested mappings, go through
+    :func:`_array_json`, the rest through :func:`_to_json_value` and :func:`json.dumps`.
+    """
+    if isinstance(value, Mapping):
+        items = (f"{json.dumps(str(k))}: {_json_line(v)}" for k, v in value.items())
+        return "{" + ", ".join(items) + "}"
+    if isinstance(value, np.ndarray):
+        text = _array_json(value)
+        if text is not None:
+            return text
+    return json.dumps(_to_json_value(value), allow_nan=False)
 
 
 def _npz_arrays(record: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:

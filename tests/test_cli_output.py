@@ -101,11 +101,23 @@ def test_json_line_equals_the_reference_route_value_for_value():
     record = awkward_record()
     line = cli._json_line(record)
     assert "\n" not in line
+    assert line == json.dumps(reference_json_value(record))  # the same text as before
     assert strict_loads(line) == reference_json_value(record)
     # floats round-trip bit for bit (== would let 0.0 match -0.0)
     decoded = strict_loads(line)["bits"]
     assert np.array_equal(np.array(decoded).view(np.uint64), record["bits"].view(np.uint64))
     assert strict_loads(line)["V"][1] == 0.0 and math.copysign(1, strict_loads(line)["V"][1]) < 0
+
+
+@pytest.mark.parametrize("shape", [(1,), (7,), (1, 1), (3, 1), (1, 3), (2, 3, 4), (2, 0), (1, 2, 1, 2)])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.int64, np.uint8, np.bool_])
+def test_array_json_is_the_text_json_dumps_writes(shape, dtype):
+    rng = np.random.default_rng(1)
+    pool = np.array(AWKWARD) if np.dtype(dtype).kind == "f" else np.arange(-3, 4)
+    with np.errstate(over="ignore"):  # float32 of 1.8e308 is inf: one more non-finite case
+        array = rng.choice(pool, size=shape).astype(dtype)
+    for view in (array, array.T, array[..., ::-1]):  # non-contiguous too
+        assert cli._json_line(view) == json.dumps(reference_json_value(view))
 
 
 def test_json_line_of_a_solution_with_minus_infinity_equals_the_reference(capsys):
@@ -117,6 +129,7 @@ def test_json_line_of_a_solution_with_minus_infinity_equals_the_reference(capsys
     assert np.isneginf(solution.Q).any()  # 'right' is never taken: -inf, JSON null
     record = cli.solution_record(solution, mdp, "lineworld:n=6", 0.25)
     assert CONTRACT_KEYS <= record.keys()
+    assert cli._json_line(record) == json.dumps(reference_json_value(record))
     assert strict_loads(cli._json_line(record)) == reference_json_value(record)
     printed = solve_json(capsys, "cql", "lineworld:n=6", "--alpha", "1")
     assert printed.keys() == strict_loads(cli._json_line(record)).keys() | {
