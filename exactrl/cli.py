@@ -45,6 +45,15 @@ TABLE_ROWS = 20
 DETERMINISTIC_ATOL = 1e-9
 
 
+#: ``--out`` of solve and sample; the layout of the .npz is :func:`_npz_arrays` (and the README).
+OUT_HELP = (
+    "also write the result to PATH, atomically. PATH.npz: binary arrays under the JSON's keys, "
+    "read with numpy.load(PATH, allow_pickle=False): V (S,), Q (S, A), policy (S, A) as float64 "
+    "(-inf kept), the numbers as 0-d arrays, algorithm/env/solver/status as 0-d strings, each "
+    "certificate entry as certificate.NAME (a nested entry as KEY.NAME); any other name: the JSON"
+)
+
+
 class _ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line errors raised as InvalidInputError instead of usage + exit."""
 
@@ -103,7 +112,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "uniform episodes), POLICY[,episodes=N][,horizon=H][,seed=S] or a saved PATH.npz",
     )
     solve.add_argument("--json", action="store_true", help="print one JSON object")
-    solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+    solve.add_argument("--out", metavar="PATH", help=OUT_HELP)
 
     sample = commands.add_parser(
         "sample",
@@ -144,7 +153,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "behaviour policy, always:0 on lineworld, else uniform)",
     )
     sample.add_argument("--json", action="store_true", help="print one JSON object")
-    sample.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+    sample.add_argument("--out", metavar="PATH", help=OUT_HELP)
 
     listing = commands.add_parser("list", help="list algorithms and environments")
     listing.add_argument("--json", action="store_true", help="print one JSON object")

@@ -109,7 +109,10 @@ def test_json_line_equals_the_reference_route_value_for_value():
     assert strict_loads(line)["V"][1] == 0.0 and math.copysign(1, strict_loads(line)["V"][1]) < 0
 
 
-@pytest.mark.parametrize("shape", [(1,), (7,), (1, 1), (3, 1), (1, 3), (2, 3, 4), (2, 0), (1, 2, 1, 2)])
+SHAPES = [(1,), (7,), (1, 1), (3, 1), (1, 3), (2, 3, 4), (2, 0), (1, 2, 1, 2)]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("dtype", [np.float64, np.float32, np.int64, np.uint8, np.bool_])
 def test_array_json_is_the_text_json_dumps_writes(shape, dtype):
     rng = np.random.default_rng(1)
