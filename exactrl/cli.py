@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import importlib
 import json
 import math
@@ -312,6 +313,10 @@ def _to_json_value(value: Any) -> Any:
     return value
 
 
+#: Values of the sample by which :func:`_array_json` judges whether an array repeats its values.
+DISTINCT_SAMPLE = 4096
+
+
 def _array_json(array: np.ndarray) -> str | None:
     """The JSON text of a numeric array, or None where :func:`json.dumps` should write it.
 
@@ -321,31 +326,36 @@ def _array_json(array: np.ndarray) -> str | None:
     ``null``), then the values' texts are gathered by index and the brackets added per axis.
     Distinct is by bit pattern, so ``-0.0`` stays ``-0.0``. Value functions of large MDPs repeat
     few values (a maze's V depends on the distance to the goal only): 3.2·10^6 Q values of
-    ``gridmaze:size=1000`` hold ~2·10^3 distinct ones.
+    ``gridmaze:size=1000`` hold ~2·10^3 distinct ones. Where most values are distinct (judged on
+    an evenly strided sample) the sort would not pay: None, and :func:`json.dumps` writes them.
     """
     kind = array.dtype.kind
     if array.ndim == 0 or array.size == 0 or kind not in "biuf" or array.dtype.itemsize > 8:
         return None
+    if kind == "f":  # by bit pattern: -0.0 is not 0.0
+        keys = np.ascontiguousarray(array, dtype=np.float64).reshape(-1).view(np.int64)
+    else:
+        keys = array.reshape(-1)
+    sample = keys[:: max(1, keys.size // DISTINCT_SAMPLE)]
+    if keys.size > DISTINCT_SAMPLE and 2 * np.unique(sample).size > sample.size:
+        return None
+    unique, inverse = np.unique(keys, return_inverse=True)
     if kind == "f":
-        values = np.ascontiguousarray(array, dtype=np.float64).reshape(-1)
-        bits, inverse = np.unique(values.view(np.int64), return_inverse=True)
-        unique = bits.view(np.float64)
+        unique = unique.view(np.float64)
         texts = np.array(list(map(float.__repr__, unique.tolist())), dtype=object)
         texts[~np.isfinite(unique)] = "null"
+    elif kind == "b":
+        texts = np.where(unique, "true", "false").astype(object)
     else:
-        unique, inverse = np.unique(array.reshape(-1), return_inverse=True)
-        if kind == "b":
-            texts = np.where(unique, "true", "false").astype(object)
-        else:
-            texts = np.array(list(map(int.__repr__, unique.tolist())), dtype=object)
+        texts = np.array(list(map(int.__repr__, unique.tolist())), dtype=object)
     tokens = texts[inverse.reshape(array.shape)]
-    for axis in range(array.ndim):  # "[" before each run along the axes from `axis` on, "]" after
-        tokens[(slice(None),) * axis + (0,) * (array.ndim - axis)] = (
-            "[" + tokens[(slice(None),) * axis + (0,) * (array.ndim - axis)]
-        )
-        tokens[(slice(None),) * axis + (-1,) * (array.ndim - axis)] = (
-            tokens[(slice(None),) * axis + (-1,) * (array.ndim - axis)] + "]"
-        )
+    for axis in range(array.ndim):
+        # The values whose indices from `axis` on are all first open a list at that depth, those
+        # whose indices from `axis` on are all last close one.
+        first = (slice(None),) * axis + (0,) * (array.ndim - axis)
+        last = (slice(None),) * axis + (-1,) * (array.ndim - axis)
+        tokens[first] = "[" + tokens[first]
+        tokens[last] = tokens[last] + "]"
     return ", ".join(tokens.reshape(-1).tolist())
 
 
@@ -363,7 +373,13 @@ def _json_line(value: Any) -> str:
         text = _array_json(value)
         if text is not None:
             return text
-    return json.dumps(_to_json_value(value), allow_nan=False)
+    collecting = gc.isenabled()
+    gc.disable()  # tolist of a large array makes ~S lists: no use tracing them for cycles
+    try:
+        return json.dumps(_to_json_value(value), allow_nan=False)
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def _npz_arrays(record: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:

@@ -123,6 +123,17 @@ def test_array_json_is_the_text_json_dumps_writes(shape, dtype):
         assert cli._json_line(view) == json.dumps(reference_json_value(view))
 
 
+def test_large_arrays_take_both_routes_to_the_same_text():
+    """Mostly distinct values go to json.dumps, repeated ones to the numpy route: same text."""
+    rng = np.random.default_rng(2)
+    size = 3 * cli.DISTINCT_SAMPLE
+    distinct = rng.integers(0, 2**63, size=size, dtype=np.uint64).view(np.float64).reshape(-1, 3)
+    repeated = rng.choice(np.array(AWKWARD), size=(size, 3))
+    assert cli._array_json(distinct) is None and cli._array_json(repeated) is not None
+    for array in (distinct, repeated, repeated.T, (repeated > 0), repeated.argmax(axis=1)):
+        assert cli._json_line(array) == json.dumps(reference_json_value(array))
+
+
 def test_json_line_of_a_solution_with_minus_infinity_equals_the_reference(capsys):
     from exactrl import datasets
     from exactrl.cql import cql
