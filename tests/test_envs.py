@@ -142,7 +142,7 @@ def test_make_rejects_a_non_string_and_a_bad_gamma_keyword() -> None:
     with pytest.raises(InvalidInputError, match=r"must be a non-empty string; got 3"):
         make(3)  # type: ignore[arg-type]
     with pytest.raises(
-        InvalidInputError, match=r"make: gamma must lie in \[0, 1\]; got gamma = -0.5"
+        InvalidInputError, match=r"^nchain: gamma must lie in \[0, 1\]; got gamma = -0.5"
     ):
         make("nchain", gamma=-0.5)
 

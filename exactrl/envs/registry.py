@@ -207,7 +207,7 @@ Valid: gridmaze, lineworld, nchain, gym:ID, PATH.npz
 Valid: n, slip, small, large, gamma
     """
     if gamma is not None:
-        gamma = check_gamma(spec.strip() if isinstance(spec, str) else "gamma", gamma)
+        gamma = check_gamma(spec.strip() if isinstance(spec, str) else repr(spec), gamma)
     if isinstance(spec, str) and spec.strip().lower().endswith(".npz"):
         from exactrl.envs.npz import load_npz
 
