@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -56,9 +57,19 @@ TARGET_S, TARGET_JSON_S = 5.0, 10.0
 STATUS_TIME = re.compile(r"^\s*status\s.*, ([0-9.]+) s\)$", re.MULTILINE)
 
 
-def _cli(*argv: str, stdout=subprocess.PIPE, env: dict | None = None) -> tuple[float, str]:
-    """Run ``python -m exactrl ARGV`` from the repository root; (wall seconds, its stdout)."""
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _cli(*argv: str, stdout=subprocess.PIPE, env: dict | None = None) -> tuple[float, float, str]:
+    """Run ``python -m exactrl ARGV`` from the repository root.
+
+    Returns its wall seconds, its CPU seconds (user + system: what it costs on a machine shared
+    with other work, where the wall time also counts the waits for a core) and its stdout.
+    """
     environment = {**os.environ, "PYTHONPATH": ROOT, **(env or {})}
+    cpu = _children_cpu()
     start = time.perf_counter()
     done = subprocess.run(
         [sys.executable, "-m", "exactrl", *argv],
@@ -71,11 +82,11 @@ def _cli(*argv: str, stdout=subprocess.PIPE, env: dict | None = None) -> tuple[f
     wall = time.perf_counter() - start
     if done.returncode != 0:
         raise SystemExit(f"exactrl {' '.join(argv)} failed ({done.returncode}): {done.stderr}")
-    return wall, done.stdout or ""
+    return wall, _children_cpu() - cpu, done.stdout or ""
 
 
 def run_outputs(maze: str, folder: str, repeat: int) -> tuple[dict[str, list], dict[str, str]]:
-    """Each output ``repeat`` times: {name: [(wall, time_s), ...]}, and the exact commands."""
+    """Each output ``repeat`` times: {name: [(wall, cpu, time_s), ...]}, and the commands."""
     result_npz = os.path.join(folder, "result.npz")
     result_json = os.path.join(folder, "result.json")
     commands = {
@@ -88,18 +99,18 @@ def run_outputs(maze: str, folder: str, repeat: int) -> tuple[dict[str, list], d
         for name, argv in commands.items():
             if name.startswith("--json"):
                 with open(result_json, "w") as handle:
-                    wall, _ = _cli(*argv, stdout=handle)
+                    wall, cpu, _ = _cli(*argv, stdout=handle)
                 with open(result_json) as handle:
                     time_s = json.load(handle)["time_s"]
             else:
-                wall, out = _cli(*argv)
+                wall, cpu, out = _cli(*argv)
                 if name == "table":
                     time_s = float(STATUS_TIME.search(out).group(1))
                 else:
                     with np.load(result_npz, allow_pickle=False) as archive:
                         time_s = float(archive["time_s"])
-            runs[name].append((wall, time_s))
-            print(f"{name}: wall {wall:.2f} s, time_s {time_s:.3f} s", flush=True)
+            runs[name].append((wall, cpu, time_s))
+            print(f"{name}: wall {wall:.2f} s, cpu {cpu:.2f} s, time_s {time_s:.3f} s", flush=True)
     check_outputs(result_npz, result_json)
     name_of = {maze: os.path.basename(maze), result_npz: "result.npz"}
     shown = {
@@ -177,11 +188,13 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *machine("numpy", "scipy", "numba"),
         f"- command: `python bench/bench_cli.py --size {args.size} --repeat {args.repeat}`",
+        "- process CPU = user + system time of the subprocess: on a shared machine the wall time "
+        "also counts the waits for a core (compare the load average)",
     ]
     print("\n".join(lines), flush=True)
     with tempfile.TemporaryDirectory(prefix="exactrl-bench-cli-") as folder:
         maze = os.path.join(folder, f"maze{args.size}.npz")
-        export_s, exported = _cli("export", env, maze)
+        export_s, _, exported = _cli("export", env, maze)
         lines.append(f"- `exactrl export {env} maze.npz`: {export_s:.1f} s; {exported.strip()}")
         lines.append(f"- file size: {os.path.getsize(maze) / 1e6:.0f} MB")
         _cli("solve", "mpi", "nchain")  # numba's cache in place before anything is timed
@@ -189,29 +202,30 @@ def main(argv: list[str] | None = None) -> int:
         stages = breakdown(maze, folder)
         cold_cache = os.path.join(folder, "numba-cache")
         os.mkdir(cold_cache)
-        cold_wall, cold_out = _cli("solve", "mpi", maze, env={"NUMBA_CACHE_DIR": cold_cache})
+        cold = {"NUMBA_CACHE_DIR": cold_cache}
+        cold_wall, cold_cpu, cold_out = _cli("solve", "mpi", maze, env=cold)
         cold_time_s = float(STATUS_TIME.search(cold_out).group(1))
     lines += [
         "",
-        "| output | command | process wall (s), median [min] | solver time_s (s) | "
-        "overhead = wall − time_s (s), median [min] | target | met |",
-        "|---|---|---:|---:|---:|---:|---|",
+        "| output | command | process wall (s), median [min] | process CPU (s), median | "
+        "solver time_s (s) | overhead = wall − time_s (s), median [min] | target | met |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
     ]
     for name, measured in runs.items():
-        walls = [wall for wall, _ in measured]
-        overheads = [wall - time_s for wall, time_s in measured]
+        walls = [wall for wall, _, _ in measured]
+        overheads = [wall - time_s for wall, _, time_s in measured]
         target = TARGET_JSON_S if name.startswith("--json") else TARGET_S
         median = statistics.median(overheads)
         lines.append(
             f"| {name} | `{shown[name]}` | {statistics.median(walls):.2f} [{min(walls):.2f}] | "
-            f"{statistics.median(t for _, t in measured):.3f} | {median:.2f} "
+            f"{statistics.median(cpu for _, cpu, _ in measured):.2f} | "
+            f"{statistics.median(t for _, _, t in measured):.3f} | {median:.2f} "
             f"[{min(overheads):.2f}] | ≤ {target:g} | {'yes' if median <= target else 'NO'} |"
         )
     lines.append(
         f"| table, empty numba cache | `NUMBA_CACHE_DIR=(new folder) exactrl solve mpi "
-        f"{os.path.basename(maze)}` | {cold_wall:.2f} | {cold_time_s:.3f} | "
-        f"{cold_wall - cold_time_s:.2f} | "
-        "(first run after an install) | |"
+        f"{os.path.basename(maze)}` | {cold_wall:.2f} | {cold_cpu:.2f} | {cold_time_s:.3f} | "
+        f"{cold_wall - cold_time_s:.2f} | (first run after an install) | |"
     )
     lines += [
         "",
