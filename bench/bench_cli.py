@@ -195,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="exactrl-bench-cli-") as folder:
         maze = os.path.join(folder, f"maze{args.size}.npz")
         export_s, _, exported = _cli("export", env, maze)
-        lines.append(f"- `exactrl export {env} maze.npz`: {export_s:.1f} s; {exported.strip()}")
+        exported = exported.strip().replace(folder + os.sep, "")
+        export_line = f"`exactrl export {env} {os.path.basename(maze)}`: {export_s:.1f} s"
+        lines.append(f"- {export_line}; {exported}")
         lines.append(f"- file size: {os.path.getsize(maze) / 1e6:.0f} MB")
         _cli("solve", "mpi", "nchain")  # numba's cache in place before anything is timed
         runs, shown = run_outputs(maze, folder, args.repeat)
