@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import importlib
 import json
 import math
@@ -23,7 +24,7 @@ import threading
 import time
 import traceback
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NoReturn, TextIO
 
 import numpy as np
@@ -45,6 +46,15 @@ PROGRESS_AFTER_S = 2.0
 TABLE_ROWS = 20
 #: A policy row within this of one-hot is printed as its action (the LP's p has ~1e-12 noise).
 DETERMINISTIC_ATOL = 1e-9
+
+
+#: ``--out`` of solve and sample; the layout of the .npz is :func:`_npz_arrays` (and the README).
+OUT_HELP = (
+    "also write the result to PATH, atomically. PATH.npz: binary arrays under the JSON's keys, "
+    "read with numpy.load(PATH, allow_pickle=False): V (S,), Q (S, A), policy (S, A) as float64 "
+    "(-inf kept), the numbers as 0-d arrays, algorithm/env/solver/status as 0-d strings, each "
+    "certificate entry as certificate.NAME (a nested entry as KEY.NAME); any other name: the JSON"
+)
 
 
 class _ArgumentParser(argparse.ArgumentParser):
@@ -130,7 +140,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "uniform episodes), POLICY[,episodes=N][,horizon=H][,seed=S] or a saved PATH.npz",
     )
     solve.add_argument("--json", action="store_true", help="print one JSON object")
-    solve.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+    solve.add_argument("--out", metavar="PATH", help=OUT_HELP)
 
     sample = commands.add_parser(
         "sample",
@@ -177,7 +187,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "behaviour policy, always:0 on lineworld, else uniform)",
     )
     sample.add_argument("--json", action="store_true", help="print one JSON object")
-    sample.add_argument("--out", metavar="PATH", help="also write the JSON to PATH (atomically)")
+    sample.add_argument("--out", metavar="PATH", help=OUT_HELP)
 
     listing = commands.add_parser("list", help="list algorithms and environments")
     listing.add_argument("--json", action="store_true", help="print one JSON object")
@@ -327,13 +337,25 @@ def _policy_value(mdp: TabularMDP, solution: Solution) -> float:
 
 
 def _to_json_value(value: Any) -> Any:
-    """numpy → JSON: arrays to lists, non-finite floats (unreachable, -inf) to null."""
+    """numpy → JSON: arrays to lists, non-finite floats (unreachable, -inf) to null.
+
+    A float array is converted whole, not value by value: ``tolist`` (in C) after its non-finite
+    entries are replaced by ``None`` through an object array, so the 3.2·10^6 Q values of
+    ``gridmaze:size=1000`` take a fraction of a second, not ~15 s. The result is the same as the
+    value-by-value route (``tests/test_cli_output.py`` checks it against that route).
+    """
     if isinstance(value, np.ndarray):
-        return (
-            [_to_json_value(v) for v in value.tolist()]
-            if value.ndim
-            else _to_json_value(value.item())
-        )
+        if value.ndim == 0:
+            return _to_json_value(value.item())
+        if value.dtype.kind == "f":
+            finite = np.isfinite(value)
+            if not finite.all():
+                value = value.astype(object)
+                value[~finite] = None
+            return value.tolist()
+        if value.dtype.kind in "biuU":  # tolist gives bool, int, str: JSON as they are
+            return value.tolist()
+        return [_to_json_value(v) for v in value.tolist()]
     if isinstance(value, list | tuple):
         return [_to_json_value(v) for v in value]
     if isinstance(value, dict):
@@ -345,10 +367,128 @@ def _to_json_value(value: Any) -> Any:
     return value
 
 
+#: Values of the sample by which :func:`_array_json` judges whether an array repeats its values.
+DISTINCT_SAMPLE = 4096
+
+
+def _array_json(array: np.ndarray) -> str | None:
+    """The JSON text of a numeric array, or None where :func:`json.dumps` should write it.
+
+    Exactly ``json.dumps(_to_json_value(array))``, made by numpy rather than one Python call per
+    value: each distinct value is written once (floats by ``float.__repr__``, the shortest text
+    that reads back to the same float64, which is what :mod:`json` writes; non-finite ones as
+    ``null``), then the values' texts are gathered by index and the brackets added per axis.
+    Distinct is by bit pattern, so ``-0.0`` stays ``-0.0``. Value functions of large MDPs repeat
+    few values (a maze's V depends on the distance to the goal only): 3.2·10^6 Q values of
+    ``gridmaze:size=1000`` hold ~2·10^3 distinct ones. Where most values are distinct (judged on
+    an evenly strided sample) the sort would not pay: None, and :func:`json.dumps` writes them.
+    """
+    kind = array.dtype.kind
+    if array.ndim == 0 or array.size == 0 or kind not in "biuf" or array.dtype.itemsize > 8:
+        return None
+    if kind == "f":  # by bit pattern: -0.0 is not 0.0
+        keys = np.ascontiguousarray(array, dtype=np.float64).reshape(-1).view(np.int64)
+    else:
+        keys = array.reshape(-1)
+    sample = keys[:: max(1, keys.size // DISTINCT_SAMPLE)]
+    if keys.size > DISTINCT_SAMPLE and 2 * np.unique(sample).size > sample.size:
+        return None
+    unique, inverse = np.unique(keys, return_inverse=True)
+    if kind == "f":
+        unique = unique.view(np.float64)
+        texts = np.array(list(map(float.__repr__, unique.tolist())), dtype=object)
+        texts[~np.isfinite(unique)] = "null"
+    elif kind == "b":
+        texts = np.where(unique, "true", "false").astype(object)
+    else:
+        texts = np.array(list(map(int.__repr__, unique.tolist())), dtype=object)
+    tokens = texts[inverse.reshape(array.shape)]
+    for axis in range(array.ndim):
+        # The values whose indices from `axis` on are all first open a list at that depth, those
+        # whose indices from `axis` on are all last close one.
+        first = (slice(None),) * axis + (0,) * (array.ndim - axis)
+        last = (slice(None),) * axis + (-1,) * (array.ndim - axis)
+        tokens[first] = "[" + tokens[first]
+        tokens[last] = tokens[last] + "]"
+    return ", ".join(tokens.reshape(-1).tolist())
+
+
+def _json_line(value: Any) -> str:
+    """The JSON text of a record (or any value) on one line; the same text as ``json.dumps``.
+
+    Strict JSON (no NaN or Infinity can remain: non-finite values are ``null``); floats
+    round-trip exactly. Numeric arrays, also inside nested mappings, go through
+    :func:`_array_json`, the rest through :func:`_to_json_value` and :func:`json.dumps`.
+    """
+    if isinstance(value, Mapping):
+        items = (f"{json.dumps(str(k))}: {_json_line(v)}" for k, v in value.items())
+        return "{" + ", ".join(items) + "}"
+    if isinstance(value, np.ndarray):
+        text = _array_json(value)
+        if text is not None:
+            return text
+    collecting = gc.isenabled()
+    gc.disable()  # tolist of a large array makes ~S lists: no use tracing them for cycles
+    try:
+        return json.dumps(_to_json_value(value), allow_nan=False)
+    finally:
+        if collecting:
+            gc.enable()
+
+
+def _npz_arrays(record: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    """``record`` as named arrays that ``np.load(allow_pickle=False)`` reads (no object arrays).
+
+    Arrays stay as they are (non-finite values included: -inf stays -inf); numbers become 0-d
+    arrays, strings 0-d unicode arrays; a nested mapping's entries become ``KEY.NAME``; anything
+    else (a ragged list, None) becomes its JSON text, a 0-d string.
+    """
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in record.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            arrays.update(_npz_arrays(value, f"{name}."))
+            continue
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError, OverflowError):  # ragged or unconvertible
+            array = np.asarray(None)
+        if array.dtype.kind == "O":
+            array = np.asarray(_json_line(value))
+        arrays[name] = array
+    return arrays
+
+
+def _is_npz(path: str) -> bool:
+    """Whether a path ends in ``.npz`` (any case), the test :func:`exactrl.envs.make` applies."""
+    return path.strip().lower().endswith(".npz")
+
+
+def _check_out(path: str | None) -> None:
+    """Refuse an ``--out`` that cannot be written before the solve, not after it."""
+    if path is None:
+        return
+    if not path.strip():
+        raise InvalidInputError(
+            f"--out needs a file name: PATH.npz (V, Q, policy and the scalars as arrays) or "
+            f"PATH.json (the JSON record); got {path!r}"
+        )
+    if os.path.isdir(path) or path.endswith(os.sep):
+        raise InvalidInputError(
+            f"--out {path!r} names a folder; give a file name in it, e.g. "
+            f"{os.path.join(path, 'result.npz')!r}"
+        )
+
+
 def solution_record(
     solution: Solution, mdp: TabularMDP, env: str, policy_value: float
 ) -> dict[str, Any]:
-    """The JSON object of ``DESIGN.md``: the contract's keys first, then the algorithm's extras."""
+    """The JSON object of ``DESIGN.md``: the contract's keys first, then the algorithm's extras.
+
+    The arrays stay numpy arrays (no copy: building the record costs nothing, whatever S);
+    :func:`_json_line` turns it into the JSON text, :func:`_npz_arrays` into the ``.npz`` file,
+    and only when ``--json`` or ``--out`` asks for them.
+    """
     record: dict[str, Any] = {
         "algorithm": solution.algorithm,
         "env": env,
@@ -368,7 +508,7 @@ def solution_record(
     }
     for key, value in solution.extras.items():
         record.setdefault(key, value)
-    return _to_json_value(record)
+    return record
 
 
 def _format_table(solution: Solution, mdp: TabularMDP, env: str, policy_value: float) -> str:
@@ -486,7 +626,7 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         if spec.offline:
             entries["optimal_value"] = _optimal_value(mdp)
     record = solution_record(solution, mdp, args.env, policy_value)
-    record.update(_to_json_value(entries))
+    record.update(entries)
 
     def table() -> str:
         text = _format_table(solution, mdp, args.env, policy_value)
@@ -502,10 +642,20 @@ def _solve(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
 def _emit(
     args: argparse.Namespace, record: dict[str, Any], stdout: TextIO, text: Callable[[], str]
 ) -> int:
-    """Write the JSON record to ``--out`` (atomically), then print it (``--json``) or ``text()``."""
-    line = json.dumps(_to_json_value(record))
-    if args.out:
-        with atomic_open(args.out, "w") as handle:
+    """Write ``record`` to ``--out``, then print it (``--json``) or ``text()``.
+
+    ``--out PATH.npz`` writes the arrays (:func:`_npz_arrays`), any other name the JSON line; both
+    atomically. The record is converted only for what is asked: the table converts nothing.
+    """
+    out = getattr(args, "out", None)
+    _check_out(out)
+    line = _json_line(record) if args.json or (out and not _is_npz(out)) else ""
+    if out and _is_npz(out):
+        arrays = _npz_arrays(record)
+        with atomic_open(out, "wb") as handle:
+            np.savez(handle, **arrays)
+    elif out:
+        with atomic_open(out, "w") as handle:
             handle.write(line + "\n")
     stdout.write((line if args.json else text()) + "\n")
     return EXIT_OK
@@ -709,7 +859,6 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         exact={"objective": exact.objective, "policy_value": exact_value},
         **extra,
     )
-    record = _to_json_value(record)
     return _emit(args, record, stdout, lambda: _sampled_lines(spec, args, mdp, record, exact))
 
 
@@ -867,6 +1016,11 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
 
 
 def _export(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    if not _is_npz(args.path):
+        raise InvalidInputError(
+            f"export: OUT must end in .npz (an ENV is read as a file by that suffix); got "
+            f"{args.path!r}; use {args.path + '.npz'!r}"
+        )
     mdp = _make_env(args, stderr)
     envs.save_npz(mdp, args.path)
     stdout.write(f"wrote {args.path}: {mdp.describe()}\n")
@@ -920,6 +1074,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.simplefilter("error", RuntimeWarning)
             warnings.showwarning = _show_notes(stderr)
             args = _build_parser().parse_args(argv)
+            _check_out(getattr(args, "out", None))  # before the solve, not after it
             return _run(args, stdout, stderr)
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
