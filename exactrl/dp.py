@@ -968,3 +968,348 @@ def _stationary(P_C: sp.csr_matrix) -> np.ndarray:
     b[k - 1] = 1.0
     mu, _ = _solve(M.tocsr(), b, np.full(k, 1.0 / k), 1e-14, "the stationary distribution")
     return np.maximum(mu, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the average reward of multichain MDPs (γ = 1): gain, bias and multichain policy iteration
+# --------------------------------------------------------------------------------------------
+
+#: Multichain policy iteration switches a state only to an action that beats its current ones by
+#: more than twice the evaluation residual plus this much of the scale (max |r| + max |g|, or
+#: max |r| + max |h| for the bias step). Gains and biases come from linear solves whose relative
+#: error is about the chain's condition number times the machine epsilon: differences below
+#: 1e-10 of the scale are roundoff, and treating them as improvements could cycle.
+AVERAGE_REWARD_TIE_RTOL = 1e-10
+
+#: :func:`require_stationary_optimum` calls two gains equal within this much of
+#: ``1 + max |r|`` (far above the roundoff of multichain policy iteration, far below any gap
+#: between the gains of two recurrent classes that matters).
+STATIONARY_OPTIMUM_RTOL = 1e-9
+
+
+def _recurrent_classes(P_pi: sp.csr_matrix) -> np.ndarray:
+    """The recurrent class of every state of the chain ``P_pi``, numbered 0.., -1 if transient.
+
+    The recurrent classes are the closed strongly connected components (no edge leaves them).
+    """
+    P_pi = sp.csr_matrix(P_pi, copy=True)
+    P_pi.eliminate_zeros()
+    _, labels = csgraph.connected_components(P_pi, directed=True, connection="strong")
+    coo = P_pi.tocoo()
+    leaves = labels[coo.row] != labels[coo.col]
+    is_open = np.zeros(labels.max() + 1, dtype=bool)
+    is_open[labels[coo.row[leaves]]] = True
+    closed = np.flatnonzero(~is_open)
+    number = np.full(labels.max() + 1, -1)
+    number[closed] = np.arange(closed.size)
+    return number[labels]
+
+
+def _average_reward_kernel(mdp: TabularMDP, policy: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    r""":math:`P_\pi` and :math:`r_\pi` of a checked policy, r weighted through ``finite_r``."""
+    with np.errstate(invalid="ignore"):  # 0 * -inf of infeasible pairs; r_pi is recomputed
+        P_pi, _ = _policy_kernel(mdp, policy)
+    return P_pi, np.einsum("sa,sa->s", policy, mdp.finite_r)
+
+
+def _gain_bias(P_pi: sp.csr_matrix, r_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""Gain :math:`g = P^* r`, bias :math:`h = H r` (:math:`P^* h = 0`) and the class labels.
+
+    On a recurrent class C with stationary distribution μ: :math:`g = \mu r_C`, and h solves
+    :math:`(I - P_{CC}) h = r_C - g` with :math:`\mu h = 0`. On the transient states T:
+    :math:`(I - P_{TT}) g_T = P_{TR} g_R` and :math:`(I - P_{TT}) h_T = r_T - g_T + P_{TR} h_R`
+    (Puterman 1994, §8.2 and Appendix A).
+    """
+    S = r_pi.size
+    labels = _recurrent_classes(P_pi)
+    g, h = np.zeros(S), np.zeros(S)
+    recurrent = labels >= 0
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+    for c in range(labels.max() + 1):
+        members = order[bounds[c] : bounds[c + 1]]
+        if members.size == 1:
+            g[members] = r_pi[members]  # an absorbing state: h = 0
+            continue
+        P_C = P_pi[members][:, members]
+        mu = _stationary(P_C)
+        gain = float(mu @ r_pi[members])
+        g[members] = gain
+        h[members] = _class_bias(P_C, r_pi[members] - gain, mu)
+    transient = np.flatnonzero(~recurrent)
+    if transient.size:
+        rows = P_pi[transient]
+        into = rows[:, np.flatnonzero(recurrent)]
+        M = (sp.identity(transient.size, format="csr") - rows[:, transient]).tocsr()
+        b = into @ g[recurrent]
+        g[transient], _ = _solve(M, b, None, _ROUNDOFF * (1.0 + np.abs(b).max()), "gain (T)")
+        b = r_pi[transient] - g[transient] + into @ h[recurrent]
+        h[transient], _ = _solve(M, b, None, _ROUNDOFF * (1.0 + np.abs(b).max()), "bias (T)")
+    return g, h, labels
+
+
+def _class_bias(P_C: sp.csr_matrix, b: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    r"""The h with :math:`(I - P_C) h = b` and :math:`\mu h = 0` on an irreducible chain.
+
+    With the last state's equation and unknown removed (h = 0 there) the system is nonsingular
+    (every other state leaves the rest with positive probability); then h is shifted to μ h = 0.
+    """
+    k = b.size
+    M = (sp.identity(k, format="csr") - P_C).tocsr()[: k - 1][:, : k - 1]
+    x, _ = _solve(M.tocsr(), b[: k - 1], None, _ROUNDOFF * (1.0 + np.abs(b).max()), "bias (C)")
+    h = np.append(x, 0.0)
+    return h - float(mu @ h)
+
+
+def gain_and_bias(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""The gain and the bias of a policy, for any chain structure (multichain included).
+
+    .. math::
+
+        g^\pi = P_\pi^*\, r_\pi, \qquad h^\pi = H_\pi r_\pi, \qquad
+        P_\pi^* = \lim_{T\to\infty} \frac1T \sum_{t<T} P_\pi^t,
+
+    the unique solution of :math:`(I - P_\pi) g = 0`, :math:`g + (I - P_\pi) h = r_\pi`,
+    :math:`P_\pi^* h = 0` (Puterman 1994, Thm 8.2.6). :math:`g^\pi(s)` is the average reward
+    from s: constant on each recurrent class of :math:`P_\pi`, the absorption-weighted average
+    of the classes' gains on the transient states. γ is not used.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    policy : ndarray, shape (S, A)
+        Row-stochastic, no mass on infeasible actions.
+
+    Returns
+    -------
+    g, h : ndarray, shape (S,)
+
+    Raises
+    ------
+    InvalidInputError
+        For a bad policy.
+    SolverError
+        If a linear solve fails its residual check.
+
+    Examples
+    --------
+    State 2 moves to the absorbing states 0 (paying 1) and 1 (paying 3) with probability 1/2 each:
+    its gain is 2, its bias 0 - 2 + (0 + 0)/2 = -2.
+
+    >>> P = np.zeros((3, 1, 3))
+    >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
+    >>> P[2, 0, :2] = 0.5
+    >>> mdp = TabularMDP(P=P, r=[[1.0], [3.0], [0.0]], gamma=1.0)
+    >>> g, h = gain_and_bias(mdp, np.ones((3, 1)))
+    >>> g.tolist(), h.tolist()
+    ([1.0, 3.0, 2.0], [0.0, 0.0, -2.0])
+    """
+    from exactrl.mdp import check_policy_support
+
+    policy = _check_policy(mdp, policy)
+    check_policy_support(mdp, policy)
+    g, h, _ = _gain_bias(*_average_reward_kernel(mdp, policy))
+    return g, h
+
+
+def _lexicographic_improvement(
+    mdp: TabularMDP, g: np.ndarray, h: np.ndarray, theta_g: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""``(P g, r + P h on the gain-maximizing actions (-inf elsewhere), the greedy actions)``.
+
+    An action is gain-maximizing at s when :math:`(P_a g)(s) \ge \max_{a'} (P_{a'} g)(s) -
+    \theta_g`; the greedy action maximizes :math:`r + P_a h` among those (ties: lowest index).
+    """
+    S, A = mdp.num_states, mdp.num_actions
+    Pg = np.where(mdp.actions, (mdp.P @ g).reshape(S, A), -np.inf)
+    near = Pg >= Pg.max(axis=1, keepdims=True) - theta_g
+    Qh = np.where(near, mdp.r + (mdp.P @ h).reshape(S, A), -np.inf)
+    return Pg, Qh, np.argmax(Qh, axis=1)
+
+
+def multichain_policy_iteration(
+    mdp: TabularMDP, *, policy0: np.ndarray | None = None, max_iter: int = 10_000
+) -> Solution:
+    r"""The optimal average reward of any MDP, multichain included: Puterman's policy iteration.
+
+    Each step evaluates :math:`\pi_k` exactly (:func:`gain_and_bias`: gain g and bias h) and
+    improves lexicographically (Puterman 1994, §9.2.1):
+
+    1. switch a state to :math:`\arg\max_a (P_a g)(s)` where that beats its current actions;
+    2. if no state switched, switch a state to :math:`\arg\max_{a \in A_g(s)} r(s,a) +
+       (P_a h)(s)`, :math:`A_g(s) = \arg\max_a (P_a g)(s)`, where that beats its current actions.
+
+    It stops when neither step switches: then g and h solve the multichain optimality equations
+
+    .. math::
+
+        g(s) = \max_a \sum_{s'} P(s' \mid s,a)\, g(s'), \qquad
+        g(s) + h(s) = \max_{a \in A_g(s)} \Big[r(s,a) + \sum_{s'} P(s' \mid s,a)\, h(s')\Big],
+
+    so :math:`g = g^*`, the optimal average reward from every state, and the policy attains it;
+    the optimal value from :math:`\nu_0` is :math:`\langle \nu_0, g^*\rangle`. Every switch
+    improves (g, h) lexicographically, i.e. the discounted value for all γ close to 1, so no
+    policy repeats. "Beats" means by more than twice the evaluation residual plus
+    :data:`AVERAGE_REWARD_TIE_RTOL` of the scale, so roundoff never counts as an improvement. A
+    stochastic ``policy0`` row is kept while it puts mass only on lexicographically greedy
+    actions, and otherwise replaced by the greedy action.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        Any γ (γ is not used: this is the average-reward criterion).
+    policy0 : ndarray, shape (S, A), optional
+        Start policy (stochastic allowed); the greedy policy of r by default.
+    max_iter : int
+        Most evaluations.
+
+    Returns
+    -------
+    Solution
+        ``algorithm="multichain-pi"``; ``V`` the bias h of the final policy (:math:`P^* h = 0`),
+        ``Q`` :math:`r - g(s) + P h` (``-inf`` on infeasible pairs; in a multichain MDP the
+        greedy action is lexicographic, not the argmax of Q), ``policy`` the final policy,
+        ``objective`` :math:`\langle\nu_0, g\rangle`. ``certificate``: ``gain_residual``
+        :math:`\|\max_a P_a g - g\|_\infty`, ``bias_residual``
+        :math:`\|\max_{a\in A_g} (r + P_a h) - g - h\|_\infty`, ``evaluation_residual`` (the
+        largest residual of the evaluation equations) and ``improvement_threshold`` (the gain
+        step's). ``extras``: ``gain_vector`` g (S,), ``gain`` :math:`\langle\nu_0, g\rangle`,
+        ``recurrent_class`` (S,) (the final policy's recurrent class of each state, -1 if
+        transient).
+
+    Raises
+    ------
+    InvalidInputError
+        For a bad ``policy0`` or ``max_iter``.
+    SolverError
+        If ``max_iter`` evaluations do not converge or a linear solve fails.
+
+    Examples
+    --------
+    Two absorbing states paying 1 and 2, started half in each: :math:`g^* = (1, 2)` and the
+    optimal average reward from :math:`\nu_0` is 1.5 (not the best class's 2).
+
+    >>> P = np.zeros((2, 1, 2))
+    >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[1.0], [2.0]], gamma=1.0, nu0=[0.5, 0.5])
+    >>> solution = multichain_policy_iteration(mdp)
+    >>> solution.objective, solution.extras["gain_vector"].tolist()
+    (1.5, [1.0, 2.0])
+    """
+    from exactrl.mdp import check_policy_support
+
+    start = time.perf_counter()
+    max_iter = _check_count("max_iter", max_iter)
+    S = mdp.num_states
+    if policy0 is None:
+        policy = greedy_policy(mdp.r)
+    else:
+        policy = _check_policy(mdp, policy0, "policy0")
+        check_policy_support(mdp, policy, "policy0")
+    states = np.arange(S)
+    r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
+    for iteration in range(1, max_iter + 1):
+        P_pi, r_pi = _average_reward_kernel(mdp, policy)
+        g, h, labels = _gain_bias(P_pi, r_pi)
+        rho_g = float(np.max(np.abs(P_pi @ g - g)))
+        rho_h = float(np.max(np.abs(r_pi + P_pi @ h - g - h)))
+        theta_g = 2.0 * rho_g + AVERAGE_REWARD_TIE_RTOL * (r_scale + float(np.abs(g).max()))
+        theta_h = 2.0 * rho_h + AVERAGE_REWARD_TIE_RTOL * (r_scale + float(np.abs(h).max()))
+        Pg, Qh, best = _lexicographic_improvement(mdp, g, h, theta_g)
+        support = policy > 0.0
+        # Step 1: mass on an action whose P g is below the best by more than theta_g.
+        switch = np.any(support & (Pg < Pg.max(axis=1, keepdims=True) - theta_g), axis=1)
+        if not switch.any():  # step 2, within the gain-maximizing actions
+            switch = np.any(support & (Qh < Qh.max(axis=1, keepdims=True) - theta_h), axis=1)
+        if switch.any():
+            policy[switch] = 0.0
+            policy[states[switch], best[switch]] = 1.0
+            continue
+        gain_residual = float(np.max(np.abs(Pg.max(axis=1) - g)))
+        bias_residual = float(np.max(np.abs(Qh.max(axis=1) - g - h)))
+        Q = np.where(mdp.actions, mdp.r - g[:, None] + (mdp.P @ h).reshape(S, -1), -np.inf)
+        return Solution(
+            algorithm="multichain-pi",
+            V=h,
+            Q=Q,
+            policy=policy,
+            objective=float(mdp.nu0 @ g),
+            certificate={
+                "gain_residual": gain_residual,
+                "bias_residual": bias_residual,
+                "evaluation_residual": max(rho_g, rho_h),
+                "improvement_threshold": theta_g,
+            },
+            solver="numpy",
+            status="optimal",
+            iterations=iteration,
+            time_s=time.perf_counter() - start,
+            extras={"gain_vector": g, "gain": float(mdp.nu0 @ g), "recurrent_class": labels},
+        )
+    raise SolverError(
+        f"multichain policy iteration did not converge within max_iter = {max_iter} policy "
+        "evaluations; raise max_iter"
+    )
+
+
+def _communicating(mdp: TabularMDP) -> bool:
+    """Whether every state reaches every other under some policy (one strong component of the
+    graph of all feasible transitions): then :math:`g^*` is constant (Puterman 1994, §8.3)."""
+    S, A = mdp.num_states, mdp.num_actions
+    pairs = np.flatnonzero(mdp.actions.ravel())
+    graph = sp.csr_matrix((np.ones(pairs.size), (pairs // A, pairs)), shape=(S, S * A)) @ mdp.P
+    count, _ = csgraph.connected_components(graph, directed=True, connection="strong")
+    return count == 1
+
+
+def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
+    r"""Refuse γ = 1 input where the best stationary distribution is not the optimum from ν0.
+
+    An average-reward method that optimizes over stationary state-action distributions
+    (:math:`\max \langle p, r\rangle` s.t. :math:`(E - P)^\top p = 0`, :math:`\sum p = 1`, as REPS
+    and Q-REPS do at γ = 1) finds the best gain of any recurrent class, :math:`\max_s g^*(s)`.
+    The optimal average reward from :math:`\nu_0` is :math:`\langle\nu_0, g^*\rangle`, smaller on
+    a multichain MDP whose best class :math:`\nu_0` cannot reach for sure. This raises there,
+    with :math:`g^*` from :func:`multichain_policy_iteration` (skipped for communicating MDPs,
+    whose :math:`g^*` is constant, and for γ < 1).
+
+    Raises
+    ------
+    InvalidInputError
+        If :math:`\langle\nu_0, g^*\rangle < \max_s g^*(s) -`
+        :data:`STATIONARY_OPTIMUM_RTOL` :math:`(1 + \max|r|)`; the message points to the
+        multichain LP.
+
+    Examples
+    --------
+    >>> P = np.zeros((2, 1, 2))
+    >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[1.0], [2.0]], gamma=1.0, nu0=[0.5, 0.5])
+    >>> require_stationary_optimum(mdp, "reps")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: reps at gamma = 1 ... `exactrl solve lp ENV --gamma 1` ...
+    """
+    if mdp.gamma < 1.0 or _communicating(mdp):
+        return
+    g = multichain_policy_iteration(mdp).extras["gain_vector"]
+    value, best = float(mdp.nu0 @ g), float(g.max())
+    tol = STATIONARY_OPTIMUM_RTOL * (1.0 + float(np.max(np.abs(mdp.finite_r), initial=0.0)))
+    if value < best - tol:
+        s = int(np.argmax(g))
+        raise InvalidInputError(
+            f"{algorithm} at gamma = 1 optimizes over stationary distributions, so it would "
+            f"return the best recurrent class's gain max_s g*(s) = {best:.10g} (state {s}), but "
+            f"this MDP is multichain and from nu0 the optimal average reward is <nu0, g*> = "
+            f"{value:.10g}; solve it with the multichain LP, `exactrl solve lp ENV --gamma 1` "
+            "(lp_models.solve_occupancy_lp), or exactrl.dp.multichain_policy_iteration"
+        )
+
+
+__all__ += [
+    "AVERAGE_REWARD_TIE_RTOL",
+    "STATIONARY_OPTIMUM_RTOL",
+    "gain_and_bias",
+    "multichain_policy_iteration",
+    "require_stationary_optimum",
+]
