@@ -1127,6 +1127,42 @@ def _lexicographic_improvement(
     return Pg, Qh, np.argmax(Qh, axis=1)
 
 
+def average_reward_residuals(
+    mdp: TabularMDP, g: np.ndarray, h: np.ndarray, theta_g: float
+) -> dict[str, float]:
+    r"""Residuals of the multichain optimality equations at (g, h).
+
+    .. math::
+
+        \text{gain\_residual} = \big\|\max_a P_a g - g\big\|_\infty, \qquad
+        \text{bias\_residual} = \big\|\max_{a \in A_g} (r_a + P_a h) - g - h\big\|_\infty,
+
+    with :math:`A_g(s)` the actions whose :math:`(P_a g)(s)` is within ``theta_g`` of the best.
+    Both vanish exactly when :math:`g = g^*` and h is a bias of an optimal policy.
+    """
+    Pg, Qh, _ = _lexicographic_improvement(mdp, g, h, theta_g)
+    return {
+        "gain_residual": float(np.max(np.abs(Pg.max(axis=1) - g))),
+        "bias_residual": float(np.max(np.abs(Qh.max(axis=1) - g - h))),
+    }
+
+
+def average_reward_greedy(
+    mdp: TabularMDP, g: np.ndarray, h: np.ndarray, theta_g: float
+) -> np.ndarray:
+    r"""The lexicographically greedy deterministic policy of (g, h), as one-hot rows.
+
+    First :math:`\max_a P_a g` (within ``theta_g``), then :math:`\max r_a + P_a h` among those
+    actions; ties go to the lowest action. In a multichain MDP this, not the argmax of
+    :math:`r - g + P h`, is the greedy policy (an action into a worse class can have the larger
+    :math:`r + P h`).
+    """
+    _, _, best = _lexicographic_improvement(mdp, g, h, theta_g)
+    policy = np.zeros((mdp.num_states, mdp.num_actions))
+    policy[np.arange(mdp.num_states), best] = 1.0
+    return policy
+
+
 def multichain_policy_iteration(
     mdp: TabularMDP, *, policy0: np.ndarray | None = None, max_iter: int = 10_000
 ) -> Solution:
@@ -1225,8 +1261,7 @@ def multichain_policy_iteration(
             policy[switch] = 0.0
             policy[states[switch], best[switch]] = 1.0
             continue
-        gain_residual = float(np.max(np.abs(Pg.max(axis=1) - g)))
-        bias_residual = float(np.max(np.abs(Qh.max(axis=1) - g - h)))
+        residuals = average_reward_residuals(mdp, g, h, theta_g)
         Q = np.where(mdp.actions, mdp.r - g[:, None] + (mdp.P @ h).reshape(S, -1), -np.inf)
         return Solution(
             algorithm="multichain-pi",
@@ -1235,8 +1270,7 @@ def multichain_policy_iteration(
             policy=policy,
             objective=float(mdp.nu0 @ g),
             certificate={
-                "gain_residual": gain_residual,
-                "bias_residual": bias_residual,
+                **residuals,
                 "evaluation_residual": max(rho_g, rho_h),
                 "improvement_threshold": theta_g,
             },
@@ -1309,6 +1343,8 @@ def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
 __all__ += [
     "AVERAGE_REWARD_TIE_RTOL",
     "STATIONARY_OPTIMUM_RTOL",
+    "average_reward_greedy",
+    "average_reward_residuals",
     "gain_and_bias",
     "multichain_policy_iteration",
     "require_stationary_optimum",

@@ -36,25 +36,46 @@ multiplier y with :math:`(E-\gamma P) y \ge r` and :math:`\langle p^*, r\rangle 
 only on the support of :math:`p^*` (there complementary slackness makes it the value of the LP's
 policy); the certificate compares the two routes there (``multiplier_gap``).
 
-**Average reward (γ = 1).** The (1-γ)ν0 term drops and the normalization :math:`\sum p = 1` is
-enforced; the dual has a gain g and a bias h:
+**Average reward (γ = 1): the multichain LP** (Puterman §9.3). With :math:`B = E - P` and a
+strictly positive weight c, the dual LP has a gain vector g and a bias h,
 
 .. math::
 
-    \max_{p \ge 0}\; \langle p, r\rangle \;\text{s.t.}\; (E - P)^\top p = 0,\; \mathbf 1^\top p = 1;
-    \qquad
-    \min_{g, h}\; g \;\text{s.t.}\; g + h(s) \ge r(s,a) + \sum_{s'} P(s' \mid s,a) h(s').
+    \min_{g, h}\; \langle c, g\rangle \quad\text{s.t.}\quad
+    g(s) \ge \sum_{s'} P(s' \mid s,a)\, g(s'), \qquad
+    g(s) + h(s) \ge r(s,a) + \sum_{s'} P(s' \mid s,a)\, h(s') \qquad \forall (s, a),
 
-The primal's feasible set is the set of stationary state-action distributions, so its value is
-the best gain of any recurrent class. For unichain and weakly communicating MDPs this is the
-optimal average reward :math:`g^*` from every start state; for a multichain MDP it is
-:math:`\max_s g^*(s)`, independent of ν0 (the multichain LP of Puterman §9.3 is not implemented).
+and its dual, the primal, has two nonnegative state-action variables x and y:
 
-h is not unique: beyond the additive constant, the Bellman inequality leaves the bias of states
-outside the optimal recurrent class free from above, so the first dual stage (minimize g) pins g
-but not h. A second LP, with g fixed at the dual optimum and the gauge
-:math:`h(s_\mathrm{ref}) = 0` at the state :math:`s_\mathrm{ref}` of largest mass in :math:`p^*`
-(a recurrent state of an optimal policy), takes the least h over the other states:
+.. math::
+
+    \max_{x, y \ge 0}\; \langle r, x\rangle \quad\text{s.t.}\quad
+    B^\top x = 0, \qquad E^\top x + B^\top y = c .
+
+Every feasible g dominates the optimal gain :math:`g^*` (Puterman Thm 9.3.4), so with c > 0 the
+dual's g is :math:`g^*` on *every* state, uniquely; with :math:`c = \nu_0` it would be pinned only
+on the states that ν0 reaches (as in the discounted case). We take :math:`c = (\nu_0 + 1/S)/2` and
+report the optimal average reward from ν0, :math:`\langle\nu_0, g^*\rangle`. (The unichain LP,
+:math:`\max\langle p, r\rangle` over stationary distributions p, would give
+:math:`\max_s g^*(s)` instead, the best recurrent class whether ν0 reaches it or not.)
+
+The policy (Puterman Thm 9.3.8): :math:`\pi(a|s) = x(s,a)/\sum_a x(s,a)` on
+:math:`S_x = \{s: \sum_a x(s,a) > 0\}` and :math:`y(s,a)/\sum_a y(s,a)` elsewhere. It is optimal
+for every optimal (x, y), not only a basic one, which matters for an interior-point solution:
+summing :math:`B^\top x = 0` over :math:`S_x` shows :math:`S_x` closed under π and x an invariant
+measure there, so :math:`S_x` consists of recurrent states, on which complementary slackness
+(:math:`g^* + h = r + P h` where x > 0, and :math:`g^*` superharmonic, hence constant on a
+recurrent class) gives :math:`g^\pi = g^*`; off :math:`S_x`, :math:`\sum_a y(s,a) \ge c(s) +
+\sum_{s' \notin S_x} P_\pi(s \mid s') \sum_a y(s',a)` with c > 0 leaves no closed class, so those
+states are transient, and y > 0 only where :math:`P_a g^* = g^*` makes :math:`g^*` harmonic for
+π, so :math:`g^\pi = P^*_\pi g^* = g^*` there too. This is where the strict positivity of c is
+needed a second time: with c(s) = 0 a state off :math:`S_x` may carry no y at all.
+
+h is not unique (beyond constants, the inequalities leave h free from above where they are not
+tight). Where the dual's g is constant (unichain and weakly communicating MDPs), a second LP,
+with that gain fixed and the gauge :math:`h(s_\mathrm{ref}) = 0` at the state
+:math:`s_\mathrm{ref}` of largest mass in x (a recurrent state of an optimal policy), takes the
+least h over the other states:
 
 .. math::
 
@@ -70,9 +91,26 @@ the optimality equation :math:`g^* + h = \max_a (r + P h)` with :math:`h^*(s_\ma
 the LP returns :math:`h^*`. The row of :math:`s_\mathrm{ref}` is left out on purpose: with it, at
 :math:`g = g^*`, the feasible set has no interior (the rows of the recurrent class sum, under the
 stationary distribution, to an identity), an LP that interior-point codes do not solve. Where
-the LP is unbounded (a multichain MDP, or optimal classes that do not communicate: h on such a
-class can drop without limit), the first stage's h, a feasible but non-unique bias, is returned
-and ``extras["bias"]`` says so.
+the gain is not constant, or the second LP is unbounded (optimal classes that do not communicate:
+h on such a class can drop without limit), the first stage's h, a feasible but non-unique bias,
+is kept and ``extras["bias"]`` says so.
+
+**Polish.** An interior-point solution is accurate to the solver's tolerance, relative to the
+scale of the problem: V to about 1e-6 at γ = 0.999 on NChain. The returned V, Q and policy are
+therefore those of the LP's policy after exact policy iteration from it: one exact evaluation
+(:func:`exactrl.dp.policy_evaluation`; γ = 1: :func:`exactrl.dp.gain_and_bias`), and improvement
+steps where the policy is not greedy for its own value (it puts mass on an action whose Q is below
+the best by more than the evaluation can err: :func:`exactrl.dp.policy_iteration`'s threshold; γ
+= 1: :func:`exactrl.dp.multichain_policy_iteration`'s lexicographic steps). Usually the LP's policy
+is optimal already and the polish is a single evaluation; rows of an interior-point policy that
+split the mass between tied optimal actions are kept as they are, while a row with any mass on a
+worse action (an interior point leaves about 1e-10 there) becomes the greedy action. Both
+certificates are reported: the conic one of the solver's (V, p) under the original keys, the
+polished one under ``polished_*`` keys.
+
+**Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
+their inequalities enter the dual; Q is ``-inf`` on infeasible pairs, and a state with no mass
+gets the uniform policy over its feasible actions (``mdp.uniform_policy()``).
 
 **Size.** The CVXPY LP is the reference for small problems, up to about 10^4 state-action pairs.
 Measured with Clarabel on random sparse MDPs (5 actions, 5 successors per pair, γ = 0.95, 2 CPU
@@ -85,12 +123,14 @@ Beyond that use policy iteration or modified policy iteration (:mod:`exactrl.dp`
 
 References
 ----------
-.. [1] M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.9 (discounted LP) and §8.8
-   (average-reward LP, unichain).
+.. [1] M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.9 (discounted LP), §8.8
+   (average-reward LP, unichain), §9.2 (multichain policy iteration) and §9.3 (multichain LP,
+   Thm 9.3.8: the policy of an optimal solution).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from typing import Any
@@ -98,7 +138,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from exactrl.dp import certify
+from exactrl.dp import _ROUNDOFF, certify  # _ROUNDOFF: the roundoff rule of policy iteration
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP
 from exactrl.solution import Solution
@@ -106,7 +146,9 @@ from exactrl.solution import Solution
 __all__ = [
     "CLARABEL_TOLERANCES",
     "DEFAULT_MAX_PAIRS",
+    "GAIN_TIE_RTOL",
     "MULTIPLIER_MASS_TOL",
+    "POLISH_MAX_STEPS",
     "SUPPORT_TOL",
     "solve_occupancy_lp",
 ]
@@ -208,14 +250,61 @@ def solve_ladder(
     )
 
 
-def _policy_from_occupancy(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """π(a|s) = p(s,a)/∑_a p(s,a), uniform on states with mass ≤ SUPPORT_TOL; also the mask."""
+#: Most policy-iteration steps of the polish (module docstring, "Polish"); one is the rule.
+POLISH_MAX_STEPS = 1_000
+
+#: In the γ = 1 certificate, an action counts as gain-maximizing at s when its (P g)(s) is within
+#: this much of ``1 + max |r|`` of the best: the conic gain is accurate to about 1e-10 of that
+#: scale, and distinct gains of two classes differ by far more.
+GAIN_TIE_RTOL = 1e-8
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pairs:
+    """The feasible state-action pairs, the LP's variables: flat index ``s*A + a``, the (n, S)
+    state indicator E, the (n, S) rows of P and the rewards."""
+
+    index: np.ndarray
+    E: sp.csr_matrix
+    P: sp.csr_matrix
+    r: np.ndarray
+
+    @classmethod
+    def of(cls, mdp: TabularMDP) -> _Pairs:
+        S, A = mdp.num_states, mdp.num_actions
+        index = np.flatnonzero(mdp.actions.ravel())
+        E = sp.csr_matrix(
+            (np.ones(index.size), (np.arange(index.size), index // A)), shape=(index.size, S)
+        )
+        return cls(index, E, mdp.P[index].tocsr(), mdp.r.ravel()[index])
+
+    def scatter(self, mdp: TabularMDP, values: np.ndarray) -> np.ndarray:
+        """Values on the feasible pairs as an (S, A) array, 0 on the infeasible ones."""
+        full = np.zeros(mdp.num_states * mdp.num_actions)
+        full[self.index] = values
+        return full.reshape(mdp.num_states, mdp.num_actions)
+
+
+def _policy_from_occupancy(mdp: TabularMDP, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """π(a|s) = p(s,a)/∑_a p(s,a) on states with mass > SUPPORT_TOL, elsewhere uniform over the
+    feasible actions; also the mask of the states with mass."""
     clipped = np.maximum(p, 0.0)
     mass = clipped.sum(axis=1)
     supported = mass > SUPPORT_TOL
-    policy = np.full_like(p, 1.0 / p.shape[1])
+    policy = np.array(mdp.uniform_policy(), dtype=np.float64)
     policy[supported] = clipped[supported] / mass[supported, None]
     return policy, supported
+
+
+def _multichain_policy(mdp: TabularMDP, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Puterman Thm 9.3.8 (module docstring): x/∑x on the states with x mass, y/∑y elsewhere,
+    uniform over the feasible actions where neither has mass above SUPPORT_TOL."""
+    policy, supported = _policy_from_occupancy(mdp, x)
+    y = np.maximum(y, 0.0)
+    mass = y.sum(axis=1)
+    use_y = ~supported & (mass > SUPPORT_TOL)
+    policy[use_y] = y[use_y] / mass[use_y, None]
+    return policy
 
 
 def solve_occupancy_lp(
@@ -225,15 +314,16 @@ def solve_occupancy_lp(
     max_pairs: int = DEFAULT_MAX_PAIRS,
     **solver_options: Any,
 ) -> Solution:
-    r"""Solve the occupancy-measure LP and, separately, its dual; certify both.
+    r"""Solve the occupancy-measure LP and, separately, its dual; certify both; polish.
 
-    See the module docstring for the two LPs, the positive weight of the dual and, for γ = 1, the
-    gauge and the minimal bias.
+    See the module docstring for the two LPs (γ = 1: the multichain pair), the positive weight
+    of the dual, for γ = 1 the policy of Puterman's Thm 9.3.8 and the least bias, and the polish.
 
     Parameters
     ----------
     mdp : TabularMDP
-        The MDP; γ = 1 selects the average-reward LP.
+        The MDP; γ = 1 selects the (multichain) average-reward LP. Infeasible actions
+        (``mdp.actions``) are not LP variables.
     solver : str
         An installed CVXPY solver (case-insensitive). Clarabel gets :data:`CLARABEL_TOLERANCES`.
     max_pairs : int
@@ -244,25 +334,41 @@ def solve_occupancy_lp(
     Returns
     -------
     Solution
-        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``; ``V`` from the dual LP (γ = 1: the bias
-        h with :math:`h(s_\mathrm{ref}) = 0`), ``Q = r + γ P V`` (γ = 1: ``r - g + P h``),
-        ``policy`` :math:`p^*(s,a)/\sum_a p^*(s,a)` (uniform on states with no mass, i.e. states
-        the optimal occupancy never visits), ``objective`` :math:`\langle p^*, r\rangle` (γ = 1:
-        the gain). ``certificate``: ``duality_gap`` :math:`|\langle p^*, r\rangle -
-        (1-\gamma)\langle\nu_0, V\rangle|` (γ = 1: :math:`|\langle p^*, r\rangle - g|`),
-        ``flow_residual`` (max violation of the flow equations and, for γ = 1, of ∑p = 1),
-        ``primal_infeasibility`` :math:`\max(0, -\min p^*)`, ``dual_infeasibility``
-        :math:`\max(0, \max(r + \gamma P V - V))` (γ = 1: :math:`\max(0, \max(r + P h - h - g))`),
-        ``multiplier_gap`` (max :math:`|V - y|` over states with mass at least
-        :data:`MULTIPLIER_MASS_TOL`, y the flow multipliers, re-gauged for γ = 1), and
+        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``. ``V``, ``Q`` and ``policy`` are the
+        *polished* ones (module docstring, "Polish"): the policy after exact policy iteration from
+        the LP's policy, and its exact value, :math:`V = V^\pi`, ``Q = r + γ P V`` (γ = 1: ``V``
+        is the bias h of that policy re-gauged to :math:`h(s_\mathrm{ref}) = 0`, which solves the
+        multichain optimality equations, and ``Q = r - g(s) + P h``); ``-inf`` on infeasible
+        pairs. ``objective``: :math:`(1-\gamma)\langle\nu_0, V\rangle = \langle p^\pi, r\rangle`
+        (γ = 1: :math:`\langle\nu_0, g\rangle`, the optimal average reward from ν0).
+        ``certificate``, of the conic solution: ``duality_gap`` :math:`|\langle p^*, r\rangle -
+        (1-\gamma)\langle\nu_0, V\rangle|` (γ = 1: :math:`|\langle r, x\rangle - \langle c,
+        g\rangle|`), ``flow_residual`` (max violation of the flow equations; γ = 1: of both
+        groups), ``primal_infeasibility`` :math:`\max(0, -\min p^*)` (γ = 1: of x and y),
+        ``dual_infeasibility`` :math:`\max(0, \max(r + \gamma P V - V))` (γ = 1: also of
+        :math:`P g - g`), ``multiplier_gap`` (γ < 1: max :math:`|V - y|` over states with mass at
+        least :data:`MULTIPLIER_MASS_TOL`, y the flow multipliers; γ = 1: max :math:`|g -
+        \lambda|` over all states, λ the multipliers of :math:`E^\top x + B^\top y = c`), and
         ``bellman_residual``, ``error_bound``: for γ < 1 those of :func:`exactrl.dp.certify`;
-        for γ = 1 :math:`\|\max_a Q - h\|_\infty` and the bound
-        :math:`\max(\max\delta - g, g - \min\delta)` on :math:`|g - g^*(s)|`, with
-        :math:`\delta = \max_a(r + P h) - h` (valid for every MDP). ``iterations``: the solver's
-        iterations summed over the problems solved. ``extras``: ``p`` (S, A), ``V_multipliers``
-        (S,), ``dual_objective``, ``policy_greedy`` (greedy in Q, defined on every state); for
-        γ = 1 also ``gain``, ``reference_state`` and ``bias`` (``"minimal"`` or
-        ``"feasible (not unique: ...)"``).
+        for γ = 1 :math:`\|\max_{a \in A_g} (r + P h) - g - h\|_\infty` and the bound
+        :math:`\max_s \max(\max\delta - g(s), g(s) - \min\delta)` on :math:`|g(s) - g^*(s)|`,
+        :math:`\delta = \max_a(r + P h) - h` (valid for every MDP, tight where :math:`g^*` is
+        constant); γ = 1 also ``gain_residual`` :math:`\|\max_a P_a g - g\|_\infty`. Of the
+        polished solution: ``polished_bellman_residual``, ``polished_error_bound`` (the same
+        formulas for the returned V, g) and, γ = 1, ``polished_gain_residual``; γ < 1
+        ``polish_shift`` :math:`\|V - V_\mathrm{conic}\|_\infty`. ``iterations``: the solver's
+        iterations summed over the problems solved. ``extras``: ``p`` (S, A) (γ = 1: x),
+        ``V_multipliers`` (S,), ``dual_objective`` (the dual's ν0-weighted value:
+        :math:`(1-\gamma)\langle\nu_0, V\rangle`; γ = 1 :math:`\langle\nu_0, g\rangle`),
+        ``policy_greedy`` (greedy for the returned values, defined on every state; γ = 1
+        lexicographic: :func:`exactrl.dp.average_reward_greedy`), ``conic_V``, ``conic_Q``,
+        ``conic_policy`` (:math:`p^*/\sum_a p^*`, γ = 1 Thm 9.3.8), ``conic_objective``
+        (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
+        ``polish_steps`` (policy evaluations); for γ = 1 also ``gain`` (the scalar
+        :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)), ``conic_gain_vector``,
+        ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``, ``recurrent_class`` (the
+        returned policy's class of each state, -1 if transient) and ``bias`` (of ``conic_V``:
+        ``"minimal"`` or ``"feasible (not unique: ...)"``).
 
     Raises
     ------
@@ -282,13 +388,21 @@ def solve_occupancy_lp(
     >>> P[0, 0] = [0.5, 0.5]; P[0, 1] = [0.0, 1.0]; P[1, :, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95, nu0=[1.0, 0.0])
     >>> sol = solve_occupancy_lp(mdp)
-    >>> np.round(sol.V, 6), round(sol.objective, 6), sol.policy[0].round(6)
-    (array([ -8.571429, -20.      ]), -0.428571, array([1., 0.]))
-    >>> sol.certificate["duality_gap"] < 1e-7
-    True
-    """
-    import cvxpy as cp
+    >>> np.round(sol.V, 6), round(sol.objective, 6), sol.policy[0].tolist()
+    (array([ -8.571429, -20.      ]), -0.428571, [1.0, 0.0])
+    >>> sol.certificate["duality_gap"] < 1e-7, bool(abs(sol.V[0] + 60 / 7) < 1e-12)
+    (True, True)
 
+    Two absorbing states paying 1 and 2, started half in each (γ = 1): the optimal average
+    reward from ν0 is 1.5, the gain vector (1, 2).
+
+    >>> P = np.zeros((2, 1, 2))
+    >>> P[0, 0, 0] = P[1, 0, 1] = 1.0
+    >>> mdp = TabularMDP(P=P, r=[[1.0], [2.0]], gamma=1.0, nu0=[0.5, 0.5])
+    >>> sol = solve_occupancy_lp(mdp)
+    >>> sol.objective, sol.extras["gain_vector"].tolist()
+    (1.5, [1.0, 2.0])
+    """
     name = _resolve_solver(solver)
     if isinstance(max_pairs, bool) or not isinstance(max_pairs, int | np.integer) or max_pairs < 1:
         raise InvalidInputError(f"max_pairs must be a positive integer; got {max_pairs!r}")
@@ -304,114 +418,266 @@ def solve_occupancy_lp(
         )
     options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
     options.update(solver_options)
-    solver_label = f"cvxpy/{name}"
     start = time.perf_counter()
-
-    gamma = mdp.gamma
-    average = gamma >= 1.0
-    r_flat = np.asarray(mdp.r, dtype=np.float64).ravel()  # index s*A + a, C order
-    # E (S*A, S) maps a state-value vector to state-action rows: (E V)(s, a) = V(s).
-    E = sp.csr_matrix((np.ones(SA), (np.arange(SA), np.arange(SA) // A)), shape=(SA, S))
-    bellman = (E - gamma * mdp.P).tocsr()  # (S*A, S): rows V(s) - γ Σ P V
-    flow = bellman.T.tocsr()  # (S, S*A): (E - γP)ᵀ p = Σ_a p(s',a) - γ Σ P p
-    rhs = np.zeros(S) if average else (1.0 - gamma) * mdp.nu0
-
-    # --- Primal: the occupancy measure. ---
-    p_var = cp.Variable(SA)
-    flow_constraint = flow @ p_var == rhs
-    constraints = [flow_constraint, p_var >= 0]
-    if average:
-        constraints.append(cp.sum(p_var) == 1.0)
-    primal = cp.Problem(cp.Maximize(r_flat @ p_var), constraints)
-    iterations = _solve_lp(primal, name, options, "occupancy LP (primal)")
-    p_flat = np.asarray(p_var.value, dtype=np.float64)
-    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
-    p = p_flat.reshape(S, A)
-    primal_value = float(r_flat @ p_flat)
-    policy, _ = _policy_from_occupancy(p)
-
+    pairs = _Pairs.of(mdp)
     # The strictly positive weight that makes the dual's solution unique (module docstring).
     weight = 0.5 * (mdp.nu0 + 1.0 / S)
-    extras: dict[str, Any] = {}
-
-    if not average:
-        # --- Dual: the Bellman inequalities, a separate problem. ---
-        V_var = cp.Variable(S)
-        dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= r_flat])
-        iterations += _solve_lp(dual, name, options, "occupancy LP (dual)")
-        V = np.asarray(V_var.value, dtype=np.float64)
-        dual_value = float((1.0 - gamma) * (mdp.nu0 @ V))
-        Q = mdp.backup(V)
-        flow_residual = float(np.max(np.abs(flow @ p_flat - rhs)))
-        dual_infeasibility = max(0.0, float(np.max(Q - V[:, None])))
-        bound = certify(mdp, V)
-        V_multipliers = multipliers
-    else:
-        # --- Dual, stage 1: the optimal gain. ---
-        g_var = cp.Variable()
-        h_var = cp.Variable(S)
-        dual = cp.Problem(cp.Minimize(g_var), [g_var + bellman @ h_var >= r_flat])
-        iterations += _solve_lp(dual, name, options, "average-reward LP (dual, gain)")
-        gain = float(g_var.value)
-        dual_value = gain
-        reference = int(np.argmax(p.sum(axis=1)))
-        h_feasible = np.asarray(h_var.value, dtype=np.float64)
-        h_feasible = h_feasible - h_feasible[reference]
-        # --- Dual, stage 2: the least bias with h(reference) = 0. ---
-        V, extras["bias"], more = _least_bias(
-            mdp, h_feasible, gain, reference, weight, name, options
-        )
-        iterations += more
-        Q = mdp.r - gain + (mdp.P @ V).reshape(S, A)
-        flow_residual = float(max(np.max(np.abs(flow @ p_flat)), abs(float(p_flat.sum()) - 1.0)))
-        dual_infeasibility = max(0.0, float(np.max(Q - V[:, None])))
-        delta = (mdp.r + (mdp.P @ V).reshape(S, A)).max(axis=1) - V
-        bound = {
-            "bellman_residual": float(np.max(np.abs(delta - gain))),
-            "error_bound": float(max(np.max(delta) - gain, gain - np.min(delta))),
-        }
-        V_multipliers = multipliers - multipliers[reference]
-        extras.update(gain=gain, reference_state=reference)
-
-    heavy = p.sum(axis=1) >= MULTIPLIER_MASS_TOL
-    multiplier_gap = float(np.max(np.abs(V - V_multipliers)[heavy])) if heavy.any() else 0.0
-    certificate = {
-        "duality_gap": abs(primal_value - dual_value),
-        "flow_residual": flow_residual,
-        "primal_infeasibility": max(0.0, -float(np.min(p_flat))),
-        "dual_infeasibility": dual_infeasibility,
-        "multiplier_gap": multiplier_gap,
-        **bound,
-    }
-    extras.update(
-        p=p,
-        V_multipliers=V_multipliers,
-        dual_objective=dual_value,
-        policy_greedy=_greedy(Q),
-    )
+    solve = _discounted if mdp.gamma < 1.0 else _average
+    fields = solve(mdp, pairs, weight, name, options)
     return Solution(
         algorithm="lp",
-        V=V,
-        Q=Q,
-        policy=policy,
-        objective=primal_value,
-        certificate=certificate,
-        solver=solver_label,
+        solver=f"cvxpy/{name}",
         status="optimal",
-        iterations=iterations,
         time_s=time.perf_counter() - start,
-        extras=extras,
+        **fields,
     )
 
 
-def _greedy(Q: np.ndarray) -> np.ndarray:
-    from exactrl.dp import greedy_policy
+def _discounted(
+    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solver: str, options: dict[str, Any]
+) -> dict[str, Any]:
+    """The γ < 1 LP pair, its certificate and the polish: the fields of the Solution."""
+    import cvxpy as cp
 
-    return greedy_policy(Q)
+    from exactrl import dp
+
+    S, gamma = mdp.num_states, mdp.gamma
+    bellman = (pairs.E - gamma * pairs.P).tocsr()  # rows V(s) - γ Σ P V of the feasible pairs
+    flow = bellman.T.tocsr()  # (E - γP)ᵀ p = Σ_a p(s',a) - γ Σ P p
+    rhs = (1.0 - gamma) * mdp.nu0
+
+    # --- Primal: the occupancy measure. ---
+    p_var = cp.Variable(pairs.index.size)
+    flow_constraint = flow @ p_var == rhs
+    primal = cp.Problem(cp.Maximize(pairs.r @ p_var), [flow_constraint, p_var >= 0])
+    iterations = _solve_lp(primal, solver, options, "occupancy LP (primal)")
+    x = np.asarray(p_var.value, dtype=np.float64)
+    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
+    p = pairs.scatter(mdp, x)
+    primal_value = float(pairs.r @ x)
+
+    # --- Dual: the Bellman inequalities, a separate problem. ---
+    V_var = cp.Variable(S)
+    dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= pairs.r])
+    iterations += _solve_lp(dual, solver, options, "occupancy LP (dual)")
+    V_conic = np.asarray(V_var.value, dtype=np.float64)
+    dual_value = float((1.0 - gamma) * (mdp.nu0 @ V_conic))
+    Q_conic = mdp.backup(V_conic)
+    heavy = p.sum(axis=1) >= MULTIPLIER_MASS_TOL
+    gap = np.abs(V_conic - multipliers)
+    certificate = {
+        "duality_gap": abs(primal_value - dual_value),
+        "flow_residual": float(np.max(np.abs(flow @ x - rhs))),
+        "primal_infeasibility": max(0.0, -float(np.min(x))),
+        "dual_infeasibility": max(0.0, float(np.max(Q_conic - V_conic[:, None]))),
+        "multiplier_gap": float(np.max(gap[heavy])) if heavy.any() else 0.0,
+        **certify(mdp, V_conic),
+    }
+    conic_policy, _ = _policy_from_occupancy(mdp, p)
+
+    # --- Polish: exact policy iteration from the LP's policy. ---
+    V, policy, steps = _polish_discounted(mdp, conic_policy)
+    Q = mdp.backup(V)
+    polished = certify(mdp, V)
+    certificate.update(
+        polished_bellman_residual=polished["bellman_residual"],
+        polished_error_bound=polished["error_bound"],
+        polish_shift=float(np.max(np.abs(V - V_conic))),
+    )
+    extras = {
+        "p": p,
+        "V_multipliers": multipliers,
+        "dual_objective": dual_value,
+        "policy_greedy": dp.greedy_policy(Q),
+        "conic_V": V_conic,
+        "conic_Q": Q_conic,
+        "conic_policy": conic_policy,
+        "conic_objective": primal_value,
+        "polish_steps": steps,
+    }
+    return {
+        "V": V,
+        "Q": Q,
+        "policy": policy,
+        "objective": float((1.0 - gamma) * (mdp.nu0 @ V)),
+        "certificate": certificate,
+        "iterations": iterations,
+        "extras": extras,
+    }
+
+
+def _finite_reward_mdp(mdp: TabularMDP) -> TabularMDP:
+    """``mdp`` with 0 for the reward of infeasible pairs, for evaluating policies that put no
+    mass there (a policy-weighted sum must not meet ``-inf``: ``TabularMDP.finite_r``)."""
+    if not mdp.has_infeasible:
+        return mdp
+    return TabularMDP(P=mdp.P, r=mdp.finite_r, gamma=mdp.gamma, nu0=mdp.nu0, name=mdp.name)
+
+
+def _polish_discounted(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    r"""Policy iteration from ``policy`` (module docstring, "Polish"): ``(V^π, π, evaluations)``.
+
+    A state switches to its greedy action when its row puts mass on an action whose Q is below
+    the best by more than :math:`\theta = 2\gamma\rho/(1-\gamma) + \theta_\mathrm{fp}`
+    (ρ the evaluation residual), the rule of :func:`exactrl.dp.policy_iteration`: every switch
+    then improves the exact values, and a switched row is deterministic, so no policy repeats.
+    """
+    from exactrl import dp
+
+    evaluation = _finite_reward_mdp(mdp)
+    S, gamma = mdp.num_states, mdp.gamma
+    states = np.arange(S)
+    r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
+    policy = np.array(policy, dtype=np.float64)
+    for step in range(1, POLISH_MAX_STEPS + 1):
+        V = dp.policy_evaluation(evaluation, policy)
+        Q = mdp.backup(V)
+        on = policy > 0.0
+        rho = float(np.max(np.abs(np.sum(policy * np.where(on, Q, 0.0), axis=1) - V)))
+        theta = 2.0 * gamma * rho / (1.0 - gamma) + _ROUNDOFF * (r_scale + float(np.max(np.abs(V))))
+        best = np.argmax(Q, axis=1)
+        switch = np.any(on & (Q < Q[states, best][:, None] - theta), axis=1)
+        if not switch.any():
+            return V, policy, step
+        policy[switch] = 0.0
+        policy[states[switch], best[switch]] = 1.0
+    raise SolverError(
+        f"the LP's polish did not converge within {POLISH_MAX_STEPS} policy-iteration steps; "
+        "use exactrl.dp.policy_iteration"
+    )
+
+
+def _average(
+    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solver: str, options: dict[str, Any]
+) -> dict[str, Any]:
+    """The γ = 1 multichain LP pair, its certificate and the polish: the fields of the Solution."""
+    import cvxpy as cp
+
+    from exactrl import dp
+
+    S = mdp.num_states
+    B = (pairs.E - pairs.P).tocsr()  # rows u(s) - Σ P u of the feasible pairs
+    r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
+    theta_g = GAIN_TIE_RTOL * (1.0 + r_scale)
+
+    # --- Primal: x (stationary part) and y (transient part), Puterman (9.3.2). ---
+    x_var, y_var = cp.Variable(pairs.index.size), cp.Variable(pairs.index.size)
+    gain_flow = B.T @ x_var == 0.0  # multiplier: h
+    bias_flow = pairs.E.T @ x_var + B.T @ y_var == weight  # multiplier: g
+    primal = cp.Problem(
+        cp.Maximize(pairs.r @ x_var), [gain_flow, bias_flow, x_var >= 0, y_var >= 0]
+    )
+    iterations = _solve_lp(primal, solver, options, "multichain average-reward LP (primal)")
+    x = np.asarray(x_var.value, dtype=np.float64)
+    y = np.asarray(y_var.value, dtype=np.float64)
+    h_multipliers = np.asarray(gain_flow.dual_value, dtype=np.float64).reshape(S)
+    g_multipliers = np.asarray(bias_flow.dual_value, dtype=np.float64).reshape(S)
+    primal_value = float(pairs.r @ x)
+    p, y_sa = pairs.scatter(mdp, x), pairs.scatter(mdp, y)
+    reference = int(np.argmax(p.sum(axis=1)))
+
+    # --- Dual, stage 1: the gain vector g* (and a feasible h). ---
+    g_var, h_var = cp.Variable(S), cp.Variable(S)
+    dual = cp.Problem(
+        cp.Minimize(weight @ g_var), [B @ g_var >= 0.0, pairs.E @ g_var + B @ h_var >= pairs.r]
+    )
+    iterations += _solve_lp(dual, solver, options, "multichain average-reward LP (dual)")
+    g_conic = np.asarray(g_var.value, dtype=np.float64)
+    h_first = np.asarray(h_var.value, dtype=np.float64)
+    h_first = h_first - h_first[reference]
+    # --- Dual, stage 2 (a constant gain only): the least bias with h(reference) = 0. ---
+    if float(np.ptp(g_conic)) <= theta_g:
+        h_conic, bias, more = _least_bias(
+            mdp, pairs, h_first, float(g_conic.max()), reference, weight, solver, options
+        )
+        iterations += more
+    else:
+        h_conic, bias = h_first, "feasible (not unique: multichain, the optimal gain varies)"
+    Q_conic = np.where(mdp.actions, mdp.r - g_conic[:, None] + _expect(mdp, h_conic), -np.inf)
+    certificate = {
+        "duality_gap": abs(primal_value - float(weight @ g_conic)),
+        "flow_residual": float(
+            max(np.max(np.abs(B.T @ x)), np.max(np.abs(pairs.E.T @ x + B.T @ y - weight)))
+        ),
+        "primal_infeasibility": max(0.0, -float(np.min(x)), -float(np.min(y))),
+        "dual_infeasibility": max(
+            0.0,
+            float(np.max(-(B @ g_conic))),
+            float(np.max(Q_conic - h_conic[:, None])),
+        ),
+        "multiplier_gap": float(np.max(np.abs(g_conic - g_multipliers))),
+        **_average_certificate(mdp, g_conic, h_conic, theta_g),
+    }
+    conic_policy = _multichain_policy(mdp, p, y_sa)
+
+    # --- Polish: multichain policy iteration from the LP's policy. ---
+    polished = dp.multichain_policy_iteration(mdp, policy0=conic_policy)
+    g = np.asarray(polished.extras["gain_vector"])
+    V = np.asarray(polished.V) - float(polished.V[reference])
+    Q = np.where(mdp.actions, mdp.r - g[:, None] + _expect(mdp, V), -np.inf)
+    check = _average_certificate(mdp, g, V, theta_g)
+    certificate.update(
+        polished_bellman_residual=check["bellman_residual"],
+        polished_error_bound=check["error_bound"],
+        polished_gain_residual=check["gain_residual"],
+    )
+    objective = float(mdp.nu0 @ g)
+    extras = {
+        "p": p,
+        "V_multipliers": h_multipliers - h_multipliers[reference],
+        "dual_objective": float(mdp.nu0 @ g_conic),
+        "policy_greedy": dp.average_reward_greedy(mdp, g, V, theta_g),
+        "conic_V": h_conic,
+        "conic_Q": Q_conic,
+        "conic_policy": conic_policy,
+        "conic_objective": float(mdp.nu0 @ g_conic),
+        "polish_steps": polished.iterations,
+        "gain": objective,
+        "gain_vector": g,
+        "conic_gain_vector": g_conic,
+        "gain_multipliers": g_multipliers,
+        "y": y_sa,
+        "reference_state": reference,
+        "recurrent_class": np.asarray(polished.extras["recurrent_class"]),
+        "bias": bias,
+    }
+    return {
+        "V": V,
+        "Q": Q,
+        "policy": np.asarray(polished.policy),
+        "objective": objective,
+        "certificate": certificate,
+        "iterations": iterations,
+        "extras": extras,
+    }
+
+
+def _expect(mdp: TabularMDP, u: np.ndarray) -> np.ndarray:
+    """(P u)(s, a) = Σ_s' P(s'|s, a) u(s'), shape (S, A)."""
+    return (mdp.P @ u).reshape(mdp.num_states, mdp.num_actions)
+
+
+def _average_certificate(
+    mdp: TabularMDP, g: np.ndarray, h: np.ndarray, theta_g: float
+) -> dict[str, float]:
+    r"""``gain_residual``, ``bellman_residual`` (the bias equation's) and the gain bound
+    :math:`\max_s \max(\max\delta - g(s), g(s) - \min\delta)`, :math:`\delta = \max_a(r + P h) -
+    h`: every h gives :math:`\min\delta \le g^*(s) \le \max\delta` (a constant :math:`\max\delta`
+    is dual feasible; a policy greedy for h gains at least :math:`\min\delta`)."""
+    from exactrl import dp
+
+    residuals = dp.average_reward_residuals(mdp, g, h, theta_g)
+    delta = (mdp.r + _expect(mdp, h)).max(axis=1) - h
+    return {
+        "bellman_residual": residuals["bias_residual"],
+        "error_bound": float(max(np.max(delta) - np.min(g), np.max(g) - np.min(delta))),
+        "gain_residual": residuals["gain_residual"],
+    }
 
 
 def _least_bias(
     mdp: TabularMDP,
+    pairs: _Pairs,
     h: np.ndarray,
     gain: float,
     reference: int,
@@ -426,14 +692,17 @@ def _least_bias(
     if S == 1:
         return np.zeros(1), "minimal", 0
     others = np.flatnonzero(np.arange(S) != reference)
-    rows = (others[:, None] * A + np.arange(A)).ravel()  # pairs (s, a), s != reference, C order
+    column = np.full(S, -1)
+    column[others] = np.arange(others.size)
+    state = pairs.index // A
+    keep = state != reference  # feasible pairs (s, a), s != reference
+    rows = int(keep.sum())
     # h(s) - Σ_{t != ref} P h(t) >= r(s, a) - g (h(ref) = 0 drops out of P h).
     E_rows = sp.csr_matrix(
-        (np.ones(rows.size), (np.arange(rows.size), np.repeat(np.arange(others.size), A))),
-        shape=(rows.size, others.size),
+        (np.ones(rows), (np.arange(rows), column[state[keep]])), shape=(rows, others.size)
     )
-    lhs = (E_rows - mdp.P[rows][:, others]).tocsr()
-    rhs = mdp.r.ravel()[rows] - gain
+    lhs = (E_rows - pairs.P[keep][:, others]).tocsr()
+    rhs = pairs.r[keep] - gain
     x = cp.Variable(others.size)
     problem = cp.Problem(cp.Minimize(weight[others] @ x), [lhs @ x >= rhs])
     try:

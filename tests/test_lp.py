@@ -184,21 +184,27 @@ def test_average_reward_bias_of_a_transient_state_is_the_least_one():
     assert sol.objective == pytest.approx(1.0, abs=1e-8)
     assert sol.extras["reference_state"] == 1 and sol.extras["bias"] == "minimal"
     assert sol.V == pytest.approx([1.0, 0.0, -1.0], abs=1e-7)
-    assert sol.policy[0] == pytest.approx([0.5, 0.5])  # no mass: uniform, as DESIGN.md says
+    # No stationary mass at 0: the conic policy follows y there (Puterman Thm 9.3.8), and the
+    # polish (multichain policy iteration) takes the action of the larger bias.
+    assert sol.extras["conic_policy"][0].sum() == pytest.approx(1.0)
+    assert sol.policy[0].tolist() == [0.0, 1.0]
     assert sol.extras["policy_greedy"][0].tolist() == [0.0, 1.0]
     assert sol.certificate["bellman_residual"] < CERTIFICATE_TOL
     assert_certified(sol)
 
 
-def test_multichain_average_reward_returns_best_class_and_says_bias_not_unique():
-    """Two closed classes (self-loops paying 1 and 2): the LP's gain is the better class's, 2."""
+def test_multichain_average_reward_is_the_gain_from_nu0_and_says_bias_not_unique():
+    """Two closed classes (self-loops paying 1 and 2) that state 2 enters with probability 1/2
+    each: g* = (1, 2, 1.5), and from nu0 = state 2 the average reward is 1.5 (the unichain LP
+    returned the better class's 2)."""
     P = np.zeros((3, 1, 3))
     P[0, 0, 0] = P[1, 0, 1] = 1.0
     P[2, 0, :2] = 0.5
     mdp = TabularMDP(P=P, r=[[1.0], [2.0], [0.0]], gamma=1.0, nu0=[0.0, 0.0, 1.0])
     sol = solve_occupancy_lp(mdp)
-    assert sol.objective == pytest.approx(2.0, abs=1e-8)
-    assert sol.extras["p"][:, 0] == pytest.approx([0.0, 1.0, 0.0], abs=1e-8)
+    assert sol.objective == pytest.approx(1.5, abs=1e-12)
+    assert sol.extras["gain_vector"] == pytest.approx([1.0, 2.0, 1.5], abs=1e-12)
+    assert sol.extras["conic_gain_vector"] == pytest.approx([1.0, 2.0, 1.5], abs=1e-8)
     assert sol.extras["bias"].startswith("feasible (not unique")
     assert_certified(sol)
 
