@@ -950,6 +950,7 @@ def reps(
         )
     K = check_iterations(iterations)
     policy0 = check_policy0(mdp, pi0)
+    dp.require_stationary_optimum(mdp, "reps")  # gamma = 1: max over classes, not from nu0
     log_p = log_occupancy(mdp, policy0)
     log_p_start = log_p
     J_star, pi_star = optimal_reference(mdp)

@@ -298,13 +298,20 @@ def _policy_from_occupancy(mdp: TabularMDP, p: np.ndarray) -> tuple[np.ndarray, 
 
 def _multichain_policy(mdp: TabularMDP, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Puterman Thm 9.3.8 (module docstring): x/∑x on the states with x mass, y/∑y elsewhere,
-    uniform over the feasible actions where neither has mass above SUPPORT_TOL."""
+    uniform over the feasible actions where neither has mass above SUPPORT_TOL.
+
+    Entries of at most SUPPORT_TOL of their row are dropped (the row renormalized): they are
+    zeros at the solver's accuracy, and at γ = 1 a leak of any size can change the recurrent
+    classes of the policy, hence its gain (an interior point leaves about 1e-11 on actions that
+    leave an optimal class).
+    """
     policy, supported = _policy_from_occupancy(mdp, x)
     y = np.maximum(y, 0.0)
     mass = y.sum(axis=1)
     use_y = ~supported & (mass > SUPPORT_TOL)
     policy[use_y] = y[use_y] / mass[use_y, None]
-    return policy
+    policy = np.where(policy > SUPPORT_TOL, policy, 0.0)
+    return policy / policy.sum(axis=1, keepdims=True)
 
 
 def solve_occupancy_lp(
@@ -362,7 +369,8 @@ def solve_occupancy_lp(
         :math:`(1-\gamma)\langle\nu_0, V\rangle`; γ = 1 :math:`\langle\nu_0, g\rangle`),
         ``policy_greedy`` (greedy for the returned values, defined on every state; γ = 1
         lexicographic: :func:`exactrl.dp.average_reward_greedy`), ``conic_V``, ``conic_Q``,
-        ``conic_policy`` (:math:`p^*/\sum_a p^*`, γ = 1 Thm 9.3.8), ``conic_objective``
+        ``conic_policy`` (:math:`p^*/\sum_a p^*`; γ = 1 Thm 9.3.8, entries at most
+        :data:`SUPPORT_TOL` of their row dropped), ``conic_objective``
         (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
         ``polish_steps`` (policy evaluations); for γ = 1 also ``gain`` (the scalar
         :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)), ``conic_gain_vector``,
