@@ -341,42 +341,48 @@ def solve_occupancy_lp(
     Returns
     -------
     Solution
-        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``. ``V``, ``Q`` and ``policy`` are the
-        *polished* ones (module docstring, "Polish"): the policy after exact policy iteration from
-        the LP's policy, and its exact value, :math:`V = V^\pi`, ``Q = r + γ P V`` (γ = 1: ``V``
-        is the bias h of that policy re-gauged to :math:`h(s_\mathrm{ref}) = 0`, which solves the
-        multichain optimality equations, and ``Q = r - g(s) + P h``); ``-inf`` on infeasible
-        pairs. ``objective``: :math:`(1-\gamma)\langle\nu_0, V\rangle = \langle p^\pi, r\rangle`
-        (γ = 1: :math:`\langle\nu_0, g\rangle`, the optimal average reward from ν0).
-        ``certificate``, of the conic solution: ``duality_gap`` :math:`|\langle p^*, r\rangle -
-        (1-\gamma)\langle\nu_0, V\rangle|` (γ = 1: :math:`|\langle r, x\rangle - \langle c,
-        g\rangle|`), ``flow_residual`` (max violation of the flow equations; γ = 1: of both
-        groups), ``primal_infeasibility`` :math:`\max(0, -\min p^*)` (γ = 1: of x and y),
-        ``dual_infeasibility`` :math:`\max(0, \max(r + \gamma P V - V))` (γ = 1: also of
-        :math:`P g - g`), ``multiplier_gap`` (γ < 1: max :math:`|V - y|` over states with mass at
-        least :data:`MULTIPLIER_MASS_TOL`, y the flow multipliers; γ = 1: max :math:`|g -
-        \lambda|` over all states, λ the multipliers of :math:`E^\top x + B^\top y = c`), and
-        ``bellman_residual``, ``error_bound``: for γ < 1 those of :func:`exactrl.dp.certify`;
-        for γ = 1 :math:`\|\max_{a \in A_g} (r + P h) - g - h\|_\infty` and the bound
-        :math:`\max_s \max(\max\delta - g(s), g(s) - \min\delta)` on :math:`|g(s) - g^*(s)|`,
-        :math:`\delta = \max_a(r + P h) - h` (valid for every MDP, tight where :math:`g^*` is
-        constant); γ = 1 also ``gain_residual`` :math:`\|\max_a P_a g - g\|_\infty`. Of the
-        polished solution: ``polished_bellman_residual``, ``polished_error_bound`` (the same
-        formulas for the returned V, g) and, γ = 1, ``polished_gain_residual``; γ < 1
-        ``polish_shift`` :math:`\|V - V_\mathrm{conic}\|_\infty`. ``iterations``: the solver's
-        iterations summed over the problems solved. ``extras``: ``p`` (S, A) (γ = 1: x),
-        ``V_multipliers`` (S,), ``dual_objective`` (the dual's ν0-weighted value:
-        :math:`(1-\gamma)\langle\nu_0, V\rangle`; γ = 1 :math:`\langle\nu_0, g\rangle`),
-        ``policy_greedy`` (greedy for the returned values, defined on every state; γ = 1
-        lexicographic: :func:`exactrl.dp.average_reward_greedy`), ``conic_V``, ``conic_Q``,
-        ``conic_policy`` (:math:`p^*/\sum_a p^*`; γ = 1 Thm 9.3.8, entries at most
-        :data:`SUPPORT_TOL` of their row dropped), ``conic_objective``
-        (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
-        ``polish_steps`` (policy evaluations); for γ = 1 also ``gain`` (the scalar
-        :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)), ``conic_gain_vector``,
-        ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``, ``recurrent_class`` (the
-        returned policy's class of each state, -1 if transient) and ``bias`` (of ``conic_V``:
-        ``"minimal"`` or ``"feasible (not unique: ...)"``).
+        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``, ``iterations`` the solver's iterations
+        summed over the problems solved; ``-inf`` in Q on infeasible pairs.
+
+        - ``V``, ``Q``, ``policy``: the *polished* ones (module docstring, "Polish"): the policy
+          after exact policy iteration from the LP's policy and its exact value,
+          :math:`V = V^\pi`, ``Q = r + γ P V``. γ = 1: ``V`` is the bias of that policy
+          re-gauged to :math:`h(s_\mathrm{ref}) = 0` (it solves the multichain optimality
+          equations) and ``Q = r - g(s) + P h``.
+        - ``objective``: :math:`\langle p^*, r\rangle` of the conic primal, as before (the
+          polished :math:`(1-\gamma)\langle\nu_0, V\rangle` is ``extras["polished_objective"]``);
+          γ = 1: :math:`\langle\nu_0, g\rangle` of the polished gain, the optimal average reward
+          from ν0 (the multichain primal's own value is :math:`\langle c, g^*\rangle`).
+        - ``certificate`` of the conic solution: ``duality_gap`` :math:`|\langle p^*, r\rangle -
+          (1-\gamma)\langle\nu_0, V\rangle|` (γ = 1: :math:`|\langle r, x\rangle - \langle c,
+          g\rangle|`); ``flow_residual``, the largest violation of the flow equations (γ = 1: of
+          both groups); ``primal_infeasibility`` :math:`\max(0, -\min p^*)` (γ = 1: of x and y);
+          ``dual_infeasibility`` :math:`\max(0, \max(r + \gamma P V - V))` (γ = 1: also of
+          :math:`P g - g`); ``multiplier_gap``: γ < 1 max :math:`|V - y|` over the states with
+          mass at least :data:`MULTIPLIER_MASS_TOL`, y the flow multipliers; γ = 1 max
+          :math:`|g - \lambda|` over all states, λ the multipliers of :math:`E^\top x + B^\top y
+          = c`; ``bellman_residual``, ``error_bound``: γ < 1 those of
+          :func:`exactrl.dp.certify`; γ = 1 :math:`\|\max_{a \in A_g} (r + P h) - g - h\|_\infty`
+          and the bound :math:`\max_s \max(\max\delta - g(s), g(s) - \min\delta)` on
+          :math:`|g(s) - g^*(s)|`, :math:`\delta = \max_a(r + P h) - h` (valid for every MDP,
+          tight where :math:`g^*` is constant), and ``gain_residual``
+          :math:`\|\max_a P_a g - g\|_\infty`.
+        - ``certificate`` of the polished solution: ``polished_bellman_residual``,
+          ``polished_error_bound`` (the same formulas for the returned V and g), γ < 1
+          ``polish_shift`` :math:`\|V - V_\mathrm{conic}\|_\infty`, γ = 1
+          ``polished_gain_residual``.
+        - ``extras``: ``p`` (S, A) (γ = 1: x); ``V_multipliers`` (S,); ``dual_objective``, the
+          dual's ν0-weighted value :math:`(1-\gamma)\langle\nu_0, V\rangle` (γ = 1
+          :math:`\langle\nu_0, g\rangle`); ``policy_greedy``, greedy for the returned values on
+          every state (γ = 1 lexicographic: :func:`exactrl.dp.average_reward_greedy`);
+          ``conic_V``, ``conic_Q``, ``conic_policy`` (:math:`p^*/\sum_a p^*`; γ = 1 Thm 9.3.8,
+          entries at most :data:`SUPPORT_TOL` of their row dropped), ``conic_objective``
+          (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
+          ``polished_objective``, ``polish_steps`` (policy evaluations). γ = 1 also: ``gain``
+          (the scalar :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)),
+          ``conic_gain_vector``, ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``,
+          ``recurrent_class`` (the returned policy's class of each state, -1 if transient) and
+          ``bias`` (of ``conic_V``: ``"minimal"`` or ``"feasible (not unique: ...)"``).
 
     Raises
     ------
@@ -501,13 +507,14 @@ def _discounted(
         "conic_Q": Q_conic,
         "conic_policy": conic_policy,
         "conic_objective": primal_value,
+        "polished_objective": float((1.0 - gamma) * (mdp.nu0 @ V)),
         "polish_steps": steps,
     }
     return {
         "V": V,
         "Q": Q,
         "policy": policy,
-        "objective": float((1.0 - gamma) * (mdp.nu0 @ V)),
+        "objective": primal_value,
         "certificate": certificate,
         "iterations": iterations,
         "extras": extras,
@@ -639,6 +646,7 @@ def _average(
         "conic_Q": Q_conic,
         "conic_policy": conic_policy,
         "conic_objective": float(mdp.nu0 @ g_conic),
+        "polished_objective": objective,
         "polish_steps": polished.iterations,
         "gain": objective,
         "gain_vector": g,

@@ -115,7 +115,7 @@ def assert_routes_agree(mdp: TabularMDP, g_star: np.ndarray) -> None:
     assert lp.status == "optimal" and pi.status == "optimal"
     assert lp.objective == pytest.approx(value, abs=ROUTE_TOL * scale)
     assert pi.objective == pytest.approx(value, abs=ROUTE_TOL * scale)
-    assert lp.extras["gain"] == pytest.approx(lp.objective, abs=1e-15)
+    assert lp.extras["gain"] == lp.extras["polished_objective"] == lp.objective
     assert lp.extras["gain_vector"] == pytest.approx(g_star, abs=ROUTE_TOL * scale)
     assert pi.extras["gain_vector"] == pytest.approx(g_star, abs=ROUTE_TOL * scale)
     assert lp.extras["conic_gain_vector"] == pytest.approx(g_star, abs=CONIC_TOL * scale)

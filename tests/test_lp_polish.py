@@ -43,7 +43,9 @@ def test_polished_lp_matches_policy_iteration(env, gamma):
     assert lp.status == "optimal"
     assert np.max(np.abs(lp.V - pi.V)) <= POLISHED_ATOL
     assert np.max(np.abs(lp.Q - pi.Q)) <= POLISHED_ATOL
-    assert lp.objective == pytest.approx((1.0 - gamma) * (mdp.nu0 @ pi.V), abs=POLISHED_ATOL)
+    assert lp.extras["polished_objective"] == pytest.approx(
+        (1.0 - gamma) * (mdp.nu0 @ pi.V), abs=POLISHED_ATOL
+    )
     assert dp.policy_value(mdp, lp.policy) == pytest.approx(mdp.nu0 @ pi.V, abs=POLISHED_ATOL)
     assert np.array_equal(lp.extras["policy_greedy"], dp.greedy_policy(lp.Q))
     # The polished certificate is that of the returned V.
@@ -61,8 +63,11 @@ def test_polished_lp_matches_policy_iteration(env, gamma):
     scale = max(1.0, float(np.abs(pi.V).max()))
     for key in ("duality_gap", "flow_residual", "primal_infeasibility", "dual_infeasibility"):
         assert lp.certificate[key] < CONIC_RTOL * scale, key
-    assert lp.extras["conic_objective"] == pytest.approx(
-        lp.objective, abs=CONIC_RTOL * (1.0 - gamma) * scale
+    # objective keeps its meaning, the conic primal's <p*, r>.
+    assert lp.objective == lp.extras["conic_objective"]
+    assert lp.objective == pytest.approx(np.sum(lp.extras["p"] * mdp.r), abs=1e-12 * scale)
+    assert lp.objective == pytest.approx(
+        lp.extras["polished_objective"], abs=CONIC_RTOL * (1.0 - gamma) * scale
     )
     assert lp.extras["polish_steps"] >= 1
 
@@ -142,7 +147,7 @@ def test_lp_never_chooses_an_infeasible_action_even_if_it_pays_most():
     assert brute_force_values(mdp) == pytest.approx([10.0, 10.5], abs=1e-12)
     assert lp.V == pytest.approx([10.0, 10.5], abs=1e-12)
     assert lp.extras["conic_V"] == pytest.approx([10.0, 10.5], abs=1e-7)
-    assert lp.objective == pytest.approx(0.1 * 10.0, abs=1e-12)
+    assert lp.extras["polished_objective"] == pytest.approx(0.1 * 10.0, abs=1e-12)
     assert lp.policy.tolist() == [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
     # State 1 has no mass: the conic policy is uniform over its feasible actions.
     assert lp.extras["conic_policy"][1].tolist() == [0.5, 0.5, 0.0]
