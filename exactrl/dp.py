@@ -97,12 +97,16 @@ policies: the closed strongly connected classes of :math:`P_\pi` are its recurre
 receives the probability mass that :math:`\nu_0` puts on it directly or sends into it through the
 transient states (one solve with :math:`(I - P_{TT})^\top`) and spreads it by its own stationary
 distribution. The average reward of :math:`\pi` from :math:`\nu_0` is :math:`\langle d_\infty,
-r_\pi\rangle`.
+r_\pi\rangle`. The same classes give the gain and the bias of a policy
+(:func:`gain_and_bias`), and :func:`multichain_policy_iteration` (Puterman 1994, §9.2) finds the
+optimal gain vector :math:`g^*` of any MDP, multichain included; the optimal average reward from
+:math:`\nu_0` is :math:`\langle\nu_0, g^*\rangle`.
 
 References
 ----------
 M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.3 (value iteration), §6.4 (policy
-iteration), §6.5 (modified policy iteration), §6.6 (bounds), §8.2 (the Cesàro limit).
+iteration), §6.5 (modified policy iteration), §6.6 (bounds), §8.2 (the Cesàro limit), §9.2
+(multichain policy iteration).
 J. MacQueen, "A modified dynamic programming method for Markovian decision problems", J. Math.
 Anal. Appl. 14 (1966). E. L. Porteus, "Some bounds for discounted sequential decision processes",
 Management Science 18 (1971).
@@ -1286,14 +1290,36 @@ def multichain_policy_iteration(
     )
 
 
-def _communicating(mdp: TabularMDP) -> bool:
-    """Whether every state reaches every other under some policy (one strong component of the
-    graph of all feasible transitions): then :math:`g^*` is constant (Puterman 1994, §8.3)."""
+def _feasible_components(mdp: TabularMDP) -> np.ndarray:
+    """The strong components of the graph of all feasible transitions (s -> s' when some
+    feasible action moves s to s' with positive probability), as labels."""
     S, A = mdp.num_states, mdp.num_actions
     pairs = np.flatnonzero(mdp.actions.ravel())
     graph = sp.csr_matrix((np.ones(pairs.size), (pairs // A, pairs)), shape=(S, S * A)) @ mdp.P
-    count, _ = csgraph.connected_components(graph, directed=True, connection="strong")
-    return count == 1
+    return csgraph.connected_components(graph, directed=True, connection="strong")[1]
+
+
+def _communicating(mdp: TabularMDP) -> bool:
+    """Whether every state reaches every other under some policy (one strong component of the
+    graph of all feasible transitions): then :math:`g^*` is constant (Puterman 1994, §8.3)."""
+    return int(_feasible_components(mdp).max()) == 0
+
+
+def _cyclic_reward_range(mdp: TabularMDP) -> tuple[float, float]:
+    r"""Bounds :math:`[L, U]` on every gain: the least and largest reward of the feasible pairs
+    that can lie in a recurrent class.
+
+    A pair (s, a) of a recurrent class of any policy has all its successors in that class, hence
+    in the strong component of s in the graph of all feasible transitions; a gain is an average
+    of the rewards of such pairs, so :math:`L \le g^*(s) \le U` for every s.
+    """
+    labels = _feasible_components(mdp)
+    coo = mdp.P.tocoo()
+    leaves = (coo.data > 0.0) & (labels[coo.col] != labels[coo.row // mdp.num_actions])
+    cyclic = mdp.actions.ravel().copy()
+    cyclic[coo.row[leaves]] = False
+    rewards = mdp.r.ravel()[cyclic]
+    return float(rewards.min()), float(rewards.max())
 
 
 def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
@@ -1304,8 +1330,10 @@ def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
     and Q-REPS do at γ = 1) finds the best gain of any recurrent class, :math:`\max_s g^*(s)`.
     The optimal average reward from :math:`\nu_0` is :math:`\langle\nu_0, g^*\rangle`, smaller on
     a multichain MDP whose best class :math:`\nu_0` cannot reach for sure. This raises there,
-    with :math:`g^*` from :func:`multichain_policy_iteration` (skipped for communicating MDPs,
-    whose :math:`g^*` is constant, and for γ < 1).
+    with :math:`g^*` from :func:`multichain_policy_iteration`. Skipped for γ < 1, for
+    communicating MDPs (:math:`g^*` is constant) and where the rewards of all pairs that can lie
+    in a recurrent class agree within the tolerance (every gain is an average of those: mazes
+    and toy-text games, whose only rewards lead into a terminal state).
 
     Raises
     ------
@@ -1326,9 +1354,12 @@ def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
     """
     if mdp.gamma < 1.0 or _communicating(mdp):
         return
+    tol = STATIONARY_OPTIMUM_RTOL * (1.0 + float(np.max(np.abs(mdp.finite_r), initial=0.0)))
+    low, high = _cyclic_reward_range(mdp)
+    if high - low <= tol:
+        return
     g = multichain_policy_iteration(mdp).extras["gain_vector"]
     value, best = float(mdp.nu0 @ g), float(g.max())
-    tol = STATIONARY_OPTIMUM_RTOL * (1.0 + float(np.max(np.abs(mdp.finite_r), initial=0.0)))
     if value < best - tol:
         s = int(np.argmax(g))
         raise InvalidInputError(

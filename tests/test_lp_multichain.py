@@ -257,6 +257,23 @@ def test_stationary_distribution_methods_accept_multichain_input_they_get_right(
     assert solve(mdp).extras["history"][-1] == pytest.approx(2.0, abs=1e-9)
 
 
+@settings(max_examples=EXAMPLES)
+@given(multichain_mdps())
+def test_property_gains_lie_in_the_cyclic_reward_range(mdp):
+    """Property: the bounds that let require_stationary_optimum skip the policy iteration hold:
+    L <= g*(s) <= U (brute force)."""
+    low, high = dp._cyclic_reward_range(mdp)
+    g_star = brute_force_gain(mdp)
+    assert np.all(low - 1e-12 <= g_star) and np.all(g_star <= high + 1e-12)
+
+
+def test_mazes_skip_the_policy_iteration():
+    """A maze's only reward leads into the terminal state: every gain is 0, no check is run."""
+    mdp = envs.make("gridmaze:size=100", gamma=1.0)
+    assert dp._cyclic_reward_range(mdp) == (0.0, 0.0)
+    dp.require_stationary_optimum(mdp, "reps")
+
+
 def test_require_stationary_optimum_ignores_discounted_and_communicating_mdps():
     dp.require_stationary_optimum(two_absorbing().replace(gamma=0.9), "reps")
     dp.require_stationary_optimum(nchain(1.0), "reps")
