@@ -96,17 +96,18 @@ h on such a class can drop without limit), the first stage's h, a feasible but n
 is kept and ``extras["bias"]`` says so.
 
 **Polish.** An interior-point solution is accurate to the solver's tolerance, relative to the
-scale of the problem: V to about 1e-6 at γ = 0.999 on NChain. The returned V, Q and policy are
+scale of the problem: V to about 2e-8 at γ = 0.999 on NChain. The returned V, Q and policy are
 therefore those of the LP's policy after exact policy iteration from it: one exact evaluation
 (:func:`exactrl.dp.policy_evaluation`; γ = 1: :func:`exactrl.dp.gain_and_bias`), and improvement
 steps where the policy is not greedy for its own value (it puts mass on an action whose Q is below
 the best by more than the evaluation can err: :func:`exactrl.dp.policy_iteration`'s threshold; γ
-= 1: :func:`exactrl.dp.multichain_policy_iteration`'s lexicographic steps). Usually the LP's policy
-is optimal already and the polish is a single evaluation; rows of an interior-point policy that
-split the mass between tied optimal actions are kept as they are, while a row with any mass on a
-worse action (an interior point leaves about 1e-10 there) becomes the greedy action. Both
-certificates are reported: the conic one of the solver's (V, p) under the original keys, the
-polished one under ``polished_*`` keys.
+= 1: :func:`exactrl.dp.multichain_policy_iteration`'s lexicographic steps). Rows of an
+interior-point policy that split the mass between tied optimal actions are kept as they are; a row
+with any mass on a worse action (an interior point leaves about 1e-10 there) and the uniform row of
+a state without mass become the greedy action, so the polish takes two to four evaluations on the
+built-in environments (and 0.05 s at 100 states); V then agrees with policy iteration to about
+1e-14 up to γ = 0.999. Both certificates are reported: the conic one of the solver's (V, p) under
+the original keys, the polished one under ``polished_*`` keys.
 
 **Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
 their inequalities enter the dual; Q is ``-inf`` on infeasible pairs, and a state with no mass
