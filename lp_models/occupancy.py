@@ -105,9 +105,9 @@ the best by more than the evaluation can err: :func:`exactrl.dp.policy_iteration
 interior-point policy that split the mass between tied optimal actions are kept as they are; a row
 with any mass on a worse action (an interior point leaves about 1e-10 there) and the uniform row of
 a state without mass become the greedy action, so the polish takes two to four evaluations on the
-built-in environments (and 0.05 s at 100 states); V then agrees with policy iteration to about
-1e-14 up to γ = 0.999. Both certificates are reported: the conic one of the solver's (V, p) under
-the original keys, the polished one under ``polished_*`` keys.
+built-in environments (the whole LP: 0.04 s at 104 states); V then agrees with policy iteration to
+about 1e-14 up to γ = 0.999. Both certificates are reported: the conic one of the solver's
+(V, p) under the original keys, the polished one under ``polished_*`` keys.
 
 **Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
 their inequalities enter the dual; Q is ``-inf`` on infeasible pairs, and a state with no mass
