@@ -798,7 +798,7 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     rng = numpy.random.default_rng(args.seed)
     module = importlib.import_module(f"exactrl.{spec.name}")
     eta = module.DEFAULT_ETA if args.eta is None else args.eta
-    uniform = np.full((mdp.num_states, mdp.num_actions), 1.0 / mdp.num_actions)
+    uniform = mdp.uniform_policy()
     p0 = dp.occupancy_measure(mdp, uniform)
     start = time.perf_counter()
     with _Progress(f"sample {spec.name} on {args.env}", stderr):

@@ -975,12 +975,8 @@ def occupancy_measure(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
 def _cesaro_limit(P_pi: sp.csr_matrix, nu0: np.ndarray) -> np.ndarray:
     r""":math:`d_\infty = \lim_T \frac1T\sum_{t<T} \nu_0 P_\pi^t` for any (multichain) chain."""
     S = P_pi.shape[0]
-    _, labels = csgraph.connected_components(P_pi, directed=True, connection="strong")
-    coo = P_pi.tocoo()
-    leaves = labels[coo.row] != labels[coo.col]
-    is_open = np.zeros(labels.max() + 1, dtype=bool)
-    is_open[labels[coo.row[leaves]]] = True
-    recurrent = ~is_open[labels]
+    classes = _recurrent_classes(P_pi)
+    recurrent = classes >= 0
     transient = np.flatnonzero(~recurrent)
     # Mass arriving in each recurrent state: directly from nu0, or from the transient states,
     # whose expected visit counts y solve (I - P_TT)^T y = nu0_T.
@@ -990,13 +986,14 @@ def _cesaro_limit(P_pi: sp.csr_matrix, nu0: np.ndarray) -> np.ndarray:
         M = (sp.identity(transient.size, format="csr") - P_T[:, transient].T).tocsr()
         y, _ = _solve(M, nu0[transient], None, 1e-14, "the transient part of the Cesàro limit")
         arrival = arrival + np.where(recurrent, P_T.T @ y, 0.0)
-    class_mass = np.bincount(labels, weights=arrival, minlength=labels.max() + 1)
+    count = int(classes.max()) + 1
+    class_mass = np.bincount(classes[recurrent], weights=arrival[recurrent], minlength=count)
+    sizes = np.bincount(classes[recurrent], minlength=count)
     d = np.zeros(S)
-    sizes = np.bincount(labels[recurrent], minlength=labels.max() + 1)
-    single = recurrent & (sizes[labels] == 1)
-    d[single] = class_mass[labels[single]]
+    single = np.flatnonzero(recurrent)[sizes[classes[recurrent]] == 1]
+    d[single] = class_mass[classes[single]]
     for c in np.flatnonzero((sizes > 1) & (class_mass > 0.0)):
-        members = np.flatnonzero(labels == c)
+        members = np.flatnonzero(classes == c)
         d[members] = class_mass[c] * _stationary(P_pi[members][:, members])
     return d
 
@@ -1258,13 +1255,6 @@ def _recurrent_classes(P_pi: sp.csr_matrix) -> np.ndarray:
     return number[labels]
 
 
-def _average_reward_kernel(mdp: TabularMDP, policy: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
-    r""":math:`P_\pi` and :math:`r_\pi` of a checked policy, r weighted through ``finite_r``."""
-    with np.errstate(invalid="ignore"):  # 0 * -inf of infeasible pairs; r_pi is recomputed
-        P_pi, _ = _policy_kernel(mdp, policy)
-    return P_pi, np.einsum("sa,sa->s", policy, mdp.finite_r)
-
-
 def _gain_bias(P_pi: sp.csr_matrix, r_pi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r"""Gain :math:`g = P^* r`, bias :math:`h = H r` (:math:`P^* h = 0`) and the class labels.
 
@@ -1361,7 +1351,7 @@ def gain_and_bias(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.n
 
     policy = _check_policy(mdp, policy)
     check_policy_support(mdp, policy)
-    g, h, _ = _gain_bias(*_average_reward_kernel(mdp, policy))
+    g, h, _ = _gain_bias(*_policy_kernel(mdp, policy))
     return g, h
 
 
@@ -1498,7 +1488,7 @@ def multichain_policy_iteration(
     states = np.arange(S)
     r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     for iteration in range(1, max_iter + 1):
-        P_pi, r_pi = _average_reward_kernel(mdp, policy)
+        P_pi, r_pi = _policy_kernel(mdp, policy)
         g, h, labels = _gain_bias(P_pi, r_pi)
         rho_g = float(np.max(np.abs(P_pi @ g - g)))
         rho_h = float(np.max(np.abs(r_pi + P_pi @ h - g - h)))

@@ -78,7 +78,8 @@ def require_discounted(gamma: float, algorithm: str) -> None:
         accepted = ", ".join(AVERAGE_REWARD_ALGORITHMS)
         raise UnsupportedDiscountError(
             f"{algorithm} needs gamma < 1, got gamma = {gamma:g}; it has no average-reward form. "
-            f"Use one that does ({accepted}) or pass a discount below 1 (e.g. --gamma 0.99)"
+            f"Use one that does ({accepted}), backward induction over a finite horizon (bi "
+            "--horizon T), or pass a discount below 1 (e.g. --gamma 0.99)"
         )
 
 
