@@ -258,7 +258,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         ),
         AlgorithmSpec(
             "lp",
-            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs)",
+            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs), V polished by exact "
+            "policy iteration; Puterman's multichain LP at gamma = 1",
             "lp_models:solve_occupancy_lp",
             (
                 Option("solver", str, "CLARABEL", "any installed CVXPY solver"),
@@ -270,7 +271,8 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 ),
             ),
             objective="the LP value <p*, r> = (1 - gamma) <nu0, V*>, the expected reward per "
-            "step " + _AVERAGE,
+            "step (at gamma = 1: <nu0, g*>, the optimal average reward from nu0, g* the gain "
+            "vector; V is a bias)",
         ),
     )
 }
