@@ -39,7 +39,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from exactrl import dp
-from exactrl.errors import InvalidInputError, InvalidMDPError, SolverError
+from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, check_policy_support
 
 __all__ = [
@@ -739,14 +739,14 @@ def default_log_pi0(mdp: TabularMDP) -> np.ndarray:
 
 
 def check_reference_support(mdp: TabularMDP, log_x: np.ndarray, name: str) -> None:
-    """Raise :class:`~exactrl.errors.InvalidMDPError` when the log-distribution (or log-policy)
+    """Raise :class:`~exactrl.errors.InvalidInputError` when the log-distribution (or log-policy)
     ``log_x`` (S, A) is finite on an infeasible pair: a reference must leave those out."""
     if not mdp.has_infeasible:
         return
     bad = np.argwhere(np.isfinite(log_x) & ~mdp.actions)
     if bad.size:
         s, a = (int(i) for i in bad[0])
-        raise InvalidMDPError(
+        raise InvalidInputError(
             f"{name} must be -inf (no mass) on infeasible actions: violated for (s, a) = "
             f"({s}, {a}), {name}[s, a] = {log_x[s, a]:g} ({bad.shape[0]} such pairs); action {a} "
             f"is not available in state {s}"

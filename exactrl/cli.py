@@ -87,9 +87,18 @@ def _option_help(takers: list[tuple[str, Option]]) -> str:
     by_default: dict[str, list[str]] = {}
     for algorithm, option in takers:
         value = get_algorithm(algorithm).default(option)
+        if value is None and _REQUIRED in option.help:
+            continue  # no default to show: the help says it must be given
         by_default.setdefault(str(value), []).append(algorithm)
+    if not by_default:
+        names = ", ".join(algorithm for algorithm, _ in takers)
+        return takers[0][1].help.replace(_REQUIRED, f"(required for {names})")
     defaults = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
     return f"{takers[0][1].help} (default {defaults})"
+
+
+#: How an option's help says that it has no default (``bi --horizon``).
+_REQUIRED = "(required)"
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -260,7 +269,7 @@ def _make_env(args: argparse.Namespace, stderr: TextIO) -> TabularMDP:
     ``.npz`` file lacks (gamma, nu0): the default used instead."""
     mdp = envs.make(args.env, gamma=args.gamma)
     path = args.env.strip()
-    if path.lower().endswith(".npz"):
+    if _is_npz(path):
         from exactrl.envs.npz import missing_defaults
 
         for key, default in missing_defaults(path).items():
@@ -999,7 +1008,8 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
         lines.append(f"  {'':<{width}} objective: {entry['objective']}")
         for option, meta in entry["options"].items():
             flag = "--" + option.replace("_", "-")
-            lines.append(f"  {'':<{width}} {flag} (default {meta['default']}): {meta['help']}")
+            default = "" if _REQUIRED in meta["help"] else f" (default {meta['default']})"
+            lines.append(f"  {'':<{width}} {flag}{default}: {meta['help']}")
     lines += ["", "Environments (ENV = name[:key=value,...], gym:ID or PATH.npz):"]
     for name, entry in listing["environments"].items():
         lines.append(f"  {name:<10} {entry['summary']}")

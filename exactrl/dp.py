@@ -110,8 +110,9 @@ feasible actions. On MDPs without infeasible pairs nothing changes.
 
 The average-reward case (γ = 1)
 -------------------------------
-Of the infinite-horizon functions, only :func:`policy_value` and :func:`occupancy_measure`
-accept γ = 1. They use the Cesàro limit
+Of the discounted solvers' functions, only :func:`policy_value` and :func:`occupancy_measure`
+accept γ = 1 (besides the average-reward routes below and the finite-horizon ones above). They
+use the Cesàro limit
 :math:`d_\infty = \lim_T \frac1T \sum_{t<T} \nu_0 P_\pi^t`, computed exactly for multichain
 policies: the closed strongly connected classes of :math:`P_\pi` are its recurrent classes; each
 receives the probability mass that :math:`\nu_0` puts on it directly or sends into it through the
@@ -998,18 +999,44 @@ def _cesaro_limit(P_pi: sp.csr_matrix, nu0: np.ndarray) -> np.ndarray:
     return d
 
 
+#: Recurrent classes up to this size get their stationary distribution by the GTH state
+#: reduction (dense, O(k^3), no subtractions: accurate on nearly decoupled chains, whose
+#: transition probabilities between parts can be 1e-300); larger ones by a sparse solve.
+GTH_MAX_STATES = 300
+
+
 def _stationary(P_C: sp.csr_matrix) -> np.ndarray:
     r"""The stationary distribution of an irreducible chain: :math:`\mu(I - P) = 0,\ \sum\mu = 1`.
 
-    The last balance equation is replaced by the normalization (the system stays nonsingular).
+    Small chains: the Grassmann–Taksar–Heyman state reduction (Grassmann, Taksar and Heyman,
+    Oper. Res. 33, 1985), which eliminates states ``k = n-1, ..., 1`` with the censored chain
+    :math:`P_{ij} \leftarrow P_{ij} + P_{ik} P_{kj} / \sum_{l<k} P_{kl}` and only adds
+    nonnegative numbers, so every entry of μ has a small relative error however small it is.
+    Large chains: the last balance equation replaced by the normalization, one sparse solve.
     """
     k = P_C.shape[0]
+    if k <= GTH_MAX_STATES:
+        return _gth(P_C.toarray())
     M = (sp.identity(k, format="csr") - P_C.T).tolil()
     M[k - 1, :] = np.ones(k)
     b = np.zeros(k)
     b[k - 1] = 1.0
     mu, _ = _solve(M.tocsr(), b, np.full(k, 1.0 / k), 1e-14, "the stationary distribution")
     return np.maximum(mu, 0.0)
+
+
+def _gth(P: np.ndarray) -> np.ndarray:
+    """GTH state reduction of a dense irreducible stochastic matrix (see :func:`_stationary`)."""
+    A = np.array(P, dtype=np.float64)
+    n = A.shape[0]
+    for k in range(n - 1, 0, -1):
+        A[:k, k] /= A[k, :k].sum()  # > 0: the chain is irreducible
+        A[:k, :k] += np.outer(A[:k, k], A[k, :k])
+    mu = np.zeros(n)
+    mu[0] = 1.0
+    for k in range(1, n):
+        mu[k] = mu[:k] @ A[:k, k]
+    return mu / mu.sum()
 
 
 # --------------------------------------------------------------------------------------------
@@ -1231,9 +1258,8 @@ def backward_induction(
 #: 1e-10 of the scale are roundoff, and treating them as improvements could cycle.
 AVERAGE_REWARD_TIE_RTOL = 1e-10
 
-#: :func:`require_stationary_optimum` calls two gains equal within this much of
-#: ``1 + max |r|`` (far above the roundoff of multichain policy iteration, far below any gap
-#: between the gains of two recurrent classes that matters).
+#: :func:`require_stationary_optimum` calls the rewards that can lie in a recurrent class one
+#: number (so every gain is that number) when they agree within this much of ``1 + max |r|``.
 STATIONARY_OPTIMUM_RTOL = 1e-9
 
 
@@ -1347,10 +1373,7 @@ def gain_and_bias(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.n
     >>> g.tolist(), h.tolist()
     ([1.0, 3.0, 2.0], [0.0, 0.0, -2.0])
     """
-    from exactrl.mdp import check_policy_support
-
     policy = _check_policy(mdp, policy)
-    check_policy_support(mdp, policy)
     g, h, _ = _gain_bias(*_policy_kernel(mdp, policy))
     return g, h
 
@@ -1475,8 +1498,6 @@ def multichain_policy_iteration(
     >>> solution.objective, solution.extras["gain_vector"].tolist()
     (1.5, [1.0, 2.0])
     """
-    from exactrl.mdp import check_policy_support
-
     start = time.perf_counter()
     max_iter = _check_count("max_iter", max_iter)
     S = mdp.num_states
@@ -1484,7 +1505,6 @@ def multichain_policy_iteration(
         policy = greedy_policy(mdp.r)
     else:
         policy = _check_policy(mdp, policy0, "policy0")
-        check_policy_support(mdp, policy, "policy0")
     states = np.arange(S)
     r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     for iteration in range(1, max_iter + 1):
@@ -1529,19 +1549,48 @@ def multichain_policy_iteration(
     )
 
 
+def _support_graph(mdp: TabularMDP, support: np.ndarray) -> sp.csr_matrix:
+    """The graph s -> s' of the pairs in ``support`` ((S, A) bool): an edge when some supported
+    action moves s to s' with positive probability."""
+    S, A = mdp.num_states, mdp.num_actions
+    pairs = np.flatnonzero(support.ravel())
+    select = sp.csr_matrix((np.ones(pairs.size), (pairs // A, pairs)), shape=(S, S * A))
+    graph = (select @ mdp.P).tocsr()
+    graph.eliminate_zeros()
+    return graph
+
+
 def _feasible_components(mdp: TabularMDP) -> np.ndarray:
     """The strong components of the graph of all feasible transitions (s -> s' when some
     feasible action moves s to s' with positive probability), as labels."""
-    S, A = mdp.num_states, mdp.num_actions
-    pairs = np.flatnonzero(mdp.actions.ravel())
-    graph = sp.csr_matrix((np.ones(pairs.size), (pairs // A, pairs)), shape=(S, S * A)) @ mdp.P
+    graph = _support_graph(mdp, mdp.actions)
     return csgraph.connected_components(graph, directed=True, connection="strong")[1]
 
 
-def _communicating(mdp: TabularMDP) -> bool:
-    """Whether every state reaches every other under some policy (one strong component of the
-    graph of all feasible transitions): then :math:`g^*` is constant (Puterman 1994, §8.3)."""
-    return int(_feasible_components(mdp).max()) == 0
+def _communication_failure(mdp: TabularMDP, support: np.ndarray) -> str | None:
+    r"""Why the MDP restricted to the actions in ``support`` is not communicating on the states
+    reachable from :math:`\nu_0` (some reachable state does not reach another), or None.
+
+    Reached with a closed strong component of the graph of the supported transitions and any
+    other component: a state of the closed one never reaches the other one.
+    """
+    graph = _support_graph(mdp, support)
+    starts = np.flatnonzero(mdp.nu0 > 0.0)
+    reach = np.isfinite(csgraph.dijkstra(graph, indices=starts, min_only=True, unweighted=True))
+    _, labels = csgraph.connected_components(graph, directed=True, connection="strong")
+    parts = np.unique(labels[reach])
+    if parts.size == 1:
+        return None
+    coo = graph.tocoo()
+    is_open = np.zeros(labels.max() + 1, dtype=bool)
+    is_open[labels[coo.row[labels[coo.row] != labels[coo.col]]]] = True
+    closed = parts[~is_open[parts]][0]
+    i = int(np.flatnonzero(labels == closed)[0])
+    j = int(np.flatnonzero(reach & (labels != closed))[0])
+    return (
+        f"the {int(reach.sum())} states reachable from nu0 do not all reach each other (state "
+        f"{i} never reaches state {j})"
+    )
 
 
 def _cyclic_reward_range(mdp: TabularMDP) -> tuple[float, float]:
@@ -1561,24 +1610,39 @@ def _cyclic_reward_range(mdp: TabularMDP) -> tuple[float, float]:
     return float(rewards.min()), float(rewards.max())
 
 
-def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
-    r"""Refuse γ = 1 input where the best stationary distribution is not the optimum from ν0.
+def require_stationary_optimum(
+    mdp: TabularMDP, algorithm: str, policy: np.ndarray | None = None
+) -> None:
+    r"""Refuse γ = 1 input on which a stationary-distribution method may return a wrong answer.
 
-    An average-reward method that optimizes over stationary state-action distributions
-    (:math:`\max \langle p, r\rangle` s.t. :math:`(E - P)^\top p = 0`, :math:`\sum p = 1`, as REPS
-    and Q-REPS do at γ = 1) finds the best gain of any recurrent class, :math:`\max_s g^*(s)`.
-    The optimal average reward from :math:`\nu_0` is :math:`\langle\nu_0, g^*\rangle`, smaller on
-    a multichain MDP whose best class :math:`\nu_0` cannot reach for sure. This raises there,
-    with :math:`g^*` from :func:`multichain_policy_iteration`. Skipped for γ < 1, for
-    communicating MDPs (:math:`g^*` is constant) and where the rewards of all pairs that can lie
-    in a recurrent class agree within the tolerance (every gain is an average of those: mazes
-    and toy-text games, whose only rewards lead into a terminal state).
+    REPS and Q-REPS at γ = 1 optimize over stationary state-action distributions
+    (:math:`\max \langle p, r\rangle` s.t. :math:`(E - P)^\top p = 0`, :math:`\sum p = 1`),
+    started from the Cesàro limit :math:`p_0` of a policy :math:`\pi_0` from :math:`\nu_0`,
+    and keep the support of :math:`p_0`; their policy is :math:`p/\sum_a p` where p has mass and
+    uniform elsewhere. That is the optimum from :math:`\nu_0` when the MDP restricted to the
+    support of :math:`\pi_0` is *communicating* on the states reachable from :math:`\nu_0`:
+    then :math:`p_0` charges every reachable pair, the optimal gain is one number there and
+    the steps define the policy on every reachable state. Without it they can return the gain
+    of the wrong recurrent class (two absorbing states), a class :math:`p_0` never charges
+    (one the uniform policy leaks out of), or an undefined policy on the states that are
+    transient under every policy. This raises unless the MDP communicates there, or unless
+    every gain is provably the same number (the rewards of all pairs that can lie in a
+    recurrent class agree within the tolerance, so every policy is gain-optimal: mazes and
+    toy-text games, whose only rewards lead into a terminal state). Skipped for γ < 1.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    algorithm : str
+        The name the message uses.
+    policy : ndarray, shape (S, A), optional
+        The start policy :math:`\pi_0`, whose support the method keeps; all feasible actions by
+        default.
 
     Raises
     ------
     InvalidInputError
-        If :math:`\langle\nu_0, g^*\rangle < \max_s g^*(s) -`
-        :data:`STATIONARY_OPTIMUM_RTOL` :math:`(1 + \max|r|)`; the message points to the
+        Naming two reachable states that do not communicate; the message points to the
         multichain LP.
 
     Examples
@@ -1590,23 +1654,24 @@ def require_stationary_optimum(mdp: TabularMDP, algorithm: str) -> None:
     Traceback (most recent call last):
     ...
     exactrl.errors.InvalidInputError: reps at gamma = 1 ... `exactrl solve lp ENV --gamma 1` ...
+    >>> require_stationary_optimum(mdp.replace(nu0=[0.0, 1.0]), "reps")  # one class reached
     """
-    if mdp.gamma < 1.0 or _communicating(mdp):
+    if mdp.gamma < 1.0:
         return
     tol = STATIONARY_OPTIMUM_RTOL * (1.0 + float(np.max(np.abs(mdp.finite_r), initial=0.0)))
     low, high = _cyclic_reward_range(mdp)
     if high - low <= tol:
         return
-    g = multichain_policy_iteration(mdp).extras["gain_vector"]
-    value, best = float(mdp.nu0 @ g), float(g.max())
-    if value < best - tol:
-        s = int(np.argmax(g))
+    support = mdp.actions if policy is None else mdp.actions & (np.asarray(policy) > 0.0)
+    failure = _communication_failure(mdp, support)
+    if failure is not None:
         raise InvalidInputError(
-            f"{algorithm} at gamma = 1 optimizes over stationary distributions, so it would "
-            f"return the best recurrent class's gain max_s g*(s) = {best:.10g} (state {s}), but "
-            f"this MDP is multichain and from nu0 the optimal average reward is <nu0, g*> = "
-            f"{value:.10g}; solve it with the multichain LP, `exactrl solve lp ENV --gamma 1` "
-            "(lp_models.solve_occupancy_lp), or exactrl.dp.multichain_policy_iteration"
+            f"{algorithm} at gamma = 1 optimizes over the stationary distributions its start "
+            "policy's Cesàro limit charges, which gives the optimal average reward from nu0 "
+            f"only where the MDP communicates; here {failure}, so gains can differ between "
+            "states or the steps leave the policy undefined on some; solve it with the "
+            "multichain LP, `exactrl solve lp ENV --gamma 1` (lp_models.solve_occupancy_lp), "
+            "or exactrl.dp.multichain_policy_iteration"
         )
 
 

@@ -19,9 +19,9 @@ only solvers with an average-reward form accept it (:data:`AVERAGE_REWARD_ALGORI
 **Infeasible actions.** Not every action need be available in every state. A pair (s, a) is
 infeasible when the reward given for it is ``-inf`` (QuantEcon's convention) or when the boolean
 mask ``actions[s, a]`` is False; :attr:`TabularMDP.actions` holds the combined mask. An infeasible
-pair stores ``r = -inf`` (so ``Q = r + γ P V`` is ``-inf`` there and no maximum picks it), keeps
-its row of P if that row is a distribution and otherwise becomes a self-loop (an all-zero row is
-accepted for it), and no policy may put mass on it (:func:`check_policy_support`).
+pair stores ``r = -inf`` (so ``Q = r + γ P V`` is ``-inf`` there and no maximum picks it); its
+row of P may be all zero (it becomes a self-loop), else it must be a distribution, as for any
+pair; no policy may put mass on it (:func:`check_policy_support`).
 Sums weighted by a policy or an occupancy use :attr:`TabularMDP.finite_r` (0 on those pairs), and
 :meth:`TabularMDP.uniform_policy` is uniform over the feasible actions. A state without a feasible
 action is an error naming the state.
@@ -36,7 +36,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse as sp
 
-from exactrl.errors import InvalidMDPError, UnsupportedDiscountError
+from exactrl.errors import InvalidInputError, InvalidMDPError, UnsupportedDiscountError
 
 __all__ = [
     "AVERAGE_REWARD_ALGORITHMS",
@@ -100,8 +100,8 @@ def value_scale(max_abs_reward: float, gamma: float) -> float:
 def _check_value_scale(mdp: TabularMDP) -> None:
     """Reject rewards whose value scale exceeds :data:`VALUE_BOUND` (the rule of ``TabularMDP``).
 
-    Called at the end of ``__post_init__``; R (the rewards that sampling draws) counts as well,
-    infeasible pairs (r = -inf) do not.
+    Called at the end of ``__post_init__``; R (the rewards that sampling draws) counts as well
+    (all its entries), the -inf of r on infeasible pairs does not.
     """
     rewards = mdp.finite_r if mdp.R is None else np.concatenate([mdp.finite_r.ravel(), mdp.R.data])
     if rewards.size == 0:
@@ -299,7 +299,7 @@ class TabularMDP:
                 raise InvalidMDPError("give the reward as r (S, A) or as R (S, A, S); got neither")
             r = r_from_R
         else:
-            r = np.array(self.r, dtype=np.float64)
+            r = np.array(as_real_array("r", self.r))  # a copy
             if r.shape != (S, A):
                 raise InvalidMDPError(
                     f"r must have shape (S, A) = ({S}, {A}) to match P; got {r.shape}"
@@ -342,7 +342,7 @@ class TabularMDP:
         if self.nu0 is None:
             nu0 = np.full(S, 1.0 / S)
         else:
-            nu0 = np.array(self.nu0, dtype=np.float64)
+            nu0 = np.array(as_real_array("nu0", self.nu0))  # a copy
             if nu0.shape != (S,):
                 raise InvalidMDPError(f"nu0 must have shape (S,) = ({S},); got {nu0.shape}")
             bad = np.flatnonzero(~(nu0 >= 0.0))  # catches NaN too
@@ -470,13 +470,13 @@ class TabularMDP:
 
 
 def check_policy_support(mdp: TabularMDP, policy: np.ndarray, name: str = "policy") -> None:
-    """Raise :class:`InvalidMDPError` if ``policy`` puts mass on an infeasible (s, a)."""
+    """Raise :class:`InvalidInputError` if ``policy`` puts mass on an infeasible (s, a)."""
     if not mdp.has_infeasible:
         return
     bad = np.argwhere((np.asarray(policy) > 0.0) & ~mdp.actions)
     if bad.size:
         s, a = bad[0]
-        raise InvalidMDPError(
+        raise InvalidInputError(
             f"{name} must put no mass on infeasible actions: violated for (s, a) = ({s}, {a}), "
             f"{name}[s, a] = {policy[s, a]:g} ({bad.shape[0]} such pairs); action {a} is not "
             f"available in state {s}"

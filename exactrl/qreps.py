@@ -1168,7 +1168,7 @@ def qreps(
     t0 = time.perf_counter()
     K = check_iterations(iterations)
     policy0 = check_policy0(mdp, pi0)
-    dp.require_stationary_optimum(mdp, "qreps")  # gamma = 1: max over classes, not from nu0
+    dp.require_stationary_optimum(mdp, "qreps", policy0)  # gamma = 1: weakly communicating
     log_pi = safe_log(policy0)
     log_p = log_occupancy(mdp, policy0)
     log_p_start, log_pi_start = log_p, log_pi

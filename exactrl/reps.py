@@ -876,8 +876,10 @@ def _reps_step(
         primal = reward - kl / eta_used
     log_p = log_p.reshape(S, A)
     row = row_logsumexp(log_p)
-    with np.errstate(invalid="ignore"):
-        log_policy = np.where(np.isfinite(row)[:, None], log_p - row[:, None], -np.log(A))
+    # States without mass get the uniform policy over their feasible actions.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uniform = np.log(mdp.uniform_policy())
+        log_policy = np.where(np.isfinite(row)[:, None], log_p - row[:, None], uniform)
     certificate = {
         "flow_residual": flow,
         "flow_l1": flow_l1,
@@ -962,7 +964,7 @@ def reps(
         )
     K = check_iterations(iterations)
     policy0 = check_policy0(mdp, pi0)
-    dp.require_stationary_optimum(mdp, "reps")  # gamma = 1: max over classes, not from nu0
+    dp.require_stationary_optimum(mdp, "reps", policy0)  # gamma = 1: weakly communicating
     log_p = log_occupancy(mdp, policy0)
     log_p_start = log_p
     J_star, pi_star = optimal_reference(mdp)

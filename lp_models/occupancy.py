@@ -196,13 +196,18 @@ def _resolve_solver(solver: str) -> str:
     return name
 
 
-#: What to use instead when the LP fails.
+#: What to use instead when the LP fails (γ < 1, and γ = 1, which the CLI's pi refuses).
 POLICY_ITERATION = "policy iteration (exactrl.dp.policy_iteration; CLI: exactrl solve pi)"
+MULTICHAIN_POLICY_ITERATION = (
+    "multichain policy iteration (exactrl.dp.multichain_policy_iteration, from Python)"
+)
 
 
-def _solve_lp(problem, solver: str, options: dict[str, Any], what: str) -> int:
+def _solve_lp(
+    problem, solver: str, options: dict[str, Any], what: str, instead: str = POLICY_ITERATION
+) -> int:
     """One LP solve with the given options; its iterations (SolverError unless "optimal")."""
-    return solve_ladder(problem, solver, [options], what, POLICY_ITERATION)[0]
+    return solve_ladder(problem, solver, [options], what, instead)[0]
 
 
 def solve_ladder(
@@ -374,7 +379,9 @@ def solve_occupancy_lp(
           ``polished_error_bound`` (the same formulas for the returned V and g), γ < 1
           ``polish_shift`` :math:`\|V - V_\mathrm{conic}\|_\infty`, γ = 1
           ``polished_gain_residual``.
-        - ``extras``: ``p`` (S, A) (γ = 1: x); ``V_multipliers`` (S,); ``dual_objective``, the
+        - ``extras``: ``p`` (S, A) (γ = 1: the Cesàro-limit state-action distribution of the
+          returned policy from ν0, so :math:`\langle p, r\rangle` = ``objective``; the LP's x,
+          weighted by c, is ``x``); ``V_multipliers`` (S,); ``dual_objective``, the
           dual's ν0-weighted value :math:`(1-\gamma)\langle\nu_0, V\rangle` (γ = 1
           :math:`\langle\nu_0, g\rangle`); ``policy_greedy``, greedy for the returned values on
           every state (γ = 1 lexicographic: :func:`exactrl.dp.average_reward_greedy`);
@@ -429,9 +436,14 @@ def solve_occupancy_lp(
         raise InvalidInputError(
             f"the LP has S*A = {S}*{A} = {SA} state-action pairs, above max_pairs = {max_pairs}; "
             "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes ~2 s "
-            "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use policy iteration or "
-            "modified policy iteration (exactrl.dp, CLI `exactrl solve pi` / `mpi`), "
-            "or pass a larger max_pairs (--max-pairs)"
+            "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use "
+            + (
+                MULTICHAIN_POLICY_ITERATION
+                if mdp.gamma >= 1.0
+                else "policy iteration or modified policy iteration (exactrl.dp, CLI `exactrl "
+                "solve pi` / `mpi`)"
+            )
+            + ", or pass a larger max_pairs (--max-pairs)"
         )
     options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
     options.update(solver_options)
@@ -585,7 +597,13 @@ def _average(
     primal = cp.Problem(
         cp.Maximize(pairs.r @ x_var), [gain_flow, bias_flow, x_var >= 0, y_var >= 0]
     )
-    iterations = _solve_lp(primal, solver, options, "multichain average-reward LP (primal)")
+    iterations = _solve_lp(
+        primal,
+        solver,
+        options,
+        "multichain average-reward LP (primal)",
+        MULTICHAIN_POLICY_ITERATION,
+    )
     x = np.asarray(x_var.value, dtype=np.float64)
     y = np.asarray(y_var.value, dtype=np.float64)
     h_multipliers = np.asarray(gain_flow.dual_value, dtype=np.float64).reshape(S)
@@ -599,7 +617,9 @@ def _average(
     dual = cp.Problem(
         cp.Minimize(weight @ g_var), [B @ g_var >= 0.0, pairs.E @ g_var + B @ h_var >= pairs.r]
     )
-    iterations += _solve_lp(dual, solver, options, "multichain average-reward LP (dual)")
+    iterations += _solve_lp(
+        dual, solver, options, "multichain average-reward LP (dual)", MULTICHAIN_POLICY_ITERATION
+    )
     g_conic = np.asarray(g_var.value, dtype=np.float64)
     h_first = np.asarray(h_var.value, dtype=np.float64)
     h_first = h_first - h_first[reference]
@@ -641,7 +661,8 @@ def _average(
     )
     objective = float(mdp.nu0 @ g)
     extras = {
-        "p": p,
+        "p": dp.occupancy_measure(mdp, np.asarray(polished.policy)),
+        "x": p,
         "V_multipliers": h_multipliers - h_multipliers[reference],
         "dual_objective": float(mdp.nu0 @ g_conic),
         "policy_greedy": dp.average_reward_greedy(mdp, g, V, theta_g),
@@ -725,7 +746,9 @@ def _least_bias(
     x = cp.Variable(others.size)
     problem = cp.Problem(cp.Minimize(weight[others] @ x), [lhs @ x >= rhs])
     try:
-        iterations = _solve_lp(problem, solver, options, "average-reward LP (dual, bias)")
+        iterations = _solve_lp(
+            problem, solver, options, "average-reward LP (dual, bias)", MULTICHAIN_POLICY_ITERATION
+        )
     except SolverError:
         if problem.status not in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE):
             raise

@@ -257,11 +257,11 @@ def state_action_matrix(S: int, A: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(SA), (np.arange(SA), np.arange(SA) // A)), shape=(SA, S))
 
 
-def policy_from_occupancy(p: np.ndarray) -> np.ndarray:
-    """π(a|s) ∝ p(s, a), uniform on states without mass."""
+def policy_from_occupancy(mdp: TabularMDP, p: np.ndarray) -> np.ndarray:
+    """π(a|s) ∝ p(s, a), uniform over the feasible actions on states without mass."""
     clipped = np.maximum(p, 0.0)
     mass = clipped.sum(axis=1)
-    policy = np.full_like(clipped, 1.0 / clipped.shape[1])
+    policy = mdp.uniform_policy()
     supported = mass > 0.0
     policy[supported] = clipped[supported] / mass[supported, None]
     return policy
@@ -519,7 +519,7 @@ def reps_step_cvxpy(
         Q=None,
         V=V,
         p=p_sa,
-        policy=policy_from_occupancy(p_sa),
+        policy=policy_from_occupancy(mdp, p_sa),
         objective=dual_value,
         primal_value=primal_value,
         certificate=certificate,

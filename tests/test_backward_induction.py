@@ -319,7 +319,7 @@ def test_cli_solve_bi_table_and_list(capsys) -> None:
     status, out, _ = run(capsys, "list")
     assert status == 0
     assert "[finite horizon; gamma = 1 allowed]" in out
-    assert "--horizon (default None): number of decision stages T" in out
+    assert "--horizon: number of decision stages T" in out
     status, out, _ = run(capsys, "list", "--json")
     entry = json.loads(out)["algorithms"]["bi"]
     assert entry["finite_horizon"] is True and entry["options"]["horizon"]["default"] is None

@@ -210,7 +210,7 @@ def test_policies_with_mass_on_an_infeasible_pair_are_rejected():
         lambda: dp.occupancy_measure(mdp, bad),
         lambda: dp.policy_iteration(mdp, policy0=np.array([[1.0, 0.0], [0.0, 1.0]])),
     ):
-        with pytest.raises(InvalidMDPError, match=r"infeasible.*\(s, a\) = \(1, 1\)"):
+        with pytest.raises(InvalidInputError, match=r"infeasible.*\(s, a\) = \(1, 1\)"):
             call()
 
 
@@ -395,7 +395,7 @@ def test_generate_dataset_never_takes_an_infeasible_action():
     data = generate_dataset(mdp, behavior_policy(mdp, "uniform"), episodes=50, horizon=40, seed=3)
     assert mdp.actions[data.s, data.a].all()
     assert np.isfinite(data.r).all() and (data.s == 2).any()
-    with pytest.raises(InvalidMDPError, match=r"pi_b must put no mass on infeasible.*\(2, 0\)"):
+    with pytest.raises(InvalidInputError, match=r"pi_b must put no mass on infeasible.*\(2, 0\)"):
         generate_dataset(mdp, np.full((3, 2), 0.5), episodes=1, horizon=1, seed=0)
 
 
@@ -574,3 +574,31 @@ def test_cli_offline_on_a_masked_npz(tmp_path, capsys, algorithm, source):
     assert all(row[1] is None for row in record["Q"])
     assert all(row[1] == 0.0 for row in record["policy"])
     assert "RuntimeWarning" not in err
+
+
+def test_the_gym_env_of_a_masked_mdp_refuses_infeasible_actions_and_shows_the_mask():
+    """MDPEnv: info['action_mask'] (gymnasium's convention) from reset and step; an infeasible
+    action is one error line, never a -inf reward."""
+    from exactrl.envs.gym_adapter import MDPEnv
+
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 1] = P[1, 0, 1] = P[1, 1, 1] = 1.0
+    env = MDPEnv(TabularMDP(P=P, r=[[0.0, -np.inf], [1.0, 0.0]], gamma=0.9, nu0=[1.0, 0.0]))
+    state, info = env.reset(seed=0)
+    assert state == 0 and info["action_mask"].tolist() == [1, 0]
+    with pytest.raises(InvalidInputError, match="action 1 is not available in state 0"):
+        env.step(1)
+    state, reward, _, _, info = env.step(0)
+    assert (state, reward) == (1, 0.0) and info["action_mask"].tolist() == [1, 1]
+    assert "action_mask" not in MDPEnv(envs.make("nchain")).reset(seed=0)[1]
+
+
+def test_terminal_state_ignores_infeasible_actions():
+    """An absorbing zero-reward last state is terminal even when one of its actions is
+    infeasible (r = -inf there counts as no reward)."""
+    from exactrl.envs._base import terminal_state
+
+    P = np.zeros((2, 2, 2))
+    P[0, :, 1] = P[1, :, 1] = 1.0
+    assert terminal_state(TabularMDP(P=P, r=[[1.0, 0.0], [0.0, -np.inf]], gamma=0.9)) == 1
+    assert terminal_state(TabularMDP(P=P, r=[[1.0, 0.0], [0.5, -np.inf]], gamma=0.9)) is None

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from exactrl import TabularMDP, cli, dp, envs
+from exactrl import TabularMDP, cli, envs
 from exactrl._duals import CONVERGED_ATOL, CONVERGED_RTOL, optimal_reference
-from exactrl.errors import InvalidMDPError, SolverError
+from exactrl.errors import InvalidInputError
 from exactrl.features import gridmaze_coarse
 from exactrl.qreps import FLOW_TOL, _qreps_step, qreps, qreps_step
 from exactrl.reps import reps
@@ -264,28 +264,12 @@ def _brute_force(mdp: TabularMDP, actions: np.ndarray) -> float:
     return best
 
 
-def _dp_has_masks() -> bool:
-    """Whether exactrl.dp evaluates stochastic policies on an MDP with infeasible actions (the
-    iterated algorithms report J(pi_k) through it; added to dp on a parallel branch)."""
-    mdp, _ = _masked_mdp()
-    try:
-        return bool(np.isfinite(dp.policy_value(mdp, mdp.uniform_policy())))
-    except SolverError:
-        return False
-
-
-needs_dp_masks = pytest.mark.skipif(
-    not _dp_has_masks(), reason="exactrl.dp cannot yet evaluate policies on masked MDPs"
-)
-
-
 #: Q-REPS/REPS at eta = alpha = 20, K = 30 (conic REPS: eta = 5, K = 10; at eta = 20 Clarabel
 #: stalls at 'optimal_inaccurate' on this MDP's REPS dual) on the 4-state MDP: pi_K within
 #: this of J*.
 MASK_VALUE_RTOL = 1e-6
 
 
-@needs_dp_masks
 @pytest.mark.parametrize("algorithm", ["qreps", "reps", "qreps-cvxpy", "reps-cvxpy"])
 def test_masked_mdp_reaches_the_best_feasible_policy(algorithm):
     mdp, actions = _masked_mdp()
@@ -308,7 +292,6 @@ def test_masked_mdp_reaches_the_best_feasible_policy(algorithm):
     assert optimal_reference(unmasked)[0] > J_feasible + 1.0
 
 
-@needs_dp_masks
 def test_masked_sampled_versions_never_use_an_infeasible_action():
     mdp, actions = _masked_mdp()
     rng = np.random.default_rng(0)
@@ -332,12 +315,12 @@ def test_masked_start_policy_with_infeasible_mass_is_rejected():
     mdp, actions = _masked_mdp()
     uniform = np.full(actions.shape, 1.0 / actions.shape[1])
     for solve in (qreps, reps):
-        with pytest.raises(InvalidMDPError, match=r"pi0 must put no mass on infeasible"):
+        with pytest.raises(InvalidInputError, match=r"pi0 must put no mass on infeasible"):
             solve(mdp, pi0=uniform, iterations=1)
     log_p0 = np.log(np.full(actions.shape, 1.0 / actions.size))
-    with pytest.raises(InvalidMDPError, match=r"log_p0 must be -inf .* on infeasible"):
+    with pytest.raises(InvalidInputError, match=r"log_p0 must be -inf .* on infeasible"):
         qreps_step(mdp, eta=1.0, alpha=1.0, log_p0=log_p0)
-    with pytest.raises(InvalidMDPError, match=r"log_p0 must be -inf .* on infeasible"):
+    with pytest.raises(InvalidInputError, match=r"log_p0 must be -inf .* on infeasible"):
         reps_step_cvxpy(mdp, eta=1.0, log_p0=log_p0)
 
 
@@ -348,3 +331,18 @@ def test_unmasked_results_unchanged_by_the_mask_code():
     b = qreps(mdp, iterations=2, pi0=np.full((5, 2), 0.5))
     assert np.array_equal(a.policy, b.policy) and np.array_equal(a.V, b.V)
     assert sp.issparse(mdp.P)
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "cvxpy"])
+def test_a_state_without_mass_gets_the_feasible_uniform_policy(method):
+    """State 0 is never reached from nu0 = state 1, and its action 1 is infeasible: the steps
+    give it the uniform policy over its feasible actions (action 0), which the exact policy
+    evaluation accepts (it used to get 1/2 on the infeasible action, and the run failed)."""
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 1] = P[1, 0, 1] = P[1, 1, 1] = 1.0
+    mdp = TabularMDP(P=P, r=[[0.0, -np.inf], [1.0, 0.0]], gamma=0.9, nu0=[0.0, 1.0])
+    for solve, conic in ((reps, reps_step_cvxpy), (qreps, qreps_step_cvxpy)):
+        kwargs = {"step": conic} if method == "cvxpy" else {}
+        solution = solve(mdp, iterations=3, **kwargs)
+        assert solution.policy[0].tolist() == [1.0, 0.0]
+        assert solution.Q[0, 1] == -np.inf

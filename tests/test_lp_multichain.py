@@ -245,8 +245,63 @@ def test_property_unichain_routes_equal_unichain_policy_iteration(mdp):
 @pytest.mark.parametrize("solve", [reps, qreps], ids=["reps", "qreps"])
 @pytest.mark.parametrize("mdp", [two_absorbing(), transient_class_mdp()], ids=["two", "transient"])
 def test_stationary_distribution_methods_refuse_multichain_input(solve, mdp):
-    with pytest.raises(InvalidInputError, match=r"gamma = 1 .* <nu0, g\*> = .*exactrl solve lp"):
+    with pytest.raises(
+        InvalidInputError, match=r"gamma = 1 .*communicates; here .* never reaches state .*solve lp"
+    ):
         solve(mdp)
+
+
+def transient_start() -> TabularMDP:
+    """State 0 (transient under every policy) leaves to the communicating pair {1, 2}: weakly
+    communicating, g* = 3 everywhere, but no stationary distribution charges state 0, so the
+    steps leave its policy undefined there."""
+    P = np.zeros((3, 2, 3))
+    P[0, 0, 1] = P[0, 1, 2] = 1.0
+    P[1, 0, 1] = P[1, 1, 2] = P[2, 0, 2] = P[2, 1, 1] = 1.0
+    return TabularMDP(P=P, r=[[5.0, 0.0], [1.0, 0.0], [3.0, 0.0]], gamma=1.0, nu0=[1, 0, 0])
+
+
+def class_with_an_exit() -> TabularMDP:
+    """State 0 -> state 1; in 1, action 0 stays (r = 2), action 1 exits to the absorbing state 2
+    (r = 1). g* = (2, 2, 1): from nu0 = state 0 the optimal average reward is 2, but the uniform
+    start policy leaks out of state 1, so its Cesàro limit holds state 2 only."""
+    P = np.zeros((3, 2, 3))
+    P[0, :, 1] = P[1, 0, 1] = P[1, 1, 2] = P[2, :, 2] = 1.0
+    return TabularMDP(P=P, r=[[0.0, 0.0], [2.0, 0.0], [1.0, 1.0]], gamma=1.0, nu0=[1, 0, 0])
+
+
+def transient_choice() -> TabularMDP:
+    """State 0 chooses between the absorbing states 1 (r = 1) and 2 (r = 2): <nu0, g*> = 2 =
+    max g*, yet the uniform start policy reaches both classes."""
+    P = np.zeros((3, 2, 3))
+    P[0, 0, 1] = P[0, 1, 2] = P[1, :, 1] = P[2, :, 2] = 1.0
+    return TabularMDP(P=P, r=[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]], gamma=1.0, nu0=[1, 0, 0])
+
+
+@pytest.mark.parametrize("solve", [reps, qreps], ids=["reps", "qreps"])
+@pytest.mark.parametrize("make", [class_with_an_exit, transient_choice, transient_start])
+def test_refused_where_the_best_class_gain_equals_the_value_from_nu0(solve, make):
+    """Where <nu0, g*> = max g* but the reachable states do not communicate, the start policy's
+    support decides which classes and states the steps see: refused (the first two returned
+    objective 1, or a policy of value 1.5, with status optimal under a value-based check)."""
+    mdp = make()
+    g = dp.multichain_policy_iteration(mdp).extras["gain_vector"]
+    assert float(mdp.nu0 @ g) == pytest.approx(g.max())  # a value-based check passes them
+    with pytest.raises(InvalidInputError, match="communicates; here"):
+        solve(mdp)
+
+
+@pytest.mark.parametrize("solve", [reps, qreps], ids=["reps", "qreps"])
+def test_a_start_policy_that_splits_the_mdp_is_refused(solve):
+    """Two states, action 0 stays, action 1 switches: communicating, accepted with the uniform
+    start policy; a start policy that only stays splits it into two classes: refused."""
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 0] = P[1, 0, 1] = P[0, 1, 1] = P[1, 1, 0] = 1.0
+    mdp = TabularMDP(P=P, r=[[0.0, 1.0], [2.0, 0.0]], gamma=1.0)
+    assert solve(mdp).extras["history"][-1] == pytest.approx(2.0, abs=1e-6)
+    stay = np.array([[1.0, 0.0], [1.0, 0.0]])
+    with pytest.raises(InvalidInputError, match="communicates; here"):
+        solve(mdp, pi0=stay)
 
 
 @pytest.mark.parametrize("solve", [reps, qreps], ids=["reps", "qreps"])
@@ -299,3 +354,40 @@ def test_cli_solve_lp_gamma_one_prints_the_multichain_value(tmp_path, capsys):
     assert "objective    2.5\n" in table and "policy value 2.5 " in table
     assert main(["solve", "reps", str(path)]) == 2
     assert "exactrl solve lp" in capsys.readouterr().err
+
+
+def test_stationary_distribution_of_a_nearly_decoupled_chain():
+    """Two states that switch with probabilities a = 1e-200 and b = 1e-300: mu = (b, a)/(a + b)
+    = (1e-100, 1) to float64's relative accuracy (the GTH reduction; a normalized LU solve
+    returned nan on such chains, as REPS's late iterates produce)."""
+    import scipy.sparse as sp
+
+    a, b = 1e-200, 1e-300
+    mu = dp._stationary(sp.csr_matrix([[1.0 - a, a], [b, 1.0 - b]]))
+    np.testing.assert_allclose(mu, [b / (a + b), a / (a + b)], rtol=1e-14, atol=0.0)
+
+
+@settings(max_examples=EXAMPLES)
+@given(mdps(sparse=False, max_states=6))
+def test_property_gth_equals_the_balance_equations(mdp):
+    """Property: the GTH stationary distribution of a dense (irreducible) chain solves
+    mu P = mu, sum mu = 1 to roundoff (the oracle: the balance equations themselves)."""
+    import scipy.sparse as sp
+
+    P = mdp.dense_P()[:, 0, :]
+    P = 0.5 * P + 0.5 / P.shape[0]  # irreducible
+    mu = dp._stationary(sp.csr_matrix(P))
+    assert mu.sum() == pytest.approx(1.0, abs=1e-14)
+    np.testing.assert_allclose(mu @ P, mu, rtol=0.0, atol=1e-14)
+
+
+def test_lp_p_at_gamma_one_is_the_distribution_of_the_returned_policy_from_nu0():
+    """extras['p'] at gamma = 1: the Cesàro limit of the returned policy from nu0, so <p, r>
+    equals the objective (1.0 from state 0); the LP's x (weighted by c, not nu0) is 'x'."""
+    mdp = two_absorbing(nu0=(1.0, 0.0))
+    solution = solve_occupancy_lp(mdp)
+    p = solution.extras["p"]
+    np.testing.assert_allclose(p, dp.occupancy_measure(mdp, solution.policy), atol=1e-15)
+    assert float((p * mdp.finite_r).sum()) == pytest.approx(solution.objective, abs=1e-12)
+    assert solution.objective == pytest.approx(1.0, abs=1e-12)
+    assert solution.extras["x"].sum() == pytest.approx(1.0, abs=1e-8)

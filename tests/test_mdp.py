@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 from hypothesis import given
 
-from exactrl import InvalidMDPError, TabularMDP, UnsupportedDiscountError
+from exactrl import InvalidInputError, InvalidMDPError, TabularMDP, UnsupportedDiscountError
 from exactrl.mdp import PROBABILITY_ATOL, require_discounted
 from tests.strategies import mdps
 
@@ -218,5 +218,17 @@ def test_policy_support_check_names_the_pair():
 
     mdp = TabularMDP(P=chain(), r=[[0, 1], [-np.inf, 2], [3, 0]], gamma=0.9)
     check_policy_support(mdp, mdp.uniform_policy())
-    with pytest.raises(InvalidMDPError, match=r"\(s, a\) = \(1, 0\).*not available in state 1"):
+    with pytest.raises(InvalidInputError, match=r"\(s, a\) = \(1, 0\).*not available in state 1"):
         check_policy_support(mdp, np.full((3, 2), 0.5))
+
+
+@pytest.mark.parametrize("field", ["r", "nu0"])
+def test_r_and_nu0_must_hold_real_numbers(field):
+    """A complex r or nu0 is refused, never cast (the imaginary part would be dropped)."""
+    args = {"P": chain(), "r": np.zeros((3, 2)), "gamma": 0.9, "nu0": np.full(3, 1 / 3)}
+    args[field] = args[field] + 0.5j
+    with pytest.raises(InvalidMDPError, match=f"{field} must hold real numbers; got complex"):
+        TabularMDP(**args)
+    args[field] = np.full(np.shape(args[field]), "1.0")
+    with pytest.raises(InvalidMDPError, match=f"{field} must hold real numbers; got dtype"):
+        TabularMDP(**args)

@@ -182,12 +182,13 @@ def terminal_state(mdp: TabularMDP) -> int | None:
     """
     S, A = mdp.num_states, mdp.num_actions
     last = S - 1
-    rows = mdp.P[last * A : (last + 1) * A]
-    if np.any(mdp.r[last] != 0.0):
+    feasible = mdp.actions[last]  # infeasible actions (r = -inf) do not count
+    rows = mdp.P[last * A : (last + 1) * A][feasible]
+    if np.any(mdp.r[last][feasible] != 0.0):
         return None
     diagonal = np.asarray(rows[:, last].todense()).ravel()
     if not np.all(diagonal >= 1.0 - PROBABILITY_ATOL):
         return None
-    if mdp.R is not None and mdp.R[last * A : (last + 1) * A].count_nonzero() != 0:
+    if mdp.R is not None and mdp.R[last * A : (last + 1) * A][feasible].count_nonzero() != 0:
         return None
     return last

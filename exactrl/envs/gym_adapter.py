@@ -357,7 +357,13 @@ class MDPEnv(gymnasium.Env):
             state = min(state, self.mdp.num_states - 1)
         self._state = state
         self._steps = 0
-        return state, {}
+        return state, self._info(state)
+
+    def _info(self, state: int, **entries: Any) -> dict[str, Any]:
+        """The info dict; ``action_mask`` (the feasible actions of ``state``) on masked MDPs."""
+        if self.mdp.has_infeasible:
+            entries["action_mask"] = self.mdp.actions[state].astype(np.int8)
+        return entries
 
     def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         if self._state is None:
@@ -366,6 +372,11 @@ class MDPEnv(gymnasium.Env):
             raise InvalidInputError(
                 f"MDPEnv: action must be an integer in [0, {self.mdp.num_actions - 1}]; "
                 f"got {action!r}"
+            )
+        if not self.mdp.actions[self._state, int(action)]:
+            raise InvalidInputError(
+                f"MDPEnv: action {int(action)} is not available in state {self._state} (an "
+                f"infeasible action); info['action_mask'] lists the available ones"
             )
         row = self._state * self.mdp.num_actions + int(action)
         low, high = self._indptr[row], self._indptr[row + 1]
@@ -386,5 +397,5 @@ class MDPEnv(gymnasium.Env):
             reward,
             bool(terminated),
             bool(truncated),
-            {"prob": float(self._probabilities[k])},
+            self._info(next_state, prob=float(self._probabilities[k])),
         )
