@@ -18,7 +18,7 @@ from typing import IO
 
 from exactrl.errors import InvalidInputError
 
-__all__ = ["atomic_open"]
+__all__ = ["atomic_open", "check_target"]
 
 
 def _mode_for(path: str) -> int:
@@ -30,6 +30,28 @@ def _mode_for(path: str) -> int:
     umask = os.umask(0o022)  # the only portable way to read the umask is to set it
     os.umask(umask)
     return 0o666 & ~umask
+
+
+def check_target(path: str) -> str:
+    """Refuse a file name that cannot be written (empty, a folder, or in a folder that does not
+    exist) with one line; return the folder it will be written in.
+
+    >>> check_target("")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: cannot write to an empty file name; ...
+    """
+    if not path.strip():
+        raise InvalidInputError("cannot write to an empty file name; give a path such as out.npz")
+    if os.path.isdir(path) or path.endswith((os.sep, os.altsep or os.sep)):
+        raise InvalidInputError(
+            f"cannot write {path!r}: it names a folder; give a file name in it, e.g. "
+            f"{os.path.join(path, 'out.json')!r}"
+        )
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise InvalidInputError(f"cannot write {path!r}: the folder {folder!r} does not exist")
+    return folder
 
 
 @contextlib.contextmanager
@@ -55,16 +77,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open writes whole files: mode must be 'w' or 'wb'; got {mode!r}")
     path = os.fspath(path)
-    if not path:
-        raise InvalidInputError("cannot write to an empty file name; give a path such as out.npz")
-    if os.path.isdir(path) or path.endswith((os.sep, os.altsep or os.sep)):
-        raise InvalidInputError(
-            f"cannot write {path!r}: it names a folder; give a file name in it, e.g. "
-            f"{os.path.join(path, 'out.json')!r}"
-        )
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise InvalidInputError(f"cannot write {path!r}: the folder {folder!r} does not exist")
+    folder = check_target(path)
     permissions = _mode_for(path)
     try:
         handle, temporary = tempfile.mkstemp(dir=folder, prefix=".exactrl-", suffix=".tmp")

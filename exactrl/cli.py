@@ -30,7 +30,7 @@ from typing import Any, NoReturn, TextIO
 import numpy as np
 
 from exactrl import envs
-from exactrl._atomic import atomic_open
+from exactrl._atomic import atomic_open, check_target
 from exactrl.algorithms import ALGORITHMS, AlgorithmSpec, Option, get_algorithm
 from exactrl.errors import ExactRLError, InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
@@ -482,11 +482,10 @@ def _check_out(path: str | None) -> None:
             f"--out needs a file name: PATH.npz (V, Q, policy and the scalars as arrays) or "
             f"PATH.json (the JSON record); got {path!r}"
         )
-    if os.path.isdir(path) or path.endswith(os.sep):
-        raise InvalidInputError(
-            f"--out {path!r} names a folder; give a file name in it, e.g. "
-            f"{os.path.join(path, 'result.npz')!r}"
-        )
+    try:
+        check_target(path)
+    except InvalidInputError as error:
+        raise InvalidInputError(f"--out: {error}") from None
 
 
 def solution_record(
@@ -657,7 +656,6 @@ def _emit(
     atomically. The record is converted only for what is asked: the table converts nothing.
     """
     out = getattr(args, "out", None)
-    _check_out(out)
     line = _json_line(record) if args.json or (out and not _is_npz(out)) else ""
     if out and _is_npz(out):
         arrays = _npz_arrays(record)
