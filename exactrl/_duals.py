@@ -648,9 +648,10 @@ def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     r"""``(J*, pi*)``: the optimal value from :math:`\nu_0` and a deterministic optimal policy.
 
     γ < 1: policy iteration (:func:`exactrl.dp.policy_iteration`), :math:`J^* = \langle\nu_0,
-    V^*\rangle`. γ = 1: the optimal policy at :data:`BLACKWELL_GAMMA`, evaluated exactly by its
-    average reward (:func:`exactrl.dp.policy_value`); exact whenever that discount lies above the
-    MDP's Blackwell threshold (true for the environments shipped here; not certified in general).
+    V^*\rangle`. γ = 1: multichain policy iteration (:func:`exactrl.dp.multichain_policy_iteration`,
+    certified by its gain and bias residuals), :math:`J^* = \langle\nu_0, g^*\rangle`, started
+    from the optimal policy at :data:`BLACKWELL_GAMMA` (optimal already whenever that discount
+    lies above the MDP's Blackwell threshold, so that the iteration usually stops at once).
 
     >>> from exactrl import envs
     >>> round(optimal_reference(envs.make("nchain", gamma=1.0))[0], 10)
@@ -659,9 +660,9 @@ def optimal_reference(mdp: TabularMDP) -> tuple[float, np.ndarray]:
     if mdp.gamma < 1.0:
         solution = dp.policy_iteration(mdp, tol=reference_tol(mdp))
         return float(mdp.nu0 @ solution.V), np.asarray(solution.policy)
-    solution = dp.policy_iteration(mdp.replace(gamma=BLACKWELL_GAMMA), tol=1.0)  # the policy
-    policy = np.asarray(solution.policy)
-    return dp.policy_value(mdp, policy), policy
+    start = dp.policy_iteration(mdp.replace(gamma=BLACKWELL_GAMMA), tol=1.0).policy
+    solution = dp.multichain_policy_iteration(mdp, policy0=start)
+    return float(solution.extras["gain"]), np.asarray(solution.policy)
 
 
 #: The iterates of REPS/Q-REPS count as converged (``converged``) when
