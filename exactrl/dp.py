@@ -1159,7 +1159,10 @@ def backward_induction(
     ``bellman_residual`` :math:`\varepsilon = \max_t \|\max_a (r + \gamma P V_{t+1}) -
     V_t\|_\infty` by one fresh backup of each returned :math:`V_{t+1}`, hence
     ``error_bound`` :math:`\|V_0 - V^*_0\|_\infty \le \varepsilon \sum_{k<T} \gamma^k` (T is
-    non-expansive and :math:`V_T` is exact); ``policy_residual``
+    non-expansive and :math:`V_T` is exact). The fresh backup repeats the recursion's floating-point
+    operations, so on the arrays as returned it is 0 exactly: it checks the arrays' consistency
+    (a changed or mismatched ``V_t``), and like every certificate here it does not bound the
+    roundoff of the backups themselves (about ε_machine · max|V| per stage); ``policy_residual``
     :math:`\max_t \|V^\pi_t - V_t\|_\infty` with :math:`V^\pi` the value of the returned policy
     by its own recursion (:func:`finite_horizon_evaluation`), which is 0 up to roundoff iff
     the policy attains :math:`V_t` at every stage.
