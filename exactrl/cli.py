@@ -801,7 +801,7 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         raise InvalidInputError(f"--sampler must be eg or br; got {args.sampler!r}")
     spec = get_algorithm(args.algorithm)
     mdp = _make_env(args, stderr)
-    require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
+    _require_discounted_sample(mdp, spec.name)
     rng = numpy.random.default_rng(args.seed)
     module = importlib.import_module(f"exactrl.{spec.name}")
     eta = module.DEFAULT_ETA if args.eta is None else args.eta
@@ -869,6 +869,17 @@ def _sample(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     return _emit(args, record, stdout, lambda: _sampled_lines(spec, args, mdp, record, exact))
 
 
+def _require_discounted_sample(mdp: TabularMDP, name: str) -> None:
+    """The sampled versions are discounted only; γ = 1 is for the exact average-reward solves."""
+    if mdp.gamma >= 1.0:
+        solver = name if name in ("qreps", "reps") else "lp"
+        raise InvalidInputError(
+            f"exactrl sample {name} needs gamma < 1, got gamma = {mdp.gamma:g}: the sampled "
+            "versions have no average-reward form; pass --gamma (e.g. --gamma 0.99), or solve "
+            f"gamma = 1 exactly with `exactrl solve {solver} ENV --gamma 1`"
+        )
+
+
 def _sampled_lines(
     spec: AlgorithmSpec,
     args: argparse.Namespace,
@@ -910,7 +921,7 @@ def _sample_offline(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) ->
     spec = get_algorithm(args.algorithm)
     steps = OFFLINE_STEPS if args.steps is None else args.steps
     mdp = _make_env(args, stderr)
-    require_discounted(mdp.gamma, f"exactrl sample {spec.name}")
+    _require_discounted_sample(mdp, spec.name)
     dataset_spec = args.dataset or default_behavior(args.env)
     data = datasets.dataset_from_spec(mdp, dataset_spec)
     empirical = datasets.empirical_mdp(data, gamma=mdp.gamma, nu0=mdp.nu0, actions=mdp.actions)

@@ -408,3 +408,12 @@ def test_missing_gamma_and_nu0_are_noted_on_stderr(tmp_path, capsys):
     np.savez(path, **_chain_arrays())
     status, out, err = run(capsys, "solve", "vi", str(path))
     assert status == 0 and err == ""
+
+
+@pytest.mark.parametrize("algorithm", ["qreps", "reps", "iql"])
+def test_sample_at_gamma_one_names_a_command_that_runs(capsys, algorithm):
+    """sample has no gamma = 1 form: the message's suggestion is a command that does run."""
+    status, _, err = run(capsys, "sample", algorithm, "nchain", "--gamma", "1")
+    assert status == 2 and err.count("\n") == 1 and "pass --gamma" in err
+    suggested = re.search(r"`exactrl (solve \S+) ENV --gamma 1`", err).group(1).split()
+    assert run(capsys, *suggested, "nchain", "--gamma", "1")[0] == 0
