@@ -121,8 +121,9 @@ def logsumexp(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
 def row_logsumexp(x: np.ndarray) -> np.ndarray:
     """:func:`logsumexp` of each row of an ``(S, A)`` array, shape ``(S,)``.
 
-    >>> row_logsumexp(safe_log(np.array([[0.25, 0.25], [0.5, 0.0]]))).round(8)  # log 0.5 twice
-    array([-0.69314718, -0.69314718])
+    >>> lse = row_logsumexp(safe_log(np.array([[0.25, 0.25], [0.5, 0.0]])))
+    >>> bool(np.allclose(lse, np.log(0.5)))  # log 0.5 twice
+    True
     """
     return logsumexp(x, axis=1)
 
@@ -161,8 +162,8 @@ def policy_from_log(log_pi: np.ndarray) -> np.ndarray:
     a few roundoffs only.
 
     >>> pi = policy_from_log(safe_log(np.array([[0.25, 0.75], [1.0, 0.0]])))
-    >>> pi[0].round(12).tolist(), bool(pi[1, 0] == 1.0), bool(pi[1, 1] == 0.0)
-    ([0.25, 0.75], True, True)
+    >>> bool(np.allclose(pi[0], [0.25, 0.75])), bool(pi[1, 0] == 1.0), bool(pi[1, 1] == 0.0)
+    (True, True, True)
     """
     policy = np.exp(np.asarray(log_pi, dtype=np.float64))
     return policy / policy.sum(axis=1, keepdims=True)
@@ -174,8 +175,8 @@ def softmax_weights(z: np.ndarray) -> tuple[np.ndarray, float]:
     ``z`` is typically ``log p0 + eta * Delta``; ``-inf`` entries get weight 0.
 
     >>> p, lse = softmax_weights(np.array([0.0, -np.inf, np.log(3.0)]))
-    >>> p[[0, 2]].round(12).tolist(), bool(p[1] == 0.0), round(lse, 10)
-    ([0.25, 0.75], True, 1.3862943611)
+    >>> bool(np.allclose(p[[0, 2]], [0.25, 0.75])), bool(p[1] == 0.0), round(lse, 10)
+    (True, True, 1.3862943611)
     """
     lse = logsumexp(z)
     if not np.isfinite(lse):
