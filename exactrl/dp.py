@@ -1528,7 +1528,7 @@ def multichain_policy_iteration(
             policy[states[switch], best[switch]] = 1.0
             continue
         residuals = average_reward_residuals(mdp, g, h, theta_g)
-        Q = np.where(mdp.actions, mdp.r - g[:, None] + (mdp.P @ h).reshape(S, -1), -np.inf)
+        Q = mdp.r - g[:, None] + (mdp.P @ h).reshape(S, -1)  # -inf on infeasible pairs
         return Solution(
             algorithm="multichain-pi",
             V=h,

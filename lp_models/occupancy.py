@@ -536,14 +536,6 @@ def _discounted(
     }
 
 
-def _finite_reward_mdp(mdp: TabularMDP) -> TabularMDP:
-    """``mdp`` with 0 for the reward of infeasible pairs, for evaluating policies that put no
-    mass there (a policy-weighted sum must not meet ``-inf``: ``TabularMDP.finite_r``)."""
-    if not mdp.has_infeasible:
-        return mdp
-    return TabularMDP(P=mdp.P, r=mdp.finite_r, gamma=mdp.gamma, nu0=mdp.nu0, name=mdp.name)
-
-
 def _polish_discounted(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     r"""Policy iteration from ``policy`` (module docstring, "Polish"): ``(V^π, π, evaluations)``.
 
@@ -554,13 +546,12 @@ def _polish_discounted(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray,
     """
     from exactrl import dp
 
-    evaluation = _finite_reward_mdp(mdp)
     S, gamma = mdp.num_states, mdp.gamma
     states = np.arange(S)
     r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     policy = np.array(policy, dtype=np.float64)
     for step in range(1, POLISH_MAX_STEPS + 1):
-        V = dp.policy_evaluation(evaluation, policy)
+        V = dp.policy_evaluation(mdp, policy)
         Q = mdp.backup(V)
         on = policy > 0.0
         rho = float(np.max(np.abs(np.sum(policy * np.where(on, Q, 0.0), axis=1) - V)))
@@ -631,7 +622,7 @@ def _average(
         iterations += more
     else:
         h_conic, bias = h_first, "feasible (not unique: multichain, the optimal gain varies)"
-    Q_conic = np.where(mdp.actions, mdp.r - g_conic[:, None] + _expect(mdp, h_conic), -np.inf)
+    Q_conic = mdp.r - g_conic[:, None] + _expect(mdp, h_conic)  # -inf on infeasible pairs
     certificate = {
         "duality_gap": abs(primal_value - float(weight @ g_conic)),
         "flow_residual": float(
@@ -652,7 +643,7 @@ def _average(
     polished = dp.multichain_policy_iteration(mdp, policy0=conic_policy)
     g = np.asarray(polished.extras["gain_vector"])
     V = np.asarray(polished.V) - float(polished.V[reference])
-    Q = np.where(mdp.actions, mdp.r - g[:, None] + _expect(mdp, V), -np.inf)
+    Q = mdp.r - g[:, None] + _expect(mdp, V)
     check = _average_certificate(mdp, g, V, theta_g)
     certificate.update(
         polished_bellman_residual=check["bellman_residual"],
