@@ -1,7 +1,56 @@
-"""Function approximation (torch): the same objectives trained from samples with neural networks.
+r"""Function approximation (torch): exactrl's objectives trained from samples with features or
+networks, each checkable against its exact answer on tabular tasks.
 
-Empty for now; later issues add features, networks and gymnasium tasks. It imports :mod:`exactrl`,
-never the other way round, and imports torch lazily.
+A learner is one objective of ``DESIGN.md`` (:data:`LEARNERS`): its config dataclass (the shared
+:class:`~function_approx.config.TrainConfig` fields and the objective's parameters, named as in
+the exact solver) -> :func:`create` -> a :class:`~function_approx.trainer.Trainer` with ``fit``,
+``evaluate``, ``save``/``load`` and ``q_table``:
+
+>>> import function_approx as fa                                        # doctest: +SKIP
+>>> run = fa.create(fa.make_config("iql", steps=2000, lr=0.1), "nchain:gamma=0.9")  # doctest: +SKIP
+>>> summary = run.fit()                                                  # doctest: +SKIP
+>>> run.q_table().shape                                                  # doctest: +SKIP
+(5, 2)
+
+This package imports torch; :mod:`exactrl` never imports it (the command line loads it lazily for
+``train`` and ``crosscheck``).
 """
 
-__all__: list[str] = []
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__ = ["LEARNERS", "create", "learner_class", "make_config"]
+
+#: name -> (module, class) of each learner; loaded on first use.
+LEARNERS: dict[str, tuple[str, str]] = {
+    "iql": ("function_approx.learners.iql", "IQL"),
+}
+
+
+def learner_class(name: str) -> type:
+    """The learner class registered as ``name`` (one clear error line for an unknown one)."""
+    from exactrl.errors import InvalidInputError
+
+    key = name.strip().lower() if isinstance(name, str) else name
+    if key not in LEARNERS:
+        raise InvalidInputError(
+            f"unknown learner {name!r}; valid: {', '.join(LEARNERS)} (see exactrl list)"
+        )
+    module, cls = LEARNERS[key]
+    return getattr(importlib.import_module(module), cls)
+
+
+def make_config(name: str, **values: Any):
+    """The config of learner ``name`` with ``values`` set (defaults elsewhere)."""
+    from function_approx.config import config_from_dict
+
+    return config_from_dict(learner_class(name).config_class, values)
+
+
+def create(cfg, env, **kwargs: Any):
+    """Build the trainer of ``cfg`` on ``env``: see :func:`function_approx.runs.create`."""
+    from function_approx.runs import create as _create
+
+    return _create(cfg, env, **kwargs)

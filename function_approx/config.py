@@ -1,0 +1,137 @@
+"""The fields every learner's config shares, and their validation.
+
+A learner's config is a dataclass that extends :class:`TrainConfig` with the parameters of its
+objective, named as in exactrl's exact solver of that objective (``tau``, ``beta``, ``alpha``,
+``eta``, ...), so that :mod:`function_approx.exact` can hand them to it unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from typing import Any, ClassVar
+
+from exactrl.errors import InvalidInputError
+from function_approx.features import parse_features
+
+__all__ = ["LR_SCHEDULES", "OPTIMIZERS", "TrainConfig", "config_from_dict", "objective_params"]
+
+LR_SCHEDULES = ("cosine", "constant")
+OPTIMIZERS = ("adam", "sgd")
+DTYPES = ("float32", "float64")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Training settings shared by every learner.
+
+    Attributes
+    ----------
+    steps : int
+        Gradient steps (one update of every network per step).
+    batch_size : int or None
+        Transitions per minibatch, drawn uniformly with replacement; ``None``: the expected loss
+        over the whole dataset, aggregated by (s, a, s', r), every step.
+    lr : float
+        The optimizer's learning rate at step 0.
+    lr_schedule : str
+        ``"cosine"`` (decayed to 0 at ``steps``: what makes minibatch SGD converge) or
+        ``"constant"``.
+    optimizer : str
+        ``"adam"`` or ``"sgd"``.
+    features : str
+        The ``--features`` spec (:mod:`function_approx.features`).
+    polyak : float
+        Target-network rate: ``target <- target + polyak (net - target)`` after each step; 1
+        copies the network.
+    seed : int
+        Seeds the networks' initialization, the batches and every other draw.
+    device : str
+        ``"cpu"`` or ``"cuda"``.
+    dtype : str
+        ``"float32"`` or ``"float64"`` at the torch boundary.
+    log_every : int
+        Steps between rows of ``metrics.csv``.
+    eval_every : int
+        Steps between evaluations (also logged).
+    eval_episodes : int
+        Episodes per evaluation on gymnasium tasks.
+    checkpoint_every : int
+        Steps between checkpoints (and one at the end).
+    """
+
+    #: The registry name of the learner this config is for (function_approx.LEARNERS).
+    learner: ClassVar[str] = ""
+
+    steps: int = 5000
+    batch_size: int | None = None
+    lr: float = 0.01
+    lr_schedule: str = "cosine"
+    optimizer: str = "adam"
+    features: str = "onehot"
+    polyak: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"
+    log_every: int = 100
+    eval_every: int = 1000
+    eval_episodes: int = 10
+    checkpoint_every: int = 1000
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "log_every", "eval_every", "eval_episodes", "checkpoint_every"):
+            _positive_int(name, getattr(self, name))
+        if self.batch_size is not None:
+            _positive_int("batch_size", self.batch_size)
+        _positive_real("lr", self.lr)
+        _choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        _choice("optimizer", self.optimizer, OPTIMIZERS)
+        _choice("dtype", self.dtype, DTYPES)
+        if not _real(self.polyak) or not 0.0 < self.polyak <= 1.0:
+            raise InvalidInputError(f"polyak must be in (0, 1]; got {self.polyak!r}")
+        if not isinstance(self.seed, numbers.Integral) or isinstance(self.seed, bool):
+            raise InvalidInputError(f"seed must be an integer; got {self.seed!r}")
+        if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
+            raise InvalidInputError(f"device must be cpu or cuda; got {self.device!r}")
+        parse_features(self.features)
+
+
+def _real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _positive_int(name: str, value: Any) -> None:
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+        raise InvalidInputError(f"{name} must be a positive integer; got {value!r}")
+
+
+def _positive_real(name: str, value: Any) -> None:
+    if not _real(value) or value <= 0:
+        raise InvalidInputError(f"{name} must be a positive finite number; got {value!r}")
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise InvalidInputError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+
+
+_SHARED = frozenset(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def objective_params(config: TrainConfig) -> dict[str, Any]:
+    """The fields a learner's config adds to :class:`TrainConfig`: its objective's parameters."""
+    return {
+        f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name not in _SHARED
+    }
+
+
+def config_from_dict(cls: type[TrainConfig], values: dict[str, Any]) -> TrainConfig:
+    """``cls(**values)``, with one clear line for a key ``cls`` does not have."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise InvalidInputError(
+            f"{cls.__name__} has no field {unknown[0]!r}; valid: {', '.join(sorted(names))}"
+        )
+    return cls(**values)

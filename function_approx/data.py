@@ -1,0 +1,235 @@
+r"""Batches: what a learner's update sees, drawn from a dataset once for every learner.
+
+A :class:`Batch` is a weighted set of transitions :math:`\xi_n = (s_n, a_n, r_n, s'_n, d_n)` with
+weights :math:`w_n \ge 0`, :math:`\sum_n w_n = 1`, and :math:`d_n` the discount of the bootstrap
+(:math:`\gamma(1 - \mathrm{done}_n)`: a terminal transition does not bootstrap). Every learner's
+loss is :math:`\sum_n w_n \ell(\xi_n)`; two sources fill it:
+
+- :class:`Minibatches` draws :math:`B` transitions uniformly with replacement, :math:`w_n = 1/B`:
+  an unbiased estimate of the dataset-average loss (what deep RL libraries run).
+- :class:`ExpectedBatches` gives the whole dataset, aggregated: the distinct :math:`(s, a, s', r,
+  d)` of a tabular dataset with :math:`w = \mathrm{count}/N`, so :math:`\sum w\,\ell` *is* the
+  dataset-average loss, at a cost of :math:`O(S\cdot A + \mathrm{nnz})` per step, whatever N. On
+  vector tasks (nothing to aggregate) it is the full batch, :math:`w = 1/N`. Its gradient steps are
+  deterministic, so a learner converges to the exact stationary point of its objective on the data
+  (the cross-checks' mode).
+
+``init_obs``/``init_weight`` carry the start distribution :math:`\nu_0` for the
+:math:`(1-\gamma)\langle\nu_0, V\rangle` term of REPS and Q-REPS. ``index`` is each entry's row in
+the table (Q-REPS' MinMax samplers keep a distribution over those rows).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import torch
+
+from exactrl.errors import InvalidInputError
+
+__all__ = ["Batch", "ExpectedBatches", "Minibatches", "TransitionTable", "make_source"]
+
+
+@dataclasses.dataclass
+class Batch:
+    """Weighted transitions as tensors (module docstring); ``obs`` are state indices (int64) on
+    tabular tasks and float vectors on vector tasks."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    discount: torch.Tensor
+    weight: torch.Tensor
+    init_obs: torch.Tensor
+    init_weight: torch.Tensor
+    index: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+
+@dataclasses.dataclass
+class TransitionTable:
+    """A dataset's transitions as numpy arrays, before they become tensors.
+
+    Attributes
+    ----------
+    obs, next_obs : ndarray, shape (N,) int64 or (N, obs_dim) float
+    action : ndarray of int64, shape (N,)
+    reward, discount : ndarray of float64, shape (N,)
+    init_obs : ndarray, shape (K,) or (K, obs_dim)
+        Start states.
+    init_weight : ndarray, shape (K,)
+        Their probabilities (summing to 1).
+    tabular : bool
+        Observations are state indices.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    discount: np.ndarray
+    init_obs: np.ndarray
+    init_weight: np.ndarray
+    tabular: bool
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    @classmethod
+    def from_dataset(
+        cls, dataset: Any, gamma: float, nu0: np.ndarray | None = None
+    ) -> TransitionTable:
+        """An :class:`exactrl.datasets.Dataset`: :math:`d_n = \\gamma(1-\\mathrm{done}_n)`; the
+        start distribution ``nu0`` (S,) if given, else the episodes' first states."""
+        discount = gamma * (1.0 - dataset.done.astype(np.float64))
+        return cls._tabular(dataset, discount, dataset.num_states, nu0, first=dataset.episode)
+
+    @classmethod
+    def from_transitions(cls, batch: Any, gamma: float, nu0: np.ndarray) -> TransitionTable:
+        """An :class:`exactrl.sampling.Transitions` batch drawn from an occupancy measure, as the
+        sampled REPS/Q-REPS of :mod:`exactrl.sampled` see it: the terminal state is an absorbing
+        state of the MDP, so every transition bootstraps, :math:`d_n = \\gamma`."""
+        discount = np.full(len(batch), float(gamma))
+        return cls._tabular(batch, discount, len(nu0), nu0, first=None)
+
+    @classmethod
+    def _tabular(cls, data, discount, S, nu0, first) -> TransitionTable:
+        if nu0 is None:
+            starts = data.s[np.r_[True, first[1:] != first[:-1]]]
+            nu0 = np.bincount(starts, minlength=S) / len(starts)
+        nu0 = np.asarray(nu0, dtype=np.float64)
+        init = np.flatnonzero(nu0 > 0)
+        return cls(
+            obs=np.asarray(data.s, dtype=np.int64),
+            action=np.asarray(data.a, dtype=np.int64),
+            reward=np.asarray(data.r, dtype=np.float64),
+            next_obs=np.asarray(data.s_next, dtype=np.int64),
+            discount=discount,
+            init_obs=init,
+            init_weight=nu0[init],
+            tabular=True,
+        )
+
+    def aggregated(self) -> tuple[TransitionTable, np.ndarray]:
+        """The distinct (s, a, s', r, d) of a tabular table and their frequencies count/N."""
+        if not self.tabular:
+            return self, np.full(len(self), 1.0 / len(self))
+        keys = np.column_stack(
+            [self.obs, self.action, self.next_obs, self.reward, self.discount]
+        ).astype(np.float64)
+        unique, counts = np.unique(keys, axis=0, return_counts=True)
+        table = dataclasses.replace(
+            self,
+            obs=unique[:, 0].astype(np.int64),
+            action=unique[:, 1].astype(np.int64),
+            next_obs=unique[:, 2].astype(np.int64),
+            reward=unique[:, 3].copy(),
+            discount=unique[:, 4].copy(),
+        )
+        return table, counts / len(self)
+
+
+class _Tensors:
+    """A table's arrays as tensors on the device, in the learner's float dtype."""
+
+    def __init__(self, table: TransitionTable, dtype: torch.dtype, device: torch.device) -> None:
+        def obs(x):
+            x = torch.tensor(np.asarray(x), device=device)
+            return x if table.tabular else x.to(dtype)
+
+        def real(x):
+            return torch.tensor(np.asarray(x), dtype=dtype, device=device)
+
+        self.obs, self.next_obs = obs(table.obs), obs(table.next_obs)
+        self.action = torch.tensor(np.asarray(table.action), device=device)
+        self.reward, self.discount = real(table.reward), real(table.discount)
+        self.init_obs, self.init_weight = obs(table.init_obs), real(table.init_weight)
+        self.n = len(table)
+
+    def batch(self, index: torch.Tensor | None, weight: torch.Tensor) -> Batch:
+        pick = (lambda x: x) if index is None else (lambda x: x[index])
+        rows = torch.arange(self.n, device=weight.device) if index is None else index
+        return Batch(
+            obs=pick(self.obs),
+            action=pick(self.action),
+            reward=pick(self.reward),
+            next_obs=pick(self.next_obs),
+            discount=pick(self.discount),
+            weight=weight,
+            init_obs=self.init_obs,
+            init_weight=self.init_weight,
+            index=rows,
+        )
+
+
+class ExpectedBatches:
+    """The whole dataset, aggregated, every step (module docstring). Stateless."""
+
+    def __init__(self, table: TransitionTable, dtype: torch.dtype, device: torch.device) -> None:
+        table, weight = table.aggregated()
+        self.table = table
+        self._batch = _Tensors(table, dtype, device).batch(
+            None, torch.as_tensor(weight, dtype=dtype, device=device)
+        )
+
+    def __len__(self) -> int:
+        return len(self._batch)
+
+    def next(self) -> Batch:
+        return self._batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class Minibatches:
+    """``batch_size`` transitions drawn uniformly with replacement, by a seeded torch generator
+    whose state the checkpoints keep."""
+
+    def __init__(
+        self,
+        table: TransitionTable,
+        batch_size: int,
+        seed: int,
+        dtype: torch.dtype,
+        device: torch.device,
+    ) -> None:
+        self.table = table
+        self.batch_size = batch_size
+        self._tensors = _Tensors(table, dtype, device)
+        self._device = device
+        self._generator = torch.Generator(device="cpu").manual_seed(seed)
+        self._weight = torch.full((batch_size,), 1.0 / batch_size, dtype=dtype, device=device)
+
+    def next(self) -> Batch:
+        index = torch.randint(self._tensors.n, (self.batch_size,), generator=self._generator)
+        return self._tensors.batch(index.to(self._device), self._weight)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._generator.set_state(state["generator"])
+
+
+def make_source(
+    table: TransitionTable,
+    batch_size: int | None,
+    seed: int,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> ExpectedBatches | Minibatches:
+    """:class:`ExpectedBatches` for ``batch_size=None``, else :class:`Minibatches`."""
+    if len(table) == 0:
+        raise InvalidInputError("the dataset has no transitions; a learner needs at least one")
+    if batch_size is None:
+        return ExpectedBatches(table, dtype, device)
+    return Minibatches(table, batch_size, seed, dtype, device)

@@ -1,0 +1,1 @@
+"""The learners: each trains one objective of ``DESIGN.md`` and writes only its update."""
