@@ -123,7 +123,11 @@ from exactrl.errors import InvalidInputError
 from exactrl.features import check_phi, check_psi
 from exactrl.iql import iql
 from exactrl.mdp import TabularMDP
-from exactrl.sampled import empirical_qreps_step, sampled_reps_step
+from exactrl.sampled import (
+    empirical_qreps_step,
+    population_empirical_qreps_step,
+    sampled_reps_step,
+)
 from exactrl.sampling import Transitions, check_transitions
 
 __all__ = [
@@ -527,8 +531,12 @@ def exact_target(
         REPS's policy on states without samples (uniform by default).
     mdp : TabularMDP
         The true MDP the data come from (γ, ν0, sizes, feasible actions).
-    data : Dataset or Transitions
-        The learner's data (episodes, or i.i.d. transitions for Q-REPS/REPS).
+    data : Dataset or Transitions or None
+        The learner's data (episodes, or i.i.d. transitions for Q-REPS/REPS). ``None`` for
+        ``qreps`` only: the population limit
+        (:func:`exactrl.sampled.population_empirical_qreps_step`), the data being every
+        :math:`(s, a, s')` with weight :math:`p_0(s,a)P(s'\mid s,a)`,
+        :math:`p_0` the occupancy measure of :math:`\pi_0` (``support`` is :math:`p_0 > 0`).
 
     Returns
     -------
@@ -556,18 +564,29 @@ def exact_target(
     params = _check_params(algorithm, params)
     if not isinstance(mdp, TabularMDP):
         raise InvalidInputError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
+    if data is None and algorithm != "qreps":
+        raise InvalidInputError(
+            f"{algorithm} needs data (a Dataset or Transitions); only qreps has a population "
+            "target (data=None)"
+        )
     if algorithm in OFFLINE:
         return _offline(algorithm, params, mdp, _as_dataset(data, mdp))
-    batch = _as_transitions(data, mdp)
     S, A = mdp.num_states, mdp.num_actions
-    weights = _pair_weights(batch.s, batch.a, S, A)
     pi0 = params.pop("pi0", None)
     if algorithm == "qreps":
         phi = params.pop("phi", None)
         log_pi0 = None if pi0 is None else safe_log(_table("pi0", pi0, (S, A)))
-        step = empirical_qreps_step(batch, mdp, phi=phi, log_pi0=log_pi0, **params)
+        if data is None:  # the N -> infinity limit: every (s, a, s') weighted p0(s,a) P(s'|s,a)
+            step = population_empirical_qreps_step(mdp, phi=phi, log_pi0=log_pi0, **params)
+            weights = dp.occupancy_measure(mdp, mdp.uniform_policy() if pi0 is None else pi0)
+        else:
+            batch = _as_transitions(data, mdp)
+            weights = _pair_weights(batch.s, batch.a, S, A)
+            step = empirical_qreps_step(batch, mdp, phi=phi, log_pi0=log_pi0, **params)
         features, rows = (None if phi is None else check_phi(phi, mdp)), S * A
     else:
+        batch = _as_transitions(data, mdp)
+        weights = _pair_weights(batch.s, batch.a, S, A)
         psi = params.pop("psi", None)
         step = sampled_reps_step(batch, mdp, psi=psi, policy=pi0, **params)
         features, rows = (None if psi is None else check_psi(psi, mdp)), S

@@ -65,9 +65,10 @@ def test_no_torch() -> None:
 class Aggregated:
     """The distinct (s, a, s', r, done) of the data with weights count/N."""
 
-    def __init__(self, data, S: int, A: int, gamma: float, *, ignore_done: bool = False):
+    def __init__(self, data, S: int, A: int, gamma: float, *, ignore_done=False, weights=None):
         keys = np.column_stack([data.s, data.a, data.s_next, data.r, data.done.astype(float)])
-        unique, counts = np.unique(keys, axis=0, return_counts=True)
+        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+        counts = np.bincount(inverse.ravel(), weights=weights, minlength=len(unique))
         self.S, self.A = S, A
         self.s = unique[:, 0].astype(int)
         self.a = unique[:, 1].astype(int)
@@ -438,6 +439,51 @@ def test_linear_features_gridmaze_coarse() -> None:
     assert np.max(np.abs(psi.T @ grad) / (psi.T @ agg.state_mass)) < STATIONARY
 
 
+def test_qreps_population() -> None:
+    """data=None: the population ELBE, every (s, a, s') weighted p0(s, a) P(s'|s, a) with p0
+    the occupancy measure of the uniform policy, is stationary at the target."""
+    mdp = envs.make("nchain:gamma=0.9")
+    S, A = mdp.num_states, mdp.num_actions
+    p0 = dp.occupancy_measure(mdp, mdp.uniform_policy())
+    P = mdp.dense_P()
+    s, a, t = np.nonzero(P > 0)
+    reward = np.asarray(mdp.R[s * A + a, t]).ravel()  # NChain's reward depends on s'
+    triples = Transitions(s=s, a=a, r=reward, s_next=t, done=np.zeros(s.size, bool))
+    agg = Aggregated(triples, S, A, GAMMA, ignore_done=True, weights=p0[s, a] * P[s, a, t])
+    target = exact_target("qreps", {"eta": 0.5, "alpha": 2.0}, mdp, None)
+    assert np.array_equal(target.support, p0 > 0) and np.allclose(target.weights, p0)
+    log_pi0 = np.full((S, A), -np.log(A))
+    _, grad, _ = qreps_loss(agg, np.array(target.Q), mdp.nu0, 0.5, 2.0, log_pi0)
+    assert agg.normalized_Q(grad) < STATIONARY
+    sampled = exact_target("qreps", {"eta": 0.5, "alpha": 2.0}, mdp, as_dataset(
+        sample_transitions(mdp, p0, 2000, np.random.default_rng(0)), S, A))  # fmt: skip
+    _, grad, _ = qreps_loss(agg, np.array(sampled.Q), mdp.nu0, 0.5, 2.0, log_pi0)
+    assert agg.normalized_Q(grad) > MOVED  # a finite sample's answer is another one
+
+
+def test_infeasible_actions() -> None:
+    """An infeasible pair is -inf in every target and never compared; CQL-IM's one-hot row at
+    a state never left sits on a feasible action."""
+    base = envs.make("lineworld:n=4,gamma=0.9")
+    r = np.array(base.r)
+    r[2, 0] = -np.inf
+    r[4, 0] = -np.inf  # the terminal, never left by these data
+    mdp = TabularMDP(P=base.dense_P(), r=r, gamma=0.9, nu0=base.nu0)
+    data = dataset_from_spec(mdp, "uniform,episodes=30,horizon=20,seed=0")
+    agg = Aggregated(data, mdp.num_states, mdp.num_actions, mdp.gamma)
+    for algorithm in ("iql", "eiql", "cql", "cql-im", "bc"):
+        target = exact_target(algorithm, {}, mdp, data)
+        assert np.isneginf(target.Q[2, 0]) and not target.support[2, 0]
+        assert target.unsupported_pairs == int((mdp.actions & ~agg.seen).sum())
+        out = target.compare(np.where(target.support, target.Q, 0.0), target.policy, mdp)
+        assert out["max_abs_error"] == 0.0 and abs(out["policy_value_gap"]) < 1e-12
+    Q = np.array(exact_target("cql-im", {"temp": 0.5}, mdp, data).Q)
+    assert Q[4, 1] == 0.0 and np.isneginf(Q[4, 0])
+    with np.errstate(divide="ignore"):
+        bonus = 0.5 * np.log(agg.pair_mass / np.maximum(agg.state_mass, 1e-300)[:, None])
+    assert agg.normalized_Q(cql_gradient(agg, Q, Q, 1.0, bonus)) < STATIONARY
+
+
 def test_qreps_with_done_discount_has_no_stationary_point() -> None:
     """With d = gamma (1 - done) the ELBE's gradient sums to -gamma * (z-mass of the done
     transitions) < 0 and G falls along Q + c for ever: there is no answer to compare with, so the
@@ -569,6 +615,8 @@ def test_bad_input() -> None:
         exact_target("eiql", {"form": "paper"}, mdp, data)
     with pytest.raises(InvalidInputError, match=r"Dataset or exactrl\.sampling\.Transitions"):
         exact_target("iql", {}, mdp, [1, 2, 3])
+    with pytest.raises(InvalidInputError, match="only qreps has a population target"):
+        exact_target("reps", {"eta": 1.0}, mdp, None)
     with pytest.raises(InvalidInputError, match="the data have S = 11"):
         exact_target("iql", {}, mdp, dataset_from_spec(envs.make("lineworld"), "uniform"))
     target = exact_target("iql", {}, mdp, data)
