@@ -36,9 +36,10 @@ Conventions where the learner's loss and the exact route could differ, and how t
 - **done.** The learner bootstraps :math:`d_n V(s'_n)` with :math:`d_n = 0` on done transitions;
   the empirical MDP bootstraps :math:`\gamma\hat V(s')` with :math:`s'` the terminal state
   :math:`S-1`. When the data never leave :math:`S-1` it is a state *never left*, whose value is 0
-  in every one of these fixed points (a zero-reward self-loop with a uniform :math:`\hat\pi_b`
-  row), so the two agree. When the data do leave it (an episode started there, or transitions
-  drawn from an occupancy measure, which puts mass on its self-loops), its value need not be 0
+  in each of these fixed points (a zero-reward self-loop with a uniform :math:`\hat\pi_b` row;
+  for CQL-IM see the next item), so the two agree. When the data do leave it (an episode
+  started there, or transitions drawn from an occupancy measure, which puts mass on its
+  self-loops), its value need not be 0
   (CQL's penalty, EIQL's ``q_init``), so the target is computed on the dataset with one more
   state :math:`S`, never left, into which every done transition leads instead: exactly
   :math:`d_n = 0`. ``model`` is then that :math:`(S+1)`-state empirical MDP; the tables are cut
@@ -133,6 +134,7 @@ from exactrl.sampling import Transitions, check_transitions
 __all__ = [
     "ALGORITHMS",
     "GAUGES",
+    "OFFLINE",
     "PARAMETERS",
     "ExactTarget",
     "empirical_backup",
@@ -150,6 +152,7 @@ PARAMETERS: Mapping[str, tuple[str, ...]] = {
     "reps": ("eta", "psi", "pi0"),
 }
 ALGORITHMS: tuple[str, ...] = tuple(PARAMETERS)
+#: The learners trained on a fixed dataset, whose target lives on its empirical MDP.
 OFFLINE: tuple[str, ...] = ("iql", "eiql", "cql", "cql-im", "bc")
 #: How a comparison removes the objective's flat directions.
 GAUGES: tuple[str, ...] = ("none", "constant", "per-state")
