@@ -93,6 +93,7 @@ from exactrl.envs.npz import read_arrays
 from exactrl.errors import InvalidInputError
 
 __all__ = [
+    "DEFAULT_EPISODES",
     "ENV_ID",
     "NUM_ACTIONS",
     "OBS_DIM",
@@ -873,9 +874,13 @@ def gym_dataset_from_spec(spec: str) -> GymDataset:
             f"one of {', '.join(QUALITIES)}) or PATH.npz"
         )
     if quality not in QUALITIES:
-        raise _unknown(f"quality in dataset spec {spec!r}:", quality, QUALITIES)
+        error = _unknown("quality", quality, QUALITIES)
+        raise InvalidInputError(f"dataset spec {spec!r}: {error}")
     options = _options(spec, items, ("episodes", "seed"))
-    return make_dataset(quality, **options)
+    try:
+        return make_dataset(quality, **options)
+    except InvalidInputError as error:
+        raise InvalidInputError(f"dataset spec {spec!r}: {error}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
