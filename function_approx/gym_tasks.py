@@ -748,41 +748,40 @@ def returns_to_go(data: GymDataset, gamma: float) -> np.ndarray:
     return G
 
 
-def batch_arrays(data: GymDataset, gamma: float, dtype=np.float32) -> dict[str, np.ndarray]:
-    r"""The numpy arrays of a trainer ``Batch`` over the whole dataset (FA_SPEC data conventions).
+def batch_arrays(data: GymDataset, gamma: float) -> dict[str, np.ndarray]:
+    r"""The arrays of the trainer's transition table over the whole dataset (FA_SPEC data
+    conventions): ``function_approx.data.TransitionTable(**batch_arrays(data, gamma),
+    tabular=False)``.
 
-    ``discount`` :math:`= \gamma\,(1 - \mathrm{terminated})`: truncation bootstraps. Each
-    transition is its own entry (continuous states do not repeat), so the expected-loss weights
-    are :math:`1/N`; the start states are the first observations of the episodes, weight
-    :math:`1/E` each (the empirical :math:`\nu_0` of the :math:`(1-\gamma)\langle\nu_0, V\rangle`
-    terms).
+    ``discount`` :math:`= \gamma\,(1 - \mathrm{terminated})`: truncation bootstraps. The start
+    states are the first observations of the episodes, weight :math:`1/E` each (the empirical
+    :math:`\nu_0` of the :math:`(1-\gamma)\langle\nu_0, V\rangle` terms). Continuous states do
+    not repeat, so the expected-loss weights are :math:`1/N` (the trainer's full batch).
 
     Returns
     -------
     dict
-        ``obs`` (N, 4), ``action`` (N,) int64, ``reward`` (N,), ``next_obs`` (N, 4),
-        ``discount`` (N,), ``weight`` (N,), ``init_obs`` (E, 4), ``init_weight`` (E,),
-        ``index`` (N,) int64 = arange(N); floats in ``dtype``.
+        ``obs``, ``next_obs`` (N, 4) float32 (the learner casts to its dtype); ``action`` (N,)
+        int64; ``reward``, ``discount`` (N,) float64; ``init_obs`` (E, 4) float32;
+        ``init_weight`` (E,) float64.
 
     Examples
     --------
     >>> data = collect_episodes(lambda obs: 1, 1, np.random.default_rng(0))
     >>> arrays = batch_arrays(data, 0.99)
-    >>> float(arrays["discount"][-1]), bool(abs(arrays["discount"][0] - 0.99) < 1e-6)
-    (0.0, True)
+    >>> float(arrays["discount"][-1]), float(arrays["discount"][0])
+    (0.0, 0.99)
     """
     gamma = _check_gamma(gamma)
-    N, starts = len(data), data.starts
+    starts = data.starts
     return {
-        "obs": data.obs.astype(dtype),
+        "obs": data.obs.copy(),
         "action": data.action.copy(),
-        "reward": data.reward.astype(dtype),
-        "next_obs": data.next_obs.astype(dtype),
-        "discount": (gamma * (1.0 - data.terminated)).astype(dtype),
-        "weight": np.full(N, 1.0 / max(N, 1), dtype=dtype),
-        "init_obs": data.obs[starts].astype(dtype),
-        "init_weight": np.full(starts.size, 1.0 / max(starts.size, 1), dtype=dtype),
-        "index": np.arange(N, dtype=np.int64),
+        "reward": data.reward.copy(),
+        "next_obs": data.next_obs.copy(),
+        "discount": gamma * (1.0 - data.terminated.astype(np.float64)),
+        "init_obs": data.obs[starts],
+        "init_weight": np.full(starts.size, 1.0 / max(starts.size, 1)),
     }
 
 

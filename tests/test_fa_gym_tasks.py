@@ -216,7 +216,7 @@ def test_discount_zero_only_at_true_termination() -> None:
     expert = collect_episodes(behavior_policy("expert"), 1, np.random.default_rng(0))
     falls = collect_episodes(lambda obs: 1, 2, np.random.default_rng(0))
     for data in (expert, falls):
-        arrays = batch_arrays(data, GAMMA, dtype=np.float64)
+        arrays = batch_arrays(data, GAMMA)
         ends = data.terminated | data.truncated
         # a true terminal is out of bounds; every other next state is inside
         outside = (np.abs(data.next_obs[:, 0]) > X_LIMIT) | (
@@ -233,12 +233,23 @@ def test_batch_arrays_shapes_and_weights() -> None:
     data = make_dataset("medium-expert", episodes=3, seed=0)
     arrays = batch_arrays(data, GAMMA)
     N, E = len(data), data.num_episodes
+    assert set(arrays) == {
+        "obs",
+        "action",
+        "reward",
+        "next_obs",
+        "discount",
+        "init_obs",
+        "init_weight",
+    }  # the fields of function_approx.data.TransitionTable but ``tabular``
     assert arrays["obs"].shape == arrays["next_obs"].shape == (N, 4)
     assert arrays["obs"].dtype == np.float32 and arrays["action"].dtype == np.int64
-    assert arrays["init_obs"].shape == (E, 4) and E == 3
-    assert arrays["weight"].sum() == pytest.approx(1.0, abs=1e-6)
-    assert arrays["init_weight"].sum() == pytest.approx(1.0, abs=1e-6)
-    np.testing.assert_array_equal(arrays["index"], np.arange(N))
+    assert arrays["reward"].dtype == arrays["discount"].dtype == np.float64
+    lengths = np.bincount(data.episode)  # 2 medium episodes, then 1 expert one of 500 steps
+    assert E == 3 and lengths[-1] == 500
+    starts = [0, lengths[0], lengths[0] + lengths[1]]
+    np.testing.assert_array_equal(arrays["init_obs"], data.obs[starts])
+    np.testing.assert_allclose(arrays["init_weight"], np.full(E, 1 / 3), rtol=1e-15)
     with pytest.raises(InvalidInputError, match="gamma must lie in"):
         batch_arrays(data, 1.5)
 
