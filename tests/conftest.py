@@ -59,3 +59,13 @@ def two_state_mdp() -> TabularMDP:
     P[1, 1] = [0.0, 1.0]
     r = np.array([[5.0, 10.0], [-1.0, -1.0]])
     return TabularMDP(P=P, r=r, gamma=0.95, nu0=[1.0, 0.0], name="puterman-6.2.1")
+
+
+@pytest.fixture(autouse=True)
+def _no_progress_lines(monkeypatch):
+    """A solve that passes ``PROGRESS_AFTER_S`` on a loaded machine prints a progress line on
+    stderr, which tests that check stderr would read as noise: off in tests (the progress test
+    sets its own threshold)."""
+    from exactrl import cli
+
+    monkeypatch.setattr(cli, "PROGRESS_AFTER_S", 1e6)
