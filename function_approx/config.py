@@ -59,6 +59,10 @@ class TrainConfig:
         Episodes per evaluation on gymnasium tasks.
     checkpoint_every : int
         Steps between checkpoints (and one at the end).
+    iteration_steps : int
+        Online tasks (REPS/Q-REPS on CartPole): steps per iteration, on that iteration's data.
+    iteration_episodes : int
+        Online tasks: episodes the current policy runs at the start of each iteration.
     """
 
     #: The registry name of the learner this config is for (function_approx.LEARNERS).
@@ -78,9 +82,19 @@ class TrainConfig:
     eval_every: int = 1000
     eval_episodes: int = 10
     checkpoint_every: int = 1000
+    iteration_steps: int = 300
+    iteration_episodes: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("steps", "log_every", "eval_every", "eval_episodes", "checkpoint_every"):
+        for name in (
+            "steps",
+            "log_every",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+            "iteration_steps",
+            "iteration_episodes",
+        ):
             _positive_int(name, getattr(self, name))
         if self.batch_size is not None:
             _positive_int("batch_size", self.batch_size)

@@ -29,7 +29,14 @@ import torch
 
 from exactrl.errors import InvalidInputError
 
-__all__ = ["Batch", "ExpectedBatches", "Minibatches", "TransitionTable", "make_source"]
+__all__ = [
+    "Batch",
+    "ExpectedBatches",
+    "Minibatches",
+    "OnlineBatches",
+    "TransitionTable",
+    "make_source",
+]
 
 
 @dataclasses.dataclass
@@ -233,3 +240,92 @@ def make_source(
     if batch_size is None:
         return ExpectedBatches(table, dtype, device)
     return Minibatches(table, batch_size, seed, dtype, device)
+
+
+class OnlineBatches:
+    r"""Online data for the iterated REPS/Q-REPS: every ``iteration_steps`` steps, run the
+    learner's current (sampling) policy for ``episodes`` episodes and train on those transitions
+    only (validating-logistic-q-learning §III, Algorithm 1: iteration k runs :math:`\pi_k`, then
+    optimizes on its samples for T steps; between iterations
+    :meth:`~function_approx.learners.base.Learner.next_iteration` makes the new policy the
+    reference :math:`\pi_k`).
+
+    ``collect(policy, episodes, rng)`` returns the episodes as a dataset and ``arrays(data)`` its
+    :class:`TransitionTable` fields (:func:`function_approx.gym_tasks.collect_episodes` and
+    :func:`~function_approx.gym_tasks.batch_arrays`). Everything random comes from one numpy
+    generator whose state, with the current table and the returns so far, is in
+    :meth:`state_dict`: a resumed run collects the same episodes.
+
+    Attributes
+    ----------
+    returns : list of float
+        The undiscounted return of every episode collected so far (the learning curve).
+    """
+
+    def __init__(
+        self,
+        learner,
+        collect,
+        arrays,
+        *,
+        episodes: int,
+        iteration_steps: int,
+        batch_size: int | None,
+        seed: int,
+        dtype: torch.dtype,
+        device: torch.device,
+    ) -> None:
+        self.learner = learner
+        self.collect = collect
+        self.arrays = arrays
+        self.episodes = episodes
+        self.iteration_steps = iteration_steps
+        self.batch_size = batch_size
+        self.seed = seed
+        self.dtype, self.device = dtype, device
+        self.rng = np.random.default_rng(seed)
+        self.count = 0
+        self.returns: list[float] = []
+        self.table: TransitionTable | None = None
+        self._inner: ExpectedBatches | Minibatches | None = None
+
+    def _policy(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=self.dtype, device=self.device)[None]
+            probs = self.learner.head.probs(self.learner.policy_logits(x).double())[0]
+        return probs.cpu().numpy()
+
+    def _start(self, table: TransitionTable, iteration: int) -> None:
+        self.table = table
+        seed = self.seed + 1 + iteration
+        self._inner = make_source(table, self.batch_size, seed, self.dtype, self.device)
+
+    def next(self) -> Batch:
+        if self.count % self.iteration_steps == 0:
+            if self.count:
+                self.learner.next_iteration()
+            data = self.collect(self._policy, self.episodes, self.rng)
+            self.returns += [float(x) for x in data.returns]
+            self._start(
+                TransitionTable(**self.arrays(data), tabular=False),
+                self.count // self.iteration_steps,
+            )
+        self.count += 1
+        return self._inner.next()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "rng": self.rng.bit_generator.state,
+            "count": self.count,
+            "returns": list(self.returns),
+            "table": None if self.table is None else dataclasses.asdict(self.table),
+            "inner": None if self._inner is None else self._inner.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.returns = list(state["returns"])
+        self.count = state["count"]
+        if state["table"] is not None:  # the iteration in progress
+            self._start(TransitionTable(**state["table"]), (self.count - 1) // self.iteration_steps)
+            self._inner.load_state_dict(state["inner"])

@@ -13,6 +13,22 @@ On a tabular environment (any exactrl ``ENV``: ``nchain``, ``gridmaze:map=umaze`
 
 The trainer's default evaluation is the extracted policy's exact value in the true MDP,
 :math:`J(\pi) = \langle\nu_0, V^\pi\rangle` (``policy_value``).
+
+On CartPole (``cartpole`` or ``gym:CartPole-v1``, :mod:`function_approx.gym_tasks`) observations
+are float vectors (features ``random-relu:WxL`` or ``mlp:...``) and
+
+- the offline learners train on a :class:`~function_approx.gym_tasks.GymDataset` (given, or a
+  spec ``cartpole:QUALITY[,episodes=N][,seed=S]``, by default ``cartpole:medium``);
+- REPS and Q-REPS train online (:class:`~function_approx.data.OnlineBatches`): each iteration runs
+  the current policy for ``iteration_episodes`` episodes and takes ``iteration_steps`` steps on
+  them.
+
+Every evaluation runs the extracted policy's mode for ``eval_episodes`` seeded episodes (the same
+start states every time: :data:`EVAL_SEED`) and reports the mean ``return``, its D4RL-style
+``normalized_return`` (100 (R - R_random)/(R_expert - R_random)), and the value check that needs
+no exact solver: ``q_s0``, the learned :math:`Q(s_0, \pi(s_0))` averaged over the start states,
+beside ``mc_return_s0``, the Monte-Carlo discounted return of the same episodes. Online runs also
+log ``episodes`` and ``train_return_last5``, the mean return of the last 5 training episodes.
 """
 
 from __future__ import annotations
@@ -30,10 +46,19 @@ from function_approx.features import Features, parse_features
 from function_approx.networks import Task
 from function_approx.trainer import Trainer
 
-__all__ = ["DEFAULT_TRANSITIONS", "TabularRun", "create", "tabular_data"]
+__all__ = ["DEFAULT_TRANSITIONS", "EVAL_SEED", "GYM_ENVS", "GymRun", "TabularRun", "create"]
 
 #: REPS/Q-REPS transitions drawn when none are given (as ``exactrl sample``).
 DEFAULT_TRANSITIONS = 10_000
+
+#: The ENV strings of the vector task.
+GYM_ENVS = ("cartpole", "gym:CartPole-v1")
+
+#: Seeds the evaluation episodes (never the training data's seeds).
+EVAL_SEED = 1_000_003
+
+#: The CartPole dataset offline learners get without one.
+DEFAULT_GYM_DATASET = "cartpole:medium"
 
 
 class TabularRun(Trainer):
@@ -62,6 +87,117 @@ class TabularRun(Trainer):
     def policy_table(self) -> np.ndarray:
         """The learner's extracted (S, A) policy."""
         return self.learner.policy_table(self.mdp)
+
+
+class GymRun(Trainer):
+    """A :class:`~function_approx.trainer.Trainer` on CartPole (module docstring).
+
+    Attributes
+    ----------
+    data : GymDataset or None
+        The offline dataset (None online: the episodes are in ``source.returns``).
+    gamma : float
+    """
+
+    def __init__(self, learner, source, *, data, gamma: float, **kwargs: Any) -> None:
+        super().__init__(learner, source, **kwargs)
+        self.data = data
+        self.gamma = gamma
+
+
+def is_gym(env) -> bool:
+    """Whether ``env`` names the vector task (:data:`GYM_ENVS`)."""
+    return isinstance(env, str) and env.strip().lower() in {e.lower() for e in GYM_ENVS}
+
+
+def _gym_evaluator(run: GymRun):
+    from function_approx import gym_tasks
+
+    cfg = run.config
+
+    def evaluate(learner) -> dict[str, float]:
+        def act(obs: np.ndarray) -> int:
+            x = torch.as_tensor(obs, dtype=learner.dtype, device=learner.device)[None]
+            return int(learner.act(x)[0])
+
+        episodes = gym_tasks.collect_episodes(
+            act, cfg.eval_episodes, np.random.default_rng(EVAL_SEED)
+        )
+        returns = episodes.returns
+        starts = episodes.starts
+        s0 = torch.as_tensor(episodes.obs[starts], dtype=learner.dtype, device=learner.device)
+        a0 = torch.as_tensor(episodes.action[starts], device=learner.device)
+        q0 = learner.q_values(s0).gather(1, a0[:, None]).squeeze(1)
+        mc = gym_tasks.discounted_returns(episodes.episode_rewards(), run.gamma)
+        out = {
+            "return": float(returns.mean()),
+            "return_std": float(returns.std()),
+            "normalized_return": 100.0 * float(gym_tasks.normalized_return(returns.mean())),
+            "q_s0": float(q0.double().mean()),
+            "mc_return_s0": float(mc.mean()),
+        }
+        history = getattr(run.source, "returns", None)
+        if history:
+            out["episodes"] = float(len(history))
+            out["train_return_last5"] = float(np.mean(history[-5:]))
+        return out
+
+    return evaluate
+
+
+def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> GymRun:
+    from function_approx import gym_tasks
+    from function_approx.data import OnlineBatches
+
+    gamma = cfg_gamma(cfg)
+    task = Task(num_actions=gym_tasks.NUM_ACTIONS, gamma=gamma, obs_dim=gym_tasks.OBS_DIM)
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    learner = cls(cfg, task)
+    record = {"algorithm": cfg.learner, "env": env, **(meta or {})}
+    if cls.data == "transitions":
+        if data is not None:
+            raise InvalidInputError(
+                f"{cfg.learner} trains online on CartPole; it takes no --dataset"
+            )
+        source = OnlineBatches(
+            learner,
+            gym_tasks.collect_episodes,
+            lambda episodes: gym_tasks.batch_arrays(episodes, gamma),
+            episodes=cfg.iteration_episodes,
+            iteration_steps=cfg.iteration_steps,
+            batch_size=cfg.batch_size,
+            seed=cfg.seed,
+            dtype=dtype,
+            device=device,
+        )
+    else:
+        data = DEFAULT_GYM_DATASET if data is None else data
+        if isinstance(data, str):
+            record.setdefault("dataset", data)
+            data = gym_tasks.gym_dataset_from_spec(data)
+        if not isinstance(data, gym_tasks.GymDataset):
+            raise InvalidInputError(
+                f"offline learners on CartPole train on a GymDataset or a spec "
+                f"cartpole:QUALITY[,episodes=N][,seed=S]; got {type(data).__name__}"
+            )
+        table = TransitionTable(**gym_tasks.batch_arrays(data, gamma), tabular=False)
+        source = make_source(table, cfg.batch_size, cfg.seed, dtype, device)
+    run = GymRun(learner, source, data=data, gamma=gamma, out=out, meta=record)
+    run.evaluate_fn = evaluate or _gym_evaluator(run)
+    return run
+
+
+#: CartPole's discount unless a learner's config sets ``gamma`` (the Q-REPS paper's 0.99).
+GYM_GAMMA = 0.99
+
+
+def cfg_gamma(cfg: TrainConfig) -> float:
+    """The discount of a CartPole run: the config's ``gamma`` if it has one, else
+    :data:`GYM_GAMMA`."""
+    gamma = getattr(cfg, "gamma", None)
+    return GYM_GAMMA if gamma is None else float(gamma)
 
 
 def _mdp(env) -> tuple[TabularMDP, str]:
@@ -151,7 +287,7 @@ def create(
     out=None,
     evaluate=None,
     meta: dict[str, Any] | None = None,
-) -> TabularRun:
+) -> TabularRun | GymRun:
     """The trainer of the learner ``cfg`` configures, on ``env`` (module docstring).
 
     Parameters
@@ -159,7 +295,7 @@ def create(
     cfg : TrainConfig
         A learner's config (``function_approx.make_config("iql", ...)``).
     env : str or TabularMDP
-        An exactrl ``ENV`` string or an MDP.
+        An exactrl ``ENV`` string, an MDP, or ``cartpole``.
     data : Dataset, str, Transitions or int, optional
         Offline learners: a Dataset or a ``--dataset`` spec. REPS/Q-REPS: Transitions or their
         number N.
@@ -177,6 +313,10 @@ def create(
     if not isinstance(cfg, TrainConfig):
         raise InvalidInputError(f"create needs a learner config; got {type(cfg).__name__}")
     cls = function_approx.learner_class(cfg.learner)
+    if is_gym(env):
+        if features is not None:
+            raise InvalidInputError("CartPole has no tabular features; use features='mlp:...'")
+        return _create_gym(cfg, cls, env, data, out, evaluate, meta)
     mdp, env_name = _mdp(env)
     data, table = tabular_data(cls.data, mdp, env, data, cfg.seed)
     task = Task(

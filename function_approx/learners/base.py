@@ -76,6 +76,13 @@ class Learner(nn.Module):
         best = q == q.max(dim=-1, keepdim=True).values
         return torch.where(best, 0.0, -torch.inf)
 
+    def next_iteration(self) -> None:
+        """Iterated learners (REPS, Q-REPS online): make the current policy the reference of the
+        next iteration. The others have no iterations and refuse online data."""
+        from exactrl.errors import InvalidInputError
+
+        raise InvalidInputError(f"{self.name} is an offline learner; it does not train online")
+
     # ------------------------------------------------------------------ helpers for learners
 
     @property
