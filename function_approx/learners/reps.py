@@ -1,0 +1,214 @@
+r"""REPS (Peters et al. 2010) from samples: a value network on the dual, a weighted-NLL policy.
+
+The objective (``DESIGN.md``, "REPS"; sample form in :mod:`exactrl.sampled`). With batch weights
+:math:`w_n`, bootstrap discounts :math:`d_n` and the sampled Bellman error of state values
+:math:`\hat\delta_n = r_n + d_n V(s'_n) - V(s_n)`, the value network minimizes the empirical REPS
+dual, regularized (fixed η) or constrained (:math:`D(p\,\|\,p_k) \le \varepsilon`, the temperature
+η learned):
+
+.. math::
+
+    g(\theta) = \frac1\eta \log\sum_n w_n e^{\eta\hat\delta_n}
+        + (1-\gamma)\sum_k \nu_k V(\bar s_k), \qquad
+    g(\theta, \eta) = \eta\varepsilon + \eta\log\sum_n w_n e^{\hat\delta_n/\eta}
+        + (1-\gamma)\sum_k \nu_k V(\bar s_k)
+
+(:math:`\bar s_k, \nu_k` = ``batch.init_obs``, ``batch.init_weight``: the start distribution,
+known exactly). Its minimizer reweights the samples, :math:`z_n = \operatorname{softmax}_n(\eta
+\hat\delta_n + \log w_n)` (resp. :math:`\hat\delta_n/\eta`), the sampled :math:`p_{k+1} \propto
+p_k e^{\eta\delta}`; the policy network maximizes the weighted log-likelihood
+
+.. math::
+
+    \ell_\pi = -\sum_n z_n \log\pi(a_n\mid s_n), \qquad z \text{ detached}
+
+("Validating logistic Q-learning" §IV-C). Each step takes one gradient step on :math:`g` and one on
+:math:`\ell_\pi` with the weights at the θ that step started from.
+
+Exact counterpart. On the expected loss over N i.i.d. transitions of a tabular task (``data =
+"transitions"``: :math:`d_n = \gamma` for every transition, exactly as :mod:`exactrl.sampled`
+bootstraps through the absorbing terminal state) the stationary point is
+:func:`exactrl.sampled.sampled_reps_step` ``(batch, mdp, eta=, psi=)`` on the same transitions: its
+``V`` (= :math:`\psi\theta`, with the ``coarse``/``linear`` features the same ψ) and its ``policy``,
+the weighted frequency :math:`\pi(a\mid s) = \sum_{n\in(s,a)} z_n / \sum_{n\in s} z_n`, the exact
+maximizer of :math:`\ell_\pi` over tabular softmax policies, which the one-hot policy network
+approaches (states without samples keep the network's previous policy, as ``sampled_reps_step``
+keeps its ``policy`` argument there).
+
+The gauge. Because every transition bootstraps with the same :math:`d_n = \gamma`, :math:`V + c`
+moves every :math:`\hat\delta_n` by :math:`-(1-\gamma)c` and the start term by :math:`+(1-\gamma)c`:
+:math:`g` is flat along :math:`V + c` and the weights :math:`z` do not move. Learned and exact V are
+therefore compared up to a constant (:func:`exactrl.sampled.distance_to_exact`). With terminal
+transitions (:math:`d_n = 0`, e.g. CartPole) the flat direction is gone and V is identified.
+
+``q_table`` convention. REPS learns V, not Q (its exact solvers report :math:`r + \gamma PV`, which
+needs the model). :meth:`REPS.q_values` is **V broadcast over the actions**, :math:`Q(s, a) :=
+V(s)`: the cross-check compares it with ``np.broadcast_to(step.V[:, None], (S, A))`` on the sampled
+pairs, gauge-free (a constant shift of V shifts every entry alike), and compares the policy
+(:meth:`REPS.policy_table` against ``step.policy``) separately; :meth:`REPS.v_table` gives V
+itself.
+
+The iterated (online) algorithm. REPS iterates :math:`p_{k+1} \propto p_k e^{\eta\delta_k}`,
+:math:`\pi_{k+1} \propto p_{k+1}`. From samples (:func:`exactrl.sampled.sampled_reps`, and CartPole
+in the paper) :math:`p_k` is represented by fresh transitions of :math:`\pi_k` with uniform weights,
+and :math:`\pi_{k+1}` is the fitted policy network. One iteration is ``config.steps`` = T gradient
+steps (the paper's T = 300); between iterations the caller collects new transitions with
+:meth:`~function_approx.learners.base.Learner.act`, gives the trainer a new source and calls
+:meth:`REPS.next_iteration`, which restarts the optimizers and their schedules and keeps both
+networks (the warm start of ``sampled_reps``; the learned η carries over too)::
+
+    for k in range(K):
+        trainer.source = make_source(table_of(transitions_from(learner)), ...)
+        trainer.fit((k + 1) * cfg.steps)
+        learner.next_iteration()
+
+Minibatches. The log of a minibatch mean is a biased estimate of the log of the dataset mean
+(Jensen): with ``batch_size`` B the minibatch dual's gradient, :math:`\sum_b z_b\nabla\hat\delta_b`
+with weights normalized within the batch, is biased by :math:`O(1/B)`, so minibatch SGD settles
+near, not at, the expected-loss minimizer (measured in ``tests/test_fa_reps.py``).
+
+References
+----------
+J. Peters, K. Mülling, Y. Altün, "Relative entropy policy search", AAAI 2010.
+"Validating logistic Q-learning" (``papers/validating-logistic-q-learning.txt``), §II-B, §IV-C,
+Table I.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from exactrl.errors import InvalidInputError
+from function_approx.config import TrainConfig, _positive_real
+from function_approx.learners.base import Learner
+from function_approx.networks import Task, build_action_net, build_state_net
+
+__all__ = ["REPS", "REPSConfig"]
+
+#: η when neither ``eta`` nor ``epsilon`` is given.
+DEFAULT_ETA = 1.0
+
+
+@dataclasses.dataclass
+class REPSConfig(TrainConfig):
+    """REPS's settings: :class:`~function_approx.config.TrainConfig` and the objective's.
+
+    Exactly one of ``eta`` and ``epsilon`` (as :func:`exactrl.reps.reps`); neither: ``eta = 1``.
+
+    Attributes
+    ----------
+    eta : float or None
+        The regularized form's fixed η > 0 (the KL weight is 1/η): the dual
+        :math:`\\frac1\\eta\\log\\sum w e^{\\eta\\delta}`.
+    epsilon : float or None
+        The constrained form's KL bound ε > 0: the dual :math:`\\eta\\varepsilon + \\eta\\log\\sum
+        w e^{\\delta/\\eta}` with the temperature η learned (as log η, from η = 1, by the value
+        optimizer); its current value is :attr:`REPS.eta`.
+    """
+
+    learner: ClassVar[str] = "reps"
+
+    eta: float | None = None
+    epsilon: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.eta is not None and self.epsilon is not None:
+            raise InvalidInputError(
+                f"reps needs exactly one of eta (regularized) or epsilon (constrained); got "
+                f"eta={self.eta!r}, epsilon={self.epsilon!r}"
+            )
+        if self.epsilon is None:
+            if self.eta is None:
+                self.eta = DEFAULT_ETA
+            _positive_real("eta", self.eta)
+        else:
+            _positive_real("epsilon", self.epsilon)
+
+    @property
+    def constrained(self) -> bool:
+        """The constrained form (``epsilon`` given, η learned)."""
+        return self.epsilon is not None
+
+
+class REPS(Learner):
+    """REPS's update (module docstring): a step on the dual for V, a weighted-NLL step for π."""
+
+    name = "reps"
+    config_class = REPSConfig
+    data = "transitions"
+
+    def __init__(self, config: REPSConfig, task: Task) -> None:
+        super().__init__(config, task)
+        self.v = self.place(build_state_net(config.features, task))
+        self.pi = self.place(build_action_net(config.features, task))
+        if config.constrained:
+            self.log_eta = nn.Parameter(torch.zeros((), device=self.device, dtype=self.dtype))
+        self._optimizers_from_start()
+
+    def _optimizers_from_start(self) -> None:
+        value = list(self.v.parameters())
+        if self.config.constrained:
+            value.append(self.log_eta)
+        self.optimize("v", value)
+        self.optimize("pi", self.pi.parameters())
+
+    @property
+    def eta(self) -> float:
+        """The temperature η now: the config's (regularized) or the learned one (constrained)."""
+        return float(self.log_eta.detach().exp()) if self.config.constrained else float(self.config.eta)
+
+    def logits(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x, dual)``: :math:`x_n = \\eta\\hat\\delta_n + \\log w_n` (constrained:
+        :math:`\\hat\\delta_n/\\eta + \\log w_n`), whose softmax is the weights :math:`z`, and the
+        dual :math:`g` of the batch (module docstring)."""
+        delta = batch.reward + batch.discount * self.v(batch.next_obs) - self.v(batch.obs)
+        start = (1.0 - self.task.gamma) * (batch.init_weight * self.v(batch.init_obs)).sum()
+        log_w = torch.log(batch.weight)
+        if self.config.constrained:
+            eta = self.log_eta.exp()
+            x = delta / eta + log_w
+            return x, eta * self.config.epsilon + eta * torch.logsumexp(x, 0) + start
+        eta = self.config.eta
+        x = eta * delta + log_w
+        return x, torch.logsumexp(x, 0) / eta + start
+
+    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+        x, dual = self.logits(batch)
+        self.minimize("v", dual)
+
+        log_z = torch.log_softmax(x.detach(), 0)
+        z = log_z.exp()
+        log_prob = self.head.log_prob(self.pi(batch.obs), batch.action)
+        policy_loss = -(z * log_prob).sum()
+        self.minimize("pi", policy_loss)
+        losses = {"dual": dual.detach(), "policy_loss": policy_loss.detach()}
+        if self.config.constrained:
+            # D(z || w): the KL the constraint bounds (= epsilon at the minimizer).
+            losses["kl"] = (z * (log_z - torch.log(batch.weight))).sum()
+            losses["eta"] = self.log_eta.detach().exp()
+        return losses
+
+    def next_iteration(self) -> None:
+        """Start iteration k + 1 of the iterated algorithm (module docstring): fresh optimizers
+        and learning-rate schedules (over ``config.steps`` again); V, π and η are kept."""
+        self._optimizers_from_start()
+
+    def q_values(self, obs: torch.Tensor) -> torch.Tensor:
+        """V broadcast over the actions, :math:`Q(s, a) := V(s)` (module docstring)."""
+        v = self.v(obs)
+        return v.unsqueeze(-1).expand(*v.shape, self.task.num_actions)
+
+    def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.pi(obs)
+
+    @torch.no_grad()
+    def v_table(self, mdp) -> np.ndarray:
+        """The (S,) float64 values :math:`V(s)` over the states of a tabular ``mdp`` (gauge-free:
+        compare up to a constant)."""
+        return self.v(self._table_obs(mdp.num_states)).double().cpu().numpy()
