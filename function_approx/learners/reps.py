@@ -161,7 +161,11 @@ class REPS(Learner):
     @property
     def eta(self) -> float:
         """The temperature η now: the config's (regularized) or the learned one (constrained)."""
-        return float(self.log_eta.detach().exp()) if self.config.constrained else float(self.config.eta)
+        return (
+            float(self.log_eta.detach().exp())
+            if self.config.constrained
+            else float(self.config.eta)
+        )
 
     def logits(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x, dual)``: :math:`x_n = \\eta\\hat\\delta_n + \\log w_n` (constrained:
