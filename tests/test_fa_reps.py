@@ -120,11 +120,11 @@ def test_coarse_features_match_the_feature_constrained_step():
     env = "gridmaze:map=umaze"
     mdp, batch = _transitions(env)
     _, psi = gridmaze_coarse(envs.geometry(env), 2)
-    run = _run(env, batch, steps=2000, lr=1.0, features="coarse:2")
+    run = _run(env, batch, steps=1500, lr=1.0, features="coarse:2")
     step = sampled_reps_step(batch, mdp, eta=ETA, psi=psi)
     support = _identified(batch, mdp.num_states, mdp.nu0)
     error, bar = _v_error(run, step, support)
-    assert error <= bar, (error, bar)  # measured 7.8e-6 (bar 6.7e-3); 1000 steps: 4.9e-3
+    assert error <= bar, (error, bar)  # measured 4.9e-5 (bar 6.7e-3); 1000: 4.9e-3, 2000: 7.8e-6
     # V is constant on each square: the learner is in the span of psi.
     V = run.learner.v_table(mdp)
     square = np.asarray(psi.argmax(axis=1)).ravel()
@@ -191,6 +191,23 @@ def test_minibatch_decaying_lr_within_1e_2_over_3_seeds():
         assert np.abs(run.policy_table() - step.policy).max() < 0.05, seed
 
 
+def test_learned_normalizer_removes_the_small_minibatch_bias():
+    """B = 64: the batch log-sum-exp's O(1/B) bias puts V outside the 1e-2 bar; the learned
+    normalizer (unbiased minibatch gradients), on the same data and draws, is inside it.
+
+    Measured dV (bar 0.66), seeds 0, 1, 2: learned 0.053, 0.43, 0.17; batch 1.48, 1.20, 1.98.
+    """
+    env = "nchain:gamma=0.9"
+    mdp, batch = _transitions(env)
+    step = sampled_reps_step(batch, mdp, eta=ETA)
+    bar = 1e-2 * max(1.0, np.abs(step.V).max())
+    errors = {}
+    for normalizer in ("batch", "learned"):
+        run = _run(env, batch, steps=500, lr=0.5, batch_size=64, normalizer=normalizer)
+        errors[normalizer] = distance_to_exact(run.learner.v_table(mdp), step.V, np.ones(5, bool))
+    assert errors["learned"] <= bar < errors["batch"], errors
+
+
 def test_constant_lr_minibatch_is_not_within_the_expected_loss_bar():
     """The bar can fail: constant lr 0.5, B = 256 stays at its noise floor (measured dV 0.40
     against the expected-loss bar 0.066; the policy 0.17)."""
@@ -239,5 +256,7 @@ def test_config_defaults_and_errors():
         fa.make_config("reps", eta=-1.0)
     with pytest.raises(InvalidInputError, match="epsilon must be a positive finite number"):
         fa.make_config("reps", epsilon=0.0)
+    with pytest.raises(InvalidInputError, match="normalizer must be one of batch, learned"):
+        fa.make_config("reps", normalizer="mean")
     with pytest.raises(InvalidInputError, match="REPS/Q-REPS train on Transitions"):
         fa.create(fa.make_config("reps", steps=1), "nchain", data="uniform,episodes=5")

@@ -65,7 +65,14 @@ networks (the warm start of ``sampled_reps``; the learned η carries over too)::
 Minibatches. The log of a minibatch mean is a biased estimate of the log of the dataset mean
 (Jensen): with ``batch_size`` B the minibatch dual's gradient, :math:`\sum_b z_b\nabla\hat\delta_b`
 with weights normalized within the batch, is biased by :math:`O(1/B)`, so minibatch SGD settles
-near, not at, the expected-loss minimizer (measured in ``tests/test_fa_reps.py``).
+near, not at, the expected-loss minimizer. ``normalizer="learned"`` removes the bias with the
+variational form of the log-partition, :math:`\log\sum_n w_n e^{x_n} = \min_\lambda
+\sum_n w_n e^{x_n - \lambda} + \lambda - 1` (minimum at :math:`\lambda = \log\sum w e^x`): the
+value optimizer also learns the scalar λ, the dual becomes a plain sum over transitions whose
+minibatch gradients are unbiased, and the policy's weights are :math:`w_n e^{x_n - \lambda}`
+(unbiased too, unnormalized). Measured (``tests/test_fa_reps.py``): nchain, B = 64, the batch
+estimate stays 1.2-2.0 from the minimizer (max|V| = 66), the learned one 0.05-0.43; on the
+expected loss the batch estimate (the default) converges faster.
 
 References
 ----------
@@ -84,7 +91,7 @@ import torch
 from torch import nn
 
 from exactrl.errors import InvalidInputError
-from function_approx.config import TrainConfig, _positive_real
+from function_approx.config import TrainConfig, _choice, _positive_real
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net, build_state_net
 
@@ -92,6 +99,8 @@ __all__ = ["REPS", "REPSConfig"]
 
 #: η when neither ``eta`` nor ``epsilon`` is given.
 DEFAULT_ETA = 1.0
+#: The estimates of the dual's log-partition (:attr:`REPSConfig.normalizer`).
+NORMALIZERS = ("batch", "learned")
 
 
 @dataclasses.dataclass
@@ -109,15 +118,23 @@ class REPSConfig(TrainConfig):
         The constrained form's KL bound ε > 0: the dual :math:`\\eta\\varepsilon + \\eta\\log\\sum
         w e^{\\delta/\\eta}` with the temperature η learned (as log η, from η = 1, by the value
         optimizer); its current value is :attr:`REPS.eta`.
+    normalizer : str
+        How the log-partition :math:`\\log\\sum_n w_n e^{x_n}` of the dual is estimated:
+        ``"batch"``, the log-sum-exp of the batch (exact on the expected loss; on minibatches the
+        log of a minibatch mean, biased by O(1/B)), or ``"learned"``, a learned scalar λ with
+        :math:`\\log\\sum w e^{x} = \\min_\\lambda \\sum w e^{x-\\lambda} + \\lambda - 1`, whose
+        minibatch gradients are unbiased (module docstring).
     """
 
     learner: ClassVar[str] = "reps"
 
     eta: float | None = None
     epsilon: float | None = None
+    normalizer: str = "batch"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _choice("normalizer", self.normalizer, NORMALIZERS)
         if self.eta is not None and self.epsilon is not None:
             raise InvalidInputError(
                 f"reps needs exactly one of eta (regularized) or epsilon (constrained); got "
@@ -149,12 +166,18 @@ class REPS(Learner):
         self.pi = self.place(build_action_net(config.features, task))
         if config.constrained:
             self.log_eta = nn.Parameter(torch.zeros((), device=self.device, dtype=self.dtype))
+        if config.normalizer == "learned":
+            self.log_normalizer = nn.Parameter(
+                torch.zeros((), device=self.device, dtype=self.dtype)
+            )
         self._optimizers_from_start()
 
     def _optimizers_from_start(self) -> None:
         value = list(self.v.parameters())
         if self.config.constrained:
             value.append(self.log_eta)
+        if self.config.normalizer == "learned":
+            value.append(self.log_normalizer)
         self.optimize("v", value)
         self.optimize("pi", self.pi.parameters())
 
@@ -170,17 +193,24 @@ class REPS(Learner):
     def logits(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x, dual)``: :math:`x_n = \\eta\\hat\\delta_n + \\log w_n` (constrained:
         :math:`\\hat\\delta_n/\\eta + \\log w_n`), whose softmax is the weights :math:`z`, and the
-        dual :math:`g` of the batch (module docstring)."""
+        dual :math:`g` of the batch (module docstring; with ``normalizer="learned"`` its
+        upper bound through λ, equal to it at the best λ)."""
         delta = batch.reward + batch.discount * self.v(batch.next_obs) - self.v(batch.obs)
         start = (1.0 - self.task.gamma) * (batch.init_weight * self.v(batch.init_obs)).sum()
         log_w = torch.log(batch.weight)
         if self.config.constrained:
             eta = self.log_eta.exp()
             x = delta / eta + log_w
-            return x, eta * self.config.epsilon + eta * torch.logsumexp(x, 0) + start
-        eta = self.config.eta
-        x = eta * delta + log_w
-        return x, torch.logsumexp(x, 0) / eta + start
+            scale, offset = eta, eta * self.config.epsilon
+        else:
+            x = self.config.eta * delta + log_w
+            scale, offset = 1.0 / self.config.eta, 0.0
+        if self.config.normalizer == "learned":
+            lam = self.log_normalizer
+            log_partition = torch.exp(x - lam).sum() + lam - 1.0
+        else:
+            log_partition = torch.logsumexp(x, 0)
+        return x, scale * log_partition + offset + start
 
     def update(self, batch, step: int) -> dict[str, torch.Tensor]:
         x, dual = self.logits(batch)
@@ -188,8 +218,13 @@ class REPS(Learner):
 
         log_z = torch.log_softmax(x.detach(), 0)
         z = log_z.exp()
+        if self.config.normalizer == "learned":
+            # w_n e^{eta delta_n - lambda}: unbiased for the weights over the whole data set.
+            nll_weight = torch.exp(x.detach() - self.log_normalizer.detach())
+        else:
+            nll_weight = z
         log_prob = self.head.log_prob(self.pi(batch.obs), batch.action)
-        policy_loss = -(z * log_prob).sum()
+        policy_loss = -(nll_weight * log_prob).sum()
         self.minimize("pi", policy_loss)
         losses = {"dual": dual.detach(), "policy_loss": policy_loss.detach()}
         if self.config.constrained:
