@@ -5,7 +5,9 @@ learner's V is the minimizer of the empirical REPS dual, which ``sampled_reps_st
 L-BFGS + Newton on the same transitions, and its one-hot policy is the weighted-frequency
 maximizer of the weighted NLL that ``sampled_reps_step`` writes in closed form. V is compared up
 to a constant (``distance_to_exact``: the dual is flat along V + c since every transition
-bootstraps with d = gamma), on the *identified* states (below). Tolerances: 1e-3 * max(1, max|V*|)
+bootstraps with d = gamma), on the states where the empirical dual has a minimizer
+(``identified_states``; elsewhere V runs off to +-inf, and L-BFGS and the learner stop at different
+places along the ray: on lineworld, V(8) = -188 vs -34). Tolerances: 1e-3 * max(1, max|V*|)
 (V* = sampled_reps_step's V on those states, in exactrl's gauge), as measured below.
 """
 
@@ -21,6 +23,7 @@ from exactrl.errors import InvalidInputError
 from exactrl.features import gridmaze_coarse
 from exactrl.sampled import distance_to_exact, sampled_reps_step
 from function_approx.data import TransitionTable, make_source
+from function_approx.learners.reps import identified_states
 
 torch.set_num_threads(1)
 
@@ -42,29 +45,9 @@ def _transitions(env: str, seed: int = 0, n: int = N):
 
 
 def _identified(batch, S: int, nu0: np.ndarray) -> np.ndarray:
-    """The states whose V the empirical dual determines: sampled as a source, with a sampled
-    successor among such states forever (a sampled cycle ahead), and reached from supp(nu0)
-    along sampled transitions.
-
-    Elsewhere the empirical dual has no minimizer: a state never sampled as a source (and every
-    state whose sampled paths all end in one) has V -> -inf (only its incoming terms depend on it,
-    and they fall), a state never reached has V -> +inf; L-BFGS and the learner both stop
-    somewhere along those rays, at different places (on lineworld, V = -188 vs -34).
-    """
-    alive = np.bincount(batch.s, minlength=S) > 0
-    while True:  # the largest set where every state has a sampled successor in the set
-        keep = np.zeros(S, dtype=bool)
-        np.logical_or.at(keep, batch.s, alive[batch.s_next] & alive[batch.s])
-        if np.array_equal(keep, alive):
-            break
-        alive = keep
-    reached = (nu0 > 0) & alive
-    while True:
-        grown = reached.copy()
-        grown[batch.s_next[reached[batch.s] & alive[batch.s_next]]] = True
-        if np.array_equal(grown, reached):
-            return reached
-        reached = grown
+    identified = identified_states(batch.s, batch.s_next, nu0)
+    assert identified.shape == (S,)
+    return identified
 
 
 def _run(env: str, batch, **config):
