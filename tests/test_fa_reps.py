@@ -224,6 +224,28 @@ def test_next_iteration_is_the_second_step_of_sampled_reps():
     assert np.abs(step2.policy - step1.policy).max() > 0.05  # 0.19
 
 
+def test_resume_is_bit_identical_with_the_learned_scalars(tmp_path):
+    """Checkpoints carry log eta and the learned normalizer: interrupted and resumed == straight."""
+    env = "nchain:gamma=0.9"
+    _, batch = _transitions(env, n=1000)
+    cfg = fa.make_config(
+        "reps", steps=40, lr=0.1, batch_size=32, epsilon=0.2, normalizer="learned",
+        checkpoint_every=10, log_every=10, eval_every=20,
+    )  # fmt: skip
+    straight = fa.create(cfg, env, data=batch)
+    straight.fit()
+    first = fa.create(cfg, env, data=batch, out=tmp_path / "run")
+    first.prepare()
+    first.fit(stop=lambda step: step == 20)
+    again = fa.create(cfg, env, data=batch, out=tmp_path / "run")
+    again.prepare(resume=True)
+    assert again.step == 20
+    again.fit()
+    a, b = straight.learner.state_dict(), again.learner.state_dict()
+    assert {"log_eta", "log_normalizer"} <= set(a)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 # --------------------------------------------------------------------------------------------
 # the config
 # --------------------------------------------------------------------------------------------
