@@ -98,20 +98,48 @@ def test_expected_loss_matches_sampled_reps_step(env, lr, steps, identified):
     assert np.array_equal(q, np.repeat(run.learner.v_table(mdp)[:, None], mdp.num_actions, 1))
 
 
+def _coarse_policy(step, phi, S: int, A: int) -> np.ndarray:
+    """The maximizer of the weighted NLL over softmax policies linear in ``phi`` (L-BFGS): with the
+    pair weights p = step.p, -sum p(s,a) log pi(a|s) is convex in theta."""
+    from scipy.optimize import minimize
+    from scipy.special import logsumexp
+
+    features = phi.toarray().reshape(S, A, -1)
+    p, mass = step.p, step.p.sum(axis=1)
+
+    def nll(theta):
+        logits = features @ theta
+        log_pi = logits - logsumexp(logits, axis=1, keepdims=True)
+        grad = np.einsum("s,sa,sak->k", mass, np.exp(log_pi), features)
+        return -float((p * log_pi).sum()), grad - np.einsum("sa,sak->k", p, features)
+
+    theta0 = np.zeros(features.shape[2])
+    options = {"gtol": 1e-12, "ftol": 1e-15, "maxiter": 10_000}
+    theta = minimize(nll, theta0, jac=True, method="L-BFGS-B", options=options).x
+    assert np.abs(nll(theta)[1]).max() < 1e-7
+    logits = features @ theta
+    return np.exp(logits - logsumexp(logits, axis=1, keepdims=True))
+
+
 def test_coarse_features_match_the_feature_constrained_step():
-    """Property: with V = psi theta (gridmaze coarse:2), V is sampled_reps_step(psi=psi)'s."""
+    """Property: with V = psi theta (gridmaze coarse:2), V is sampled_reps_step(psi=psi)'s, and
+    the policy (softmax linear in the coarse phi) is the weighted-NLL maximizer in that class."""
     env = "gridmaze:map=umaze"
     mdp, batch = _transitions(env)
-    _, psi = gridmaze_coarse(envs.geometry(env), 2)
-    run = _run(env, batch, steps=1500, lr=1.0, features="coarse:2")
+    phi, psi = gridmaze_coarse(envs.geometry(env), 2)
+    run = _run(env, batch, steps=2000, lr=1.0, features="coarse:2")
     step = sampled_reps_step(batch, mdp, eta=ETA, psi=psi)
     support = _identified(batch, mdp.num_states, mdp.nu0)
     error, bar = _v_error(run, step, support)
-    assert error <= bar, (error, bar)  # measured 4.9e-5 (bar 6.7e-3); 1000: 4.9e-3, 2000: 7.8e-6
+    assert error <= bar, (error, bar)  # measured 7.8e-6 (bar 6.7e-3); 1000: 4.9e-3
     # V is constant on each square: the learner is in the span of psi.
     V = run.learner.v_table(mdp)
     square = np.asarray(psi.argmax(axis=1)).ravel()
     assert all(np.ptp(V[square == k]) < 1e-6 for k in range(psi.shape[1]))
+    # measured 2.8e-4 (1500 steps: 1.1e-2, 3000: 3.9e-6); the tabular policy is 0.28 away
+    pi_class = _coarse_policy(step, phi, mdp.num_states, mdp.num_actions)
+    assert np.abs(run.policy_table() - pi_class)[support].max() < POLICY_TOL
+    assert np.abs(step.policy - pi_class)[support].max() > 0.1
 
 
 def test_the_dual_is_flat_along_v_plus_c():

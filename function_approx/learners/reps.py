@@ -33,7 +33,9 @@ bootstraps through the absorbing terminal state) the stationary point is
 the weighted frequency :math:`\pi(a\mid s) = \sum_{n\in(s,a)} z_n / \sum_{n\in s} z_n`, the exact
 maximizer of :math:`\ell_\pi` over tabular softmax policies, which the one-hot policy network
 approaches (states without samples keep the network's previous policy, as ``sampled_reps_step``
-keeps its ``policy`` argument there).
+keeps its ``policy`` argument there). With ``coarse``/``linear`` features the policy network is a
+softmax linear in φ, and its fit is the weighted-NLL maximizer within that class (convex, no closed
+form): only V is compared there.
 
 The gauge. Because every transition bootstraps with the same :math:`d_n = \gamma`, :math:`V + c`
 moves every :math:`\hat\delta_n` by :math:`-(1-\gamma)c` and the start term by :math:`+(1-\gamma)c`:
