@@ -95,7 +95,9 @@ class Learner(nn.Module):
         parameters = [p for p in parameters if p.requires_grad]
         config = self.config
         if config.optimizer == "adam":
-            optimizer = torch.optim.Adam(parameters, lr=config.lr)
+            # fused: one kernel for all tensors instead of ~10 ops per tensor (CPU and CUDA; the
+            # same update up to roundoff; bench/function_approx_results.md: 1.2x IQL steps/s).
+            optimizer = torch.optim.Adam(parameters, lr=config.lr, fused=True)
         else:
             optimizer = torch.optim.SGD(parameters, lr=config.lr)
         self._optimizers[name] = optimizer
