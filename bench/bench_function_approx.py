@@ -23,11 +23,15 @@ Polyak rate 0.005, float32, and the same losses (``FA_SPEC.md``):
 
 "ours" is the library's :class:`~function_approx.trainer.Trainer` loop (``Minibatches`` of a
 ``TransitionTable(tabular=False)``, the learner's ``update``, ``end_step``, metrics rows every 100
-steps); "reference" is a loop written as a user would, in this file. Each round times ``--steps``
-steps of every implementation after a warm-up, interleaved in one process (so a change of the
-machine's load hits all alike); the table gives the median steps/s over ``--rounds`` and the ratio
-ours/reference of the medians, and where the time goes: the trainer's sample/update timers and a
-manual phase split of the reference step (sampling, forward, backward, optimizer, Polyak).
+steps); "ours, main's Adam" is the same with torch's default per-tensor Adam (as main 81bb4d1
+had it); "reference" is a loop written as a user would, in this file. Each round times
+``--steps`` steps of every implementation after a warm-up, interleaved in one process, the order
+rotated each round (so a change of the machine's load hits all alike). Steps/s are by process CPU
+time on CPU (on a shared machine the wall time also counts waiting for a core; it is shown
+beside) and by synchronized wall time on CUDA. The table gives the median over ``--rounds`` and
+the ratio ours/reference of the medians, and where the time goes: the trainer's sample/update
+timers, a manual phase split of the reference step (sampling, forward, backward, optimizer,
+Polyak) and, with ``--profile``, torch.profiler's operator table.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ from torch import nn
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from _common import machine
+from _common import machine, update_section
 
 OBS_DIM, NUM_ACTIONS, N, GAMMA = 17, 6, 100_000, 0.99
 BATCH, LR, POLYAK, WIDTHS = 256, 3e-4, 0.005, (256, 256)
@@ -255,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--profile", action="store_true", help="append torch.profiler tables")
-    parser.add_argument("--out", default=None, help="write the Markdown here (else print)")
+    parser.add_argument("--out", default=None, help="put the Markdown section into this file")
     args = parser.parse_args(argv)
     if args.quick:
         args.steps, args.rounds = 20, 1
@@ -277,9 +281,11 @@ def main(argv: list[str] | None = None) -> int:
         trainer._timed_steps = 0
     wall: dict[tuple[str, str], list[float]] = {k: [] for k in impls}
     speed: dict[tuple[str, str], list[float]] = {k: [] for k in impls}
-    for _ in range(args.rounds):
-        for key, run in impls.items():
-            w, c = timed(run, args.steps, args.device)
+    order = list(impls)
+    for r in range(args.rounds):
+        # rotate the order each round: a position in the round must not favour anyone
+        for key in order[r % len(order) :] + order[: r % len(order)]:
+            w, c = timed(impls[key], args.steps, args.device)
             wall[key].append(w)
             speed[key].append(c if args.device == "cpu" else w)
             if key in trainers:
@@ -305,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         f"- device {args.device}, torch.set_num_threads({args.threads}) "
         f"(torch.get_num_threads() = {torch.get_num_threads()})",
         f"- {args.rounds} rounds x {args.steps} timed steps after {warm} warm-up steps, all "
-        f"implementations interleaved in each round; steps/s by {clock} (median of the rounds; "
-        "the wall-time median beside it)",
+        "implementations interleaved in each round (order rotated); "
+        f"steps/s by {clock} (median of the rounds; the wall-time median beside it)",
         f"- obs_dim {OBS_DIM}, {NUM_ACTIONS} actions, N = {N}, batch {BATCH}, mlp:256,256, "
         f"Adam lr {LR} constant, polyak {POLYAK}, float32",
         "",
@@ -364,13 +370,13 @@ def main(argv: list[str] | None = None) -> int:
             )
     if args.profile:
         for key, run in impls.items():
+            if key[1] == "ours, main's Adam":
+                continue
             lines += ["", f"torch.profiler, {key[0].upper()} {key[1]}, {args.steps} steps:", ""]
             lines += _profile(run, args.steps)
-    text = "\n".join(lines) + "\n"
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    if args.out:  # the measured section only: notes written around it are kept
+        update_section(args.out, "bench-function-approx", lines)
+    print("\n".join(lines))
     return 0
 
 
