@@ -96,7 +96,7 @@ class Learner(nn.Module):
         config = self.config
         if config.optimizer == "adam":
             # fused: one kernel for all tensors instead of ~10 ops per tensor (CPU and CUDA; the
-            # same update up to roundoff; bench/function_approx_results.md: 1.2x IQL steps/s).
+            # same update up to roundoff; bench/function_approx_results.md: 1.15x IQL steps/s).
             optimizer = torch.optim.Adam(parameters, lr=config.lr, fused=True)
         else:
             optimizer = torch.optim.SGD(parameters, lr=config.lr)
