@@ -39,6 +39,9 @@ class Task:
         Vector tasks: observations are float vectors of this length.
     features : Features or None
         The fixed features of the linear kinds ``coarse`` and ``linear``.
+    online : bool
+        The learner trains online, one iteration of ``iteration_steps`` steps per batch of fresh
+        episodes (:class:`function_approx.data.OnlineBatches`).
     """
 
     num_actions: int
@@ -46,6 +49,7 @@ class Task:
     num_states: int | None = None
     obs_dim: int | None = None
     features: Features | None = None
+    online: bool = False
 
     @property
     def tabular(self) -> bool:

@@ -150,13 +150,19 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
     from function_approx.data import OnlineBatches
 
     gamma = cfg_gamma(cfg)
-    task = Task(num_actions=gym_tasks.NUM_ACTIONS, gamma=gamma, obs_dim=gym_tasks.OBS_DIM)
+    online = cls.data == "transitions"
+    task = Task(
+        num_actions=gym_tasks.NUM_ACTIONS,
+        gamma=gamma,
+        obs_dim=gym_tasks.OBS_DIM,
+        online=online,
+    )
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     learner = cls(cfg, task)
     record = {"algorithm": cfg.learner, "env": env, **(meta or {})}
-    if cls.data == "transitions":
+    if online:
         if data is not None:
             raise InvalidInputError(
                 f"{cfg.learner} trains online on CartPole; it takes no --dataset"

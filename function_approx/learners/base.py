@@ -93,6 +93,12 @@ class Learner(nn.Module):
     def device(self) -> torch.device:
         return torch.device(self.config.device)
 
+    @property
+    def schedule_steps(self) -> int:
+        """The length of a learning-rate schedule: the whole run, or one iteration online
+        (``config.iteration_steps``, restarted by :meth:`next_iteration`)."""
+        return self.config.iteration_steps if self.task.online else self.config.steps
+
     def place(self, module: nn.Module) -> nn.Module:
         """``module`` on the config's device, in its float dtype (call before :meth:`optimize`)."""
         return module.to(device=self.device, dtype=self.dtype)
@@ -110,7 +116,7 @@ class Learner(nn.Module):
         self._optimizers[name] = optimizer
         if config.lr_schedule == "cosine":
             self._schedulers[name] = torch.optim.lr_scheduler.CosineAnnealingLR(
-                optimizer, T_max=config.steps
+                optimizer, T_max=self.schedule_steps
             )
         return optimizer
 

@@ -244,7 +244,7 @@ class REPS(Learner):
 
     def next_iteration(self) -> None:
         """Start iteration k + 1 of the iterated algorithm (module docstring): fresh optimizers
-        and learning-rate schedules (over ``config.steps`` again); V, π and η are kept."""
+        and learning-rate schedules (over :attr:`schedule_steps` again); V, π and η are kept."""
         self._optimizers_from_start()
 
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
