@@ -26,6 +26,10 @@ __all__ = ["LEARNERS", "create", "learner_class", "make_config"]
 #: name -> (module, class) of each learner; loaded on first use.
 LEARNERS: dict[str, tuple[str, str]] = {
     "iql": ("function_approx.learners.iql", "IQL"),
+    "eiql": ("function_approx.learners.eiql", "EIQL"),
+    "cql": ("function_approx.learners.cql", "CQL"),
+    "cql-im": ("function_approx.learners.cql", "CQLIM"),
+    "bc": ("function_approx.learners.bc", "BC"),
 }
 
 
