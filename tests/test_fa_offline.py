@@ -81,11 +81,13 @@ FULL_BATCH = {
 #: over the seeds of error / max(1, max|Q*|).
 MINIBATCH_ENV, MINIBATCH_DATA, SEEDS = "lineworld", "epsilon:0.2", (0, 1, 2)
 MINIBATCH = {
-    "iql": (1000, 2.0),  # 0.0045 (seeds 0.0045, 0.0040, 0.0018)
-    "eiql": (1000, 2.0),  # 0.0015 (0.0015, 0.0011, 0.0012); Bernoulli coins
-    "cql": (1000, 2.0),  # 0.0024 (0.0024, 0.0021, 0.0015)
-    "cql-im": (1000, 2.0),  # 0.0024 (0.0024, 0.0021, 0.0015)
-    "bc": (4000, 0.5),  # 0.0038 (0.0023, 0.0035, 0.0038); 1000 steps: 0.0078
+    "iql": (1000, 2.0, {}),  # 0.0045 (seeds 0.0045, 0.0040, 0.0018)
+    "eiql": (1000, 2.0, {}),  # 0.0015 (0.0015, 0.0011, 0.0012); Bernoulli coins
+    "cql": (1000, 2.0, {}),  # 0.0024 (0.0024, 0.0021, 0.0015)
+    # temp 0.1: at the paper's 0.01 the bonus moves Q by less than this bar on these data (the
+    # learner without it passed); at 0.1 without it: 0.037 at every seed.
+    "cql-im": (1000, 2.0, {"temp": 0.1}),  # 0.0025 (0.0025, 0.0023, 0.0016)
+    "bc": (4000, 0.5, {}),  # 0.0038 (0.0023, 0.0035, 0.0038); 1000 steps: 0.0078
 }
 
 FULL_BATCH_RTOL = 1e-3
@@ -168,6 +170,23 @@ def test_expected_loss_reaches_the_exact_fixed_point(name, env):
             assert below > 5.0, (s, below)
 
 
+def test_eiql_softmax_policy():
+    """EIQL with pi = softmax(beta Q) in the out-of-sample term (p = 0.5 so that it matters:
+    the exact greedy and softmax answers differ by 0.043, 5.0x the tolerance), lineworld,
+    expected loss: measured error 4.5e-6 (ratio 5.3e-4)."""
+    run, emp = _train(
+        "eiql", "lineworld", DATASETS["lineworld"], 1000, 0.5, p=0.5, policy="softmax"
+    )
+    exact, support = _exact("eiql", run.config, emp)
+    tolerance = FULL_BATCH_RTOL * _scale(exact, support)
+    assert _distance("eiql", run.q_table(), exact, support) <= tolerance
+    greedy, _ = _exact("eiql", fa.make_config("eiql", p=0.5), emp)
+    assert np.abs(greedy - exact)[support].max() > 4 * tolerance
+    policy = run.policy_table()
+    expected = torch.softmax(torch.as_tensor(run.config.beta * run.q_table()), dim=-1).numpy()
+    assert np.allclose(policy, expected, atol=1e-6)
+
+
 def test_cql_im_has_no_bonus_where_the_data_never_go():
     """Why the CQL-IM reference makes pi_b deterministic at the states never left: exactrl's
     ``cql_im`` on ``emp.pi_b`` (uniform there) adds temp log(1/A) per step at the terminal state,
@@ -191,11 +210,11 @@ def test_cql_im_has_no_bonus_where_the_data_never_go():
 @pytest.mark.parametrize("name", list(MINIBATCH))
 def test_minibatch_with_decayed_step_is_within_one_percent(name):
     """Minibatch 256, SGD with a cosine-decayed step: within 1e-2 max(1, max|Q*|), 3 seeds."""
-    steps, lr = MINIBATCH[name]
+    steps, lr, values = MINIBATCH[name]
     for seed in SEEDS:
         run, emp = _train(
             name, MINIBATCH_ENV, MINIBATCH_DATA, steps, lr, batch_size=256, optimizer="sgd",
-            seed=seed,
+            seed=seed, **values,
         )  # fmt: skip
         exact, support = _exact(name, run.config, emp)
         error = _distance(name, run.q_table(), exact, support)
@@ -206,7 +225,7 @@ def test_constant_step_minibatch_misses_the_full_batch_bar():
     """The bar can fail: the same IQL minibatch run with a constant step stays at its noise
     floor, far outside the expected-loss tolerance (measured: error / max|Q*| = 0.018 at seed 0,
     18x the 1e-3 bar, and 0.022, 0.020 at seeds 1, 2; the decayed run above: 0.0045)."""
-    steps, lr = MINIBATCH["iql"]
+    steps, lr, _ = MINIBATCH["iql"]
     run, emp = _train(
         "iql", MINIBATCH_ENV, MINIBATCH_DATA, steps, lr, batch_size=256, optimizer="sgd",
         lr_schedule="constant",
