@@ -170,6 +170,32 @@ def test_expected_loss_reaches_the_exact_fixed_point(name, env):
             assert below > 5.0, (s, below)
 
 
+def test_unseen_pairs_keep_their_initial_value():
+    """The pair (1, right) of these Lineworld data (0 -right-> 1 -left-> end, 0 -left-> end) is
+    never trained, so it keeps its initial 0. EIQL's out-of-sample max reads it: the learner is
+    exactrl's ``unseen="initial"`` (measured 2.3e-8), not "support" (0.89 away) or "model"
+    (0.81). CQL's entry there falls (measured -9.6) below the seen Q(1, left) = -1, so its max over
+    all actions ends as the exact max over the support (measured error 1.8e-4)."""
+    data = datasets.Dataset(
+        s=[0, 1, 0], a=[1, 0, 0], r=[1.0, -1.0, -1.0], s_next=[1, 3, 3],
+        done=[False, True, True], episode=[0, 0, 1], num_states=4, num_actions=2,
+    )  # fmt: skip
+    run, emp = _train("eiql", "lineworld:n=3", data, 1000, 0.5, p=0.5)
+    support = emp.pi_b > 0
+    assert not support[1, 1] and emp.left[1]
+    c = run.config
+    for unseen, near in (("initial", True), ("support", False), ("model", False)):
+        extra = {"q_init": 0.0} if unseen == "initial" else {}
+        exact = eiql(emp.mdp, emp.pi_b, p=c.p, tau=c.tau, unseen=unseen, **extra).Q
+        error = _distance("eiql", run.q_table(), exact, support)
+        assert (error <= FULL_BATCH_RTOL * _scale(exact, support)) == near, (unseen, error)
+    run, emp = _train("cql", "lineworld:n=3", data, 1000, 0.5)
+    exact, support = _exact("cql", run.config, emp)
+    learned = run.q_table()
+    assert _distance("cql", learned, exact, support) <= FULL_BATCH_RTOL * _scale(exact, support)
+    assert learned[1, 1] < learned[1, 0] - 5.0
+
+
 def test_eiql_softmax_policy():
     """EIQL with pi = softmax(beta Q) in the out-of-sample term (p = 0.5 so that it matters:
     the exact greedy and softmax answers differ by 0.043, 5.0x the tolerance), lineworld,
