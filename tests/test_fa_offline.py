@@ -282,3 +282,22 @@ def test_eiql_coins_resume_bit_identical(tmp_path):
     expected_form = make(bernoulli=False)
     expected_form.fit()
     assert not np.array_equal(straight.q_table(), expected_form.q_table())
+
+
+@pytest.mark.parametrize(
+    ("name", "values", "match"),
+    [
+        ("eiql", {"p": 1.5}, r"p \(the probability of the out-of-sample term\) must be in \[0, 1"),
+        ("eiql", {"tau_out": 1.0}, r"tau_out must be in \(0, 1\) or None; got 1.0"),
+        ("eiql", {"policy": "max"}, "policy must be one of greedy, softmax; got 'max'"),
+        ("eiql", {"bernoulli": 1}, "bernoulli must be True or False; got 1"),
+        ("cql", {"alpha": -1.0}, "alpha must be a finite number >= 0; got -1.0"),
+        ("cql-im", {"temp": math.nan}, "temp must be a finite number >= 0; got nan"),
+        ("bc", {"alpha": 1.0}, "BCConfig has no field 'alpha'"),
+    ],
+)
+def test_config_errors_name_the_field(name, values, match):
+    from exactrl.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match=match):
+        fa.make_config(name, **values)

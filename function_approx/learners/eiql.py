@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from exactrl.errors import InvalidInputError
+from function_approx.config import _real
 from function_approx.learners.base import expectile_loss
 from function_approx.learners.iql import IQL, IQLConfig
 from function_approx.networks import Task
@@ -85,11 +86,11 @@ class EIQLConfig(IQLConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if isinstance(self.p, bool) or not 0.0 <= self.p <= 1.0:
+        if not _real(self.p) or not 0.0 <= self.p <= 1.0:
             raise InvalidInputError(
                 f"p (the probability of the out-of-sample term) must be in [0, 1]; got {self.p!r}"
             )
-        if self.tau_out is not None and not 0.0 < self.tau_out < 1.0:
+        if self.tau_out is not None and not (_real(self.tau_out) and 0.0 < self.tau_out < 1.0):
             raise InvalidInputError(f"tau_out must be in (0, 1) or None; got {self.tau_out!r}")
         if self.policy not in POLICIES:
             raise InvalidInputError(
