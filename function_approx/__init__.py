@@ -27,6 +27,10 @@ __all__ = ["LEARNERS", "create", "learner_class", "make_config"]
 LEARNERS: dict[str, tuple[str, str]] = {
     "iql": ("function_approx.learners.iql", "IQL"),
     "reps": ("function_approx.learners.reps", "REPS"),
+    "eiql": ("function_approx.learners.eiql", "EIQL"),
+    "cql": ("function_approx.learners.cql", "CQL"),
+    "cql-im": ("function_approx.learners.cql", "CQLIM"),
+    "bc": ("function_approx.learners.bc", "BC"),
 }
 
 
