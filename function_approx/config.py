@@ -63,6 +63,10 @@ class TrainConfig:
         Online tasks (REPS/Q-REPS on CartPole): steps per iteration, on that iteration's data.
     iteration_episodes : int
         Online tasks: episodes the current policy runs at the start of each iteration.
+    diagnostics : bool
+        Log the critic's Hessian condition number κ (and λ_max, λ_min) and the effective rank of
+        its last layer at every evaluation (:mod:`function_approx.diagnostics`; learners with a
+        ``critic_loss``: CQL, CQL-IM).
     """
 
     #: The registry name of the learner this config is for (function_approx.LEARNERS).
@@ -84,6 +88,7 @@ class TrainConfig:
     checkpoint_every: int = 1000
     iteration_steps: int = 300
     iteration_episodes: int = 1
+    diagnostics: bool = False
 
     def __post_init__(self) -> None:
         for name in (

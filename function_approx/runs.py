@@ -192,6 +192,10 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
         source = make_source(table, cfg.batch_size, cfg.seed, dtype, device)
     run = GymRun(learner, source, data=data, gamma=gamma, out=out, meta=record)
     run.evaluate_fn = evaluate or _gym_evaluator(run)
+    if cfg.diagnostics:
+        if online:
+            raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
+        _with_diagnostics(run, table, dtype, device)
     return run
 
 
@@ -204,6 +208,22 @@ def cfg_gamma(cfg: TrainConfig) -> float:
     :data:`GYM_GAMMA`."""
     gamma = getattr(cfg, "gamma", None)
     return GYM_GAMMA if gamma is None else float(gamma)
+
+
+def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> None:
+    """Add the critic diagnostics to ``run``'s evaluation, on a batch fixed now: the expected
+    loss, or one minibatch of a generator of its own (never the training source's)."""
+    cfg = run.config
+    if not cfg.diagnostics:
+        return
+    if not hasattr(run.learner, "critic_loss"):
+        raise InvalidInputError(
+            f"diagnostics: {cfg.learner} has no critic loss to diagnose (CQL and CQL-IM have)"
+        )
+    from function_approx.diagnostics import diagnostics_evaluator
+
+    batch = make_source(table, cfg.batch_size, cfg.seed + 7919, dtype, device).next()
+    run.evaluate_fn = diagnostics_evaluator(batch, run.evaluate_fn)
 
 
 def _mdp(env) -> tuple[TabularMDP, str]:
@@ -340,4 +360,5 @@ def create(
     record = {"algorithm": cfg.learner, "env": env_name, **(meta or {})}
     run = TabularRun(learner, source, mdp=mdp, data=data, table=table, out=out, meta=record)
     run.evaluate_fn = evaluate or _policy_value(run)
+    _with_diagnostics(run, table, dtype, torch.device(cfg.device))
     return run

@@ -84,19 +84,32 @@ class CQL(Learner):
         self.q_target = self.target(self.q)
         self.optimize("q", self.q.parameters())
 
-    def reward(self, batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """The reward of the target, :math:`\\tilde r` (no gradient), and the losses of any step
-        taken to make it. CQL(H): the data's."""
-        return batch.reward, {}
+    @property
+    def critic(self):
+        """The network the critic diagnostics read (:mod:`function_approx.diagnostics`)."""
+        return self.q
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
-        reward, logged = self.reward(batch)
+    def fit_behavior(self, batch) -> dict[str, torch.Tensor]:
+        """Steps taken before the Q step, with their losses. CQL(H): none."""
+        return {}
+
+    def target_reward(self, batch) -> torch.Tensor:
+        """The reward of the target, :math:`\\tilde r` (no gradient). CQL(H): the data's."""
+        return batch.reward
+
+    def critic_loss(self, batch) -> torch.Tensor:
+        """:math:`\\ell_Q` of ``batch`` (module docstring), the target held fixed."""
         with torch.no_grad():
-            y = reward + batch.discount * self.q_target(batch.next_obs).max(dim=-1).values
+            y = self.target_reward(batch)
+            y = y + batch.discount * self.q_target(batch.next_obs).max(dim=-1).values
         q = self.q(batch.obs)
         taken = q.gather(1, batch.action[:, None]).squeeze(1)
         penalty = torch.logsumexp(q, dim=-1) - taken
-        q_loss = (batch.weight * (self.config.alpha * penalty + 0.5 * (taken - y).square())).sum()
+        return (batch.weight * (self.config.alpha * penalty + 0.5 * (taken - y).square())).sum()
+
+    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+        logged = self.fit_behavior(batch)
+        q_loss = self.critic_loss(batch)
         self.minimize("q", q_loss)
         return {**logged, "q_loss": q_loss.detach()}
 
@@ -135,9 +148,13 @@ class CQLIM(CQL):
         self.bc = self.place(build_action_net(config.features, task))
         self.optimize("bc", self.bc.parameters())
 
-    def reward(self, batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def fit_behavior(self, batch) -> dict[str, torch.Tensor]:
+        """One BC step on ``batch`` (before the Q step reads :math:`\\pi_{bc}`)."""
         bc_loss = nll_loss(self.head, self.bc(batch.obs), batch)
         self.minimize("bc", bc_loss)
+        return {"bc_loss": bc_loss.detach()}
+
+    def target_reward(self, batch) -> torch.Tensor:
         with torch.no_grad():
             log_pi = self.head.log_prob(self.bc(batch.obs), batch.action)
-        return batch.reward + self.config.temp * log_pi, {"bc_loss": bc_loss.detach()}
+        return batch.reward + self.config.temp * log_pi
