@@ -26,6 +26,7 @@ __all__ = ["LEARNERS", "create", "learner_class", "make_config"]
 #: name -> (module, class) of each learner; loaded on first use.
 LEARNERS: dict[str, tuple[str, str]] = {
     "iql": ("function_approx.learners.iql", "IQL"),
+    "qreps": ("function_approx.learners.qreps", "QREPS"),
 }
 
 

@@ -46,6 +46,8 @@ class Batch:
     init_obs: torch.Tensor
     init_weight: torch.Tensor
     index: torch.Tensor
+    #: Rows of the table ``index`` points into (None: the batch is the whole table).
+    num_rows: int | None = None
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -164,6 +166,7 @@ class _Tensors:
             init_obs=self.init_obs,
             init_weight=self.init_weight,
             index=rows,
+            num_rows=self.n,
         )
 
 
