@@ -72,7 +72,8 @@ Samplers (``sampler``)
     converges for :math:`0 < \beta' < 2\eta` (β' = η is the best response) and diverges
     otherwise, hence the check; for β' < η it is a lagged best response, slower on badly
     conditioned tasks. The reported Q (:meth:`QREPS.q_values`) is the running average of the
-    iterates :math:`\theta_\tau` after ``burn_in`` steps of the iteration (Algorithm 1 averages
+    iterates :math:`\theta_\tau` after ``burn_in`` steps of the iteration (by default half of
+    ``steps``, the suffix averaging of Rakhlin, Shamir & Sridharan 2012; Algorithm 1 averages
     from :math:`\tau = 1`; its transient then decays only as :math:`1/T` — measured on
     ``nchain:gamma=0.9``, 0.49 after 2000 steps against 1e-4 with ``burn_in=1000`` — so a
     burn-in makes the average usable at finite T), or the last iterate with ``average=False``.
@@ -151,8 +152,9 @@ class QREPSConfig(TrainConfig):
         The EG step size β' of ``sampler="eg"``, in (0, 2η).
     average : bool
         MinMax: report the average of the θ iterates (Algorithm 1), else the last one.
-    burn_in : int
-        MinMax: steps of each iteration left out of the average (Algorithm 1: 0).
+    burn_in : int or None
+        MinMax: steps of each iteration left out of the average (Algorithm 1: 0); None: half
+        of ``steps`` (suffix averaging over the last half).
     simultaneous : bool
         MinMax: update θ and z both at :math:`(\theta_{\tau-1}, z_{\tau-1})`, as Algorithm 1
         and :func:`exactrl.sampled.minmax_qreps_step` do; default False: the sampler moves
@@ -166,7 +168,7 @@ class QREPSConfig(TrainConfig):
     sampler: str = "elbe"
     beta_prime: float = 0.1
     average: bool = True
-    burn_in: int = 0
+    burn_in: int | None = None
     simultaneous: bool = False
 
     def __post_init__(self) -> None:
@@ -187,8 +189,11 @@ class QREPSConfig(TrainConfig):
                 raise InvalidInputError(
                     f"{name} must be True or False; got {getattr(self, name)!r}"
                 )
-        if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
-            raise InvalidInputError(f"burn_in must be an integer >= 0; got {self.burn_in!r}")
+        burn_in = self.burn_in
+        if burn_in is not None and (
+            isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0
+        ):
+            raise InvalidInputError(f"burn_in must be an integer >= 0 or None; got {burn_in!r}")
 
 
 def _zeroed(net: torch.nn.Module) -> torch.nn.Module:
@@ -336,7 +341,8 @@ class QREPS(Learner):
     @torch.no_grad()
     def _average(self) -> None:
         self.iteration_step += 1
-        if int(self.iteration_step) <= self.config.burn_in:
+        burn_in = self.config.burn_in
+        if int(self.iteration_step) <= (self.config.steps // 2 if burn_in is None else burn_in):
             return
         self.averaged += 1
         rate = 1.0 / int(self.averaged)
