@@ -112,7 +112,8 @@ def test_eg_on_umaze_within_a_looser_measured_bar():
     way to eta * Delta per step); on umaze (gamma = 0.99, p0 down to 2e-4) that lag slows
     Adam on the rarely visited pairs. Measured at 4000 steps, average of the last 1000:
     beta' = 0.9: 1.0e-2 (rel 1.2e-3); beta' = eta = 1 (the best response): 1.4e-4; beta' = 0.5,
-    average of the last 2000: 8.9e-2 (rel 1.0e-2). The bar 3e-3 * max|Q*| is the beta' = 0.9 measurement with 2.5x room."""
+    average of the last 2000: 8.9e-2 (rel 1.0e-2). The bar 3e-3 * max|Q*| is the beta' = 0.9
+    measurement with 2.5x room."""
     env, n = "gridmaze:map=umaze", 20000
     run, p0, ref = _train(env, n, steps=4000, lr=0.3, sampler="eg", beta_prime=0.9, burn_in=3000)
     error = sampled.distance_to_exact(run.q_table(), ref.Q, p0)
