@@ -27,6 +27,7 @@ __all__ = ["LEARNERS", "create", "learner_class", "make_config"]
 LEARNERS: dict[str, tuple[str, str]] = {
     "iql": ("function_approx.learners.iql", "IQL"),
     "qreps": ("function_approx.learners.qreps", "QREPS"),
+    "reps": ("function_approx.learners.reps", "REPS"),
 }
 
 

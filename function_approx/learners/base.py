@@ -76,6 +76,13 @@ class Learner(nn.Module):
         best = q == q.max(dim=-1, keepdim=True).values
         return torch.where(best, 0.0, -torch.inf)
 
+    def next_iteration(self) -> None:
+        """Iterated learners (REPS, Q-REPS online): make the current policy the reference of the
+        next iteration. The others have no iterations and refuse online data."""
+        from exactrl.errors import InvalidInputError
+
+        raise InvalidInputError(f"{self.name} is an offline learner; it does not train online")
+
     # ------------------------------------------------------------------ helpers for learners
 
     @property
@@ -86,6 +93,12 @@ class Learner(nn.Module):
     def device(self) -> torch.device:
         return torch.device(self.config.device)
 
+    @property
+    def schedule_steps(self) -> int:
+        """The length of a learning-rate schedule: the whole run, or one iteration online
+        (``config.iteration_steps``, restarted by :meth:`next_iteration`)."""
+        return self.config.iteration_steps if self.task.online else self.config.steps
+
     def place(self, module: nn.Module) -> nn.Module:
         """``module`` on the config's device, in its float dtype (call before :meth:`optimize`)."""
         return module.to(device=self.device, dtype=self.dtype)
@@ -95,13 +108,15 @@ class Learner(nn.Module):
         parameters = [p for p in parameters if p.requires_grad]
         config = self.config
         if config.optimizer == "adam":
-            optimizer = torch.optim.Adam(parameters, lr=config.lr)
+            # fused: one kernel for all tensors instead of ~10 ops per tensor (CPU and CUDA; the
+            # same update up to roundoff; bench/function_approx_results.md: 1.15x IQL steps/s).
+            optimizer = torch.optim.Adam(parameters, lr=config.lr, fused=True)
         else:
             optimizer = torch.optim.SGD(parameters, lr=config.lr)
         self._optimizers[name] = optimizer
         if config.lr_schedule == "cosine":
             self._schedulers[name] = torch.optim.lr_scheduler.CosineAnnealingLR(
-                optimizer, T_max=config.steps
+                optimizer, T_max=self.schedule_steps
             )
         return optimizer
 
