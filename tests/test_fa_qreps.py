@@ -180,12 +180,12 @@ def test_minibatch_elbe_is_biased():
 def test_next_iteration_freezes_the_policy_and_solves_the_next_step():
     """Iterated Q-REPS: after next_iteration the prior is pi_1 = pi_theta0 (log pi0 = the logits
     before), and training on transitions from p_1 = occupancy(pi_1) reaches
-    empirical_qreps_step(batch_1, log_pi0=log pi_1). Constant lr (the cosine schedule is per
-    run). Measured: iteration 0 1.0e-05, iteration 1 2.9e-06 (max|Q*| 64.8, 75.1); the policy
-    values J(pi_0), J(pi_1), J(pi_2) = 12.05, 13.74, 16.46 (exact, dp.policy_value)."""
+    empirical_qreps_step(batch_1, log_pi0=log pi_1), with a fresh Adam and cosine schedule.
+    Measured: iteration 0 1.4e-06, iteration 1 2.5e-06 (max|Q*| 64.8, 75.1); the policy values
+    J(pi_0), J(pi_1), J(pi_2) = 12.05, 13.74, 16.46 (exact, dp.policy_value)."""
     env, n = "nchain:gamma=0.9", 5000
     mdp, p0, batch, ref = _case(env, n)
-    cfg = fa.make_config("qreps", eta=ETA, alpha=ALPHA, steps=1000, lr=0.05, lr_schedule="constant")
+    cfg = fa.make_config("qreps", eta=ETA, alpha=ALPHA, steps=1000, lr=0.1)
     run = fa.create(cfg, env, data=batch)
     run.fit()
     assert sampled.distance_to_exact(run.q_table(), ref.Q, p0) < _bar(ref, EXPECTED_TOL)
@@ -195,6 +195,8 @@ def test_next_iteration_freezes_the_policy_and_solves_the_next_step():
     learner.next_iteration()
     assert int(learner.iteration) == 1
     assert torch.allclose(learner.log_pi0(obs), before, atol=1e-6)
+    # Until its first update the iteration's policy is its reference pi_1 (what it samples).
+    assert torch.equal(learner.policy_logits(obs), learner.log_pi0(obs))
 
     pi1 = np.exp(before.double().numpy())
     pi1 /= pi1.sum(axis=1, keepdims=True)

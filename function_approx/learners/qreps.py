@@ -154,7 +154,7 @@ class QREPSConfig(TrainConfig):
         MinMax: report the average of the θ iterates (Algorithm 1), else the last one.
     burn_in : int or None
         MinMax: steps of each iteration left out of the average (Algorithm 1: 0); None: half
-        of ``steps`` (suffix averaging over the last half).
+        an iteration (of ``steps``, or of ``iteration_steps`` online: suffix averaging).
     simultaneous : bool
         MinMax: update θ and z both at :math:`(\theta_{\tau-1}, z_{\tau-1})`, as Algorithm 1
         and :func:`exactrl.sampled.minmax_qreps_step` do; default False: the sampler moves
@@ -239,6 +239,7 @@ class QREPS(Learner):
         for name in _ROW_BUFFERS:
             self.register_buffer(name, torch.empty(0, dtype=self.dtype, device=self.device))
         self._has_prior = False
+        self._fresh = True  # no update yet in this iteration: the policy is the reference
 
     # ------------------------------------------------------------------ the objective's pieces
 
@@ -278,6 +279,8 @@ class QREPS(Learner):
     # ------------------------------------------------------------------ the update
 
     def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+        self.iteration_step += 1
+        self._fresh = False
         delta, nu_term = self.bellman_errors(batch)
         if self.config.sampler == "elbe":
             loss = self._elbe(batch, delta, nu_term)
@@ -340,9 +343,8 @@ class QREPS(Learner):
 
     @torch.no_grad()
     def _average(self) -> None:
-        self.iteration_step += 1
         burn_in = self.config.burn_in
-        if int(self.iteration_step) <= (self.config.steps // 2 if burn_in is None else burn_in):
+        if int(self.iteration_step) <= (self.schedule_steps // 2 if burn_in is None else burn_in):
             return
         self.averaged += 1
         rate = 1.0 / int(self.averaged)
@@ -361,22 +363,26 @@ class QREPS(Learner):
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         """:math:`\\log\\pi_0 + \\alpha(Q_\\theta - V_\\theta)`: the log of
-        :math:`\\pi_\\theta = \\pi_0 e^{\\alpha(Q - V)}`."""
+        :math:`\\pi_\\theta = \\pi_0 e^{\\alpha(Q - V)}`; before the first update of an
+        iteration, :math:`\\log\\pi_0` itself (the reference :math:`\\pi_k` whose transitions
+        the iteration trains on: Algorithm 1 "runs :math:`\\pi_k`", and the warm-started θ has
+        learned nothing about it yet)."""
+        if self._fresh:
+            return self.log_pi0(obs)
         return torch.log_softmax(self.log_pi0(obs) + self.config.alpha * self.q_values(obs), -1)
 
     # ------------------------------------------------------------------ the iterated algorithm
 
     @torch.no_grad()
-    def next_iteration(self, reset_optimizer: bool = True) -> None:
+    def next_iteration(self) -> None:
         """Freeze the current policy as the prior: :math:`\\pi_0 \\leftarrow \\pi_\\theta`.
 
         The prior network's trained parameters get the reported θ added (module docstring), the
         Q network restarts from the reported θ (a warm start, as
         :func:`exactrl.sampled.minmax_qreps` does), the sampler's z and the average are reset
-        (the next batches are new transitions, from :math:`p_{k+1}`), and with
-        ``reset_optimizer`` the optimizer's moments are dropped (each iteration is a fresh
-        saddle-point run). The learning-rate schedule is left alone: an iterated run wants
-        ``lr_schedule="constant"``, or a trainer that restarts it.
+        (the next batches are new transitions, from :math:`p_{k+1}`), and the optimizer and its
+        learning-rate schedule start afresh (over :attr:`schedule_steps`: each iteration is a new
+        saddle-point run). Until the next update :meth:`policy_logits` is :math:`\\pi_{k+1}`.
         """
         spec = self.q.spec
         if not (spec.is_linear or spec.kind == "random-relu"):
@@ -401,8 +407,8 @@ class QREPS(Learner):
         self.iteration_step.zero_()
         self.averaged.zero_()
         self._has_prior = True
-        if reset_optimizer:
-            self._optimizers["q"].state.clear()
+        self._fresh = True
+        self.optimize("q", self.q.parameters())
 
     # ------------------------------------------------------------------ resume
 
@@ -413,4 +419,5 @@ class QREPS(Learner):
                 setattr(self, name, torch.empty_like(state_dict[name], device=self.device))
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self._has_prior = int(self.iteration) > 0
+        self._fresh = int(self.iteration_step) == 0
         return result
