@@ -103,7 +103,16 @@ those of :math:`Q_0, \dots, Q_k`: exact when Q is linear in its trained paramete
 ``coarse``, ``linear``, and ``random-relu``, whose hidden layers are frozen), so no past network
 is stored (the validation paper's §III-A remark) and
 :math:`\log\pi_k(\cdot\mid s) = \operatorname{log\,softmax}(\alpha\, Q_{\rm prior}(s, \cdot))` with
-:math:`\pi_0` uniform. ``mlp`` features are refused there (their sum is not one MLP).
+:math:`\pi_0` uniform. ``mlp`` features are refused there (their sum is not one MLP). θ is
+warm-started at :math:`\theta_k` (as :func:`exactrl.sampled.minmax_qreps`), so until the first
+update of iteration k + 1 :meth:`QREPS.policy_logits` returns the reference :math:`\pi_{k+1}`
+itself — the policy whose transitions the iteration must train on
+(:class:`function_approx.data.OnlineBatches` samples right after :meth:`QREPS.next_iteration`) —
+not :math:`\pi_{k+1} e^{\alpha(Q_{\theta_k} - V)}`. Measured on CartPole-v1
+(``random-relu:200x2``, η = 4.8, α = 0.5, BR, Adam lr 0.02, 300 steps and 10 episodes per
+iteration, seed 0): mean return per iteration 25 -> 94 in 10 iterations; with 1 episode per
+iteration (the validation paper's setting) it stays at 10-30 for α in {0.1, 1, 4.8}: some
+20 transitions do not pin down the 402 trained weights.
 
 References
 ----------
