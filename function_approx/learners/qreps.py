@@ -111,8 +111,8 @@ itself — the policy whose transitions the iteration must train on
 not :math:`\pi_{k+1} e^{\alpha(Q_{\theta_k} - V)}`. Measured on CartPole-v1
 (``random-relu:200x2``, η = 4.8, α = 0.5, BR, Adam lr 0.02, 300 steps and 10 episodes per
 iteration, seed 0): mean return per iteration 25 -> 94 in 10 iterations; with 1 episode per
-iteration (the validation paper's setting) it stays at 10-30 for α in {0.1, 1, 4.8}: some
-20 transitions do not pin down the 402 trained weights.
+iteration (the validation paper's setting) it stays at 10-30 for α in {0.1, 1, 4.8} (not
+investigated; some 20 transitions against 402 trained weights is the suspect).
 
 References
 ----------
