@@ -5,6 +5,8 @@
     exactrl solve ALGORITHM ENV [--gamma G] [--tol T] [--max-iter N] [--solver S] [--json]
     exactrl list [--json]
     exactrl export ENV out.npz [--gamma G]
+    exactrl train ALG ENV [...]       # torch learners: exactrl/cli_train.py
+    exactrl crosscheck ALG ENV [...]
 
 Errors are one line on stderr saying what is wrong and how to fix it; the exit status is 2 for bad
 input and 1 for a solver that failed. No traceback reaches the user unless ``EXACTRL_DEBUG=1``.
@@ -101,7 +103,7 @@ def _option_help(takers: list[tuple[str, Option]]) -> str:
 _REQUIRED = "(required)"
 
 
-def _build_parser() -> argparse.ArgumentParser:
+def _build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog="exactrl",
         description="Exact answers for the objectives of (offline) reinforcement learning.",
@@ -205,6 +207,10 @@ def _build_parser() -> argparse.ArgumentParser:
     export.add_argument("env", metavar="ENV")
     export.add_argument("path", metavar="OUT.npz")
     export.add_argument("--gamma", type=float, help="discount in [0, 1] (default: the env's)")
+
+    from exactrl import cli_train  # torch only for a train/crosscheck command line
+
+    cli_train.add_parsers(commands, list(sys.argv[1:] if argv is None else argv))
     return parser
 
 
@@ -998,7 +1004,10 @@ def _listing() -> dict[str, Any]:
         }
         for spec in envs.ENVIRONMENTS.values()
     }
-    return {"algorithms": algorithms, "environments": environments}
+    from exactrl.cli_train import LEARNERS
+
+    learners = {name: {"summary": s, "data": d} for name, (s, d) in LEARNERS.items()}
+    return {"algorithms": algorithms, "environments": environments, "learners": learners}
 
 
 def _list(args: argparse.Namespace, stdout: TextIO) -> int:
@@ -1030,6 +1039,10 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
     lines.append(
         "  PATH.npz   an MDP file (r, P or P_data/P_indices/P_indptr, nu0, gamma, action_mask)"
     )
+    lines += ["", "Learners (exactrl train|crosscheck ALG ENV; torch: pip install -e '.[neural]'):"]
+    for name, entry in listing["learners"].items():
+        data = "--dataset SPEC" if entry["data"] == "dataset" else "--transitions N"
+        lines.append(f"  {name:<10} {entry['summary']}  [{data}]")
     stdout.write("\n".join(lines) + "\n")
     return EXIT_OK
 
@@ -1053,6 +1066,10 @@ def _run(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         return _sample(args, stdout, stderr)
     if args.command == "list":
         return _list(args, stdout)
+    if args.command in ("train", "crosscheck"):
+        from exactrl import cli_train
+
+        return getattr(cli_train, args.command)(args, stdout, stderr)
     return _export(args, stdout, stderr)
 
 
@@ -1092,7 +1109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             # solver computed with inf or NaN: it has failed, whatever it would have printed.
             warnings.simplefilter("error", RuntimeWarning)
             warnings.showwarning = _show_notes(stderr)
-            args = _build_parser().parse_args(argv)
+            args = _build_parser(argv).parse_args(argv)
             _check_out(getattr(args, "out", None))  # before the solve, not after it
             return _run(args, stdout, stderr)
     except SystemExit as exit_:  # --help

@@ -1,0 +1,178 @@
+r"""Train a learner on a tabular task and measure it against the exact answer of its objective.
+
+:func:`crosscheck` is what ``exactrl crosscheck ALG ENV`` runs: it trains the learner (by default
+on the **expected loss** over the data, ``batch_size=None``: deterministic gradient steps that
+converge to the stationary point of the objective on the data), then computes with exactrl the
+exact fixed point of the *same* objective on the *same* data
+(:func:`function_approx.exact.exact_target`: the dataset's empirical MDP for the offline learners,
+the sampled transitions for Q-REPS/REPS) and compares the learned table with it
+(:meth:`~function_approx.exact.ExactTarget.compare`). It passes when
+
+.. math::
+
+    \text{max\_abs\_error} = \max_{(s,a)\in\text{support}} |Q_{\rm learned} - Q_{\rm exact}|
+    \le \text{rtol}\cdot\max\big(1, \max_{\rm support}|Q_{\rm exact}|\big),
+
+over the pairs the data support (up to the constant gauge for Q-REPS/REPS, per state for BC's
+logits; CQL's unsupported pairs are :math:`-\infty` in the exact answer: counted, never compared).
+
+Defaults (:data:`DEFAULTS`): the steps and learning rate per learner with which the default
+cross-check (``nchain:gamma=0.9``, the default dataset, one-hot features, expected loss) passes
+its tolerance ``rtol = 1e-3``; Adam moves a weight by about ``lr`` per step, so ``lr * steps``
+must exceed :math:`\max|Q^*|`, and the cosine schedule's tail does the last digits.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, TextIO
+
+import numpy as np
+
+import function_approx
+from exactrl.errors import InvalidInputError
+from function_approx.config import objective_params
+
+__all__ = ["DEFAULTS", "DEFAULT_RTOL", "crosscheck"]
+
+#: The default tolerance, relative to max(1, max |Q_exact|) (issue 9, part 3).
+DEFAULT_RTOL = 1e-3
+
+#: Config values per learner for the default cross-check (module docstring); what is not here
+#: is the config's default. Measured on nchain:gamma=0.9 with the default dataset (100 uniform
+#: episodes, 2000 transitions): iql 2000 steps, lr 0.1 -> max_abs_error 1.5e-3 (tolerance 0.031).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "iql": {"steps": 2000, "lr": 0.1},
+}
+
+
+def _exact_params(algorithm: str, config, features) -> dict[str, Any]:
+    """The objective's parameters as the exact target takes them, and the features' matrices."""
+    from function_approx import exact
+
+    accepted = exact.PARAMETERS[algorithm]
+    params = {k: v for k, v in objective_params(config).items() if k in accepted}
+    if features is not None:
+        S, A = features.phi.shape[:2] if features.phi is not None else (features.psi.shape[0], 0)
+        if "phi" in accepted and features.phi is not None:
+            params["phi"] = features.phi.reshape(S * A, -1)
+        if "psi" in accepted and features.psi is not None:
+            params["psi"] = features.psi
+    return params
+
+
+def crosscheck(
+    algorithm: str,
+    env,
+    *,
+    data=None,
+    features=None,
+    rtol: float = DEFAULT_RTOL,
+    progress: TextIO | None = None,
+    dataset: str | None = None,
+    **config: Any,
+) -> dict[str, Any]:
+    r"""Train ``algorithm`` on the tabular ``env`` and compare with the exact answer.
+
+    Parameters
+    ----------
+    algorithm : str
+        A learner of :data:`function_approx.LEARNERS`.
+    env : str or TabularMDP
+        An exactrl ``ENV`` string or an MDP.
+    data : Dataset, str, Transitions or int, optional
+        As :func:`function_approx.runs.create` takes it (default: the environment's default
+        dataset, or 10^4 transitions for Q-REPS/REPS).
+    features : Features, optional
+        The user's ``phi``/``psi`` for ``features="linear"`` (then the exact target is the
+        feature-constrained one where the objective has one: Q-REPS, REPS).
+    rtol : float
+        The tolerance relative to :math:`\max(1, \max|Q_{\rm exact}|)`.
+    progress : text stream, optional
+        Where the trainer draws its progress bar (only on a terminal).
+    dataset : str, optional
+        How the data are described in the record (default: ``str(data)``).
+    **config
+        Config fields (``steps``, ``lr``, ``batch_size``, ``features``, ``tau``, ...) over
+        :data:`DEFAULTS` and the config's defaults.
+
+    Returns
+    -------
+    dict
+        ``algorithm, env, max_abs_error, rel_error, tolerance, passed, exact_Q, learned_Q,
+        weighted_error, policy_value_gap, normalized_return, steps, time_s`` and: ``rtol``,
+        ``gamma, num_states, num_actions, dataset, transitions, features, mode, seed``,
+        ``support`` (bool (S, A)), ``error`` (the compared (S, A) distances, 0 off the
+        support), ``gauge``, ``unsupported_pairs``, ``exact_policy_value``,
+        ``learned_policy_value``, ``optimal_value``, ``uniform_value``, ``exact_policy``,
+        ``learned_policy``, ``config`` (the learner's config) and ``train_s``/``exact_s``.
+        Arrays stay numpy arrays (``-inf`` kept; JSON's ``null`` is the CLI's job).
+
+    Examples
+    --------
+    >>> out = crosscheck("iql", "nchain:gamma=0.9", steps=300, lr=0.1)  # doctest: +SKIP
+    >>> out["passed"], out["max_abs_error"] <= out["tolerance"]         # doctest: +SKIP
+    (False, False)
+    """
+    import dataclasses
+
+    from function_approx import exact
+
+    if not isinstance(rtol, int | float) or not rtol > 0:
+        raise InvalidInputError(f"--rtol must be a positive number; got {rtol!r}")
+    cls = function_approx.learner_class(algorithm)
+    if cls.name not in exact.PARAMETERS:
+        raise InvalidInputError(
+            f"{cls.name} has no exact counterpart yet; cross-checked: {', '.join(exact.ALGORITHMS)}"
+        )
+    values = {**DEFAULTS.get(cls.name, {}), **config}
+    cfg = function_approx.make_config(cls.name, **values)
+    start = time.perf_counter()
+    run = function_approx.create(cfg, env, data=data, features=features)
+    run.fit(progress=progress)
+    train_s = time.perf_counter() - start
+    learned_Q, learned_policy = run.q_table(), run.policy_table()
+    params = _exact_params(cls.name, cfg, run.learner.task.features)
+    target = exact.exact_target(cls.name, params, run.mdp, run.data)
+    result = target.compare(learned_Q, learned_policy, run.mdp)
+    time_s = time.perf_counter() - start
+    supported = target.support & np.isfinite(target.Q)
+    scale = max(1.0, float(np.abs(target.Q[supported]).max(initial=0.0)))
+    tolerance = rtol * scale
+    return {
+        "algorithm": cls.name,
+        "env": run.meta["env"],
+        "max_abs_error": result["max_abs_error"],
+        "rel_error": result["rel_error"],
+        "tolerance": tolerance,
+        "passed": bool(result["max_abs_error"] <= tolerance),
+        "exact_Q": result["exact_Q"],
+        "learned_Q": result["learned_Q"],
+        "weighted_error": result["weighted_error"],
+        "policy_value_gap": result["policy_value_gap"],
+        "normalized_return": result["normalized_return"],
+        "steps": run.step,
+        "time_s": time_s,
+        "rtol": rtol,
+        "gamma": run.mdp.gamma,
+        "num_states": run.mdp.num_states,
+        "num_actions": run.mdp.num_actions,
+        "dataset": str(data) if dataset is None else dataset,
+        "transitions": len(run.data),
+        "features": cfg.features,
+        "mode": "expected loss" if cfg.batch_size is None else f"minibatch {cfg.batch_size}",
+        "seed": cfg.seed,
+        "support": result["support"],
+        "error": target.errors(learned_Q),
+        "gauge": target.gauge,
+        "unsupported_pairs": result["unsupported_pairs"],
+        "exact_policy_value": result["exact_policy_value"],
+        "learned_policy_value": result["learned_policy_value"],
+        "optimal_value": result["optimal_value"],
+        "uniform_value": result["uniform_value"],
+        "exact_policy": target.policy,
+        "learned_policy": learned_policy,
+        "config": dataclasses.asdict(cfg),
+        "train_s": train_s,
+        "exact_s": time_s - train_s,
+    }
