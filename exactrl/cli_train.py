@@ -22,6 +22,9 @@ holds ``config.json``, ``metrics.csv``, ``summary.json`` and ``checkpoints/last.
 (:mod:`function_approx.trainer`). A folder that holds a run is never overwritten: ``--resume``
 continues it from its last checkpoint (with the same settings), anything else is an error.
 
+``crosscheck`` prints the record of :func:`function_approx.crosscheck.crosscheck` (or a table of
+the exact and learned Q side by side) and exits 0 if it passes its tolerance, 1 if not.
+
 ``EXACTRL_TRAIN_SLEEP_S`` (a test hook, not an option): seconds slept after every step, so that a
 test can kill a run part-way (``tests/test_cli_train.py``).
 """
@@ -436,8 +439,9 @@ TABLE_ROWS = 20
 
 
 def crosscheck(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
-    """``exactrl crosscheck`` (module docstring): :func:`function_approx.crosscheck.crosscheck`."""
-    from exactrl.cli import EXIT_OK, _json_line
+    """``exactrl crosscheck`` (module docstring): :func:`function_approx.crosscheck.crosscheck`;
+    exit status 0 when it passes its tolerance, 1 when not (the record is printed either way)."""
+    from exactrl.cli import EXIT_OK, EXIT_SOLVER_FAILED, _json_line
 
     _, cls, values = _prepare(args)
     from function_approx.crosscheck import DEFAULT_RTOL
@@ -448,11 +452,8 @@ def crosscheck(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     record = run_crosscheck(
         cls.name, args.env, data=data, rtol=rtol, progress=stderr, dataset=described, **values
     )
-    if args.json:
-        stdout.write(_json_line(record) + "\n")
-        return EXIT_OK
-    stdout.write(_crosscheck_lines(record) + "\n")
-    return EXIT_OK
+    stdout.write((_json_line(record) if args.json else _crosscheck_lines(record)) + "\n")
+    return EXIT_OK if record["passed"] else EXIT_SOLVER_FAILED
 
 
 def _crosscheck_lines(record: dict[str, Any]) -> str:
