@@ -105,7 +105,8 @@ def crosscheck(
         ``support`` (bool (S, A)), ``error`` (the compared (S, A) distances, 0 off the
         support), ``gauge``, ``unsupported_pairs``, ``exact_policy_value``,
         ``learned_policy_value``, ``optimal_value``, ``uniform_value``, ``exact_policy``,
-        ``learned_policy``, ``config`` (the learner's config) and ``train_s``/``exact_s``.
+        ``learned_policy``, ``config`` (the learner's config), ``train_s``/``exact_s``, and
+        ``max_abs_error_V`` for a learner with ``v_table`` (REPS).
         Arrays stay numpy arrays (``-inf`` kept; JSON's ``null`` is the CLI's job).
 
     Examples
@@ -132,9 +133,14 @@ def crosscheck(
     run.fit(progress=progress)
     train_s = time.perf_counter() - start
     learned_Q, learned_policy = run.q_table(), run.policy_table()
+    # A learner of state values (REPS) also has v_table: its V is compared too, and REPS's Q
+    # table is the empirical backup of its V, as the exact target's (function_approx.exact).
+    learned_V = run.learner.v_table(run.mdp) if hasattr(run.learner, "v_table") else None
+    if cls.name == "reps" and learned_V is not None:
+        learned_Q = exact.empirical_backup(learned_V, run.data, run.mdp)
     params = _exact_params(cls.name, cfg, run.learner.task.features)
     target = exact.exact_target(cls.name, params, run.mdp, run.data)
-    result = target.compare(learned_Q, learned_policy, run.mdp)
+    result = target.compare(learned_Q, learned_policy, run.mdp, learned_V=learned_V)
     time_s = time.perf_counter() - start
     supported = target.support & np.isfinite(target.Q)
     scale = max(1.0, float(np.abs(target.Q[supported]).max(initial=0.0)))
@@ -173,6 +179,7 @@ def crosscheck(
         "exact_policy": target.policy,
         "learned_policy": learned_policy,
         "config": dataclasses.asdict(cfg),
+        **({"max_abs_error_V": result["max_abs_error_V"]} if learned_V is not None else {}),
         "train_s": train_s,
         "exact_s": time_s - train_s,
     }
