@@ -281,7 +281,9 @@ def add_parsers(commands: Any, argv: list[str]) -> None:
             "on the same data, computed by exactrl (the dataset's empirical MDP for the offline "
             "learners; Q-REPS/REPS up to the constant gauge; CQL's unsupported pairs reported, "
             "never compared). Passes when max_abs_error <= RTOL * max(1, max |Q_exact|) over the "
-            "supported pairs. Needs torch: " + NEURAL_EXTRA + "."
+            "supported pairs (exit status 0; 1 when it does not pass). Needs torch: "
+            + NEURAL_EXTRA
+            + "."
         ),
     )
     _add_common(check, fields)
