@@ -458,6 +458,10 @@ def crosscheck(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     return EXIT_OK if record["passed"] else EXIT_SOLVER_FAILED
 
 
+def _pairs(n: int) -> str:
+    return f"{n} pair" if n == 1 else f"{n} pairs"
+
+
 def _crosscheck_lines(record: dict[str, Any]) -> str:
     import numpy as np
 
@@ -474,10 +478,10 @@ def _crosscheck_lines(record: dict[str, Any]) -> str:
         f"  policy value     learned {record['learned_policy_value']:.8g}, exact "
         f"{record['exact_policy_value']:.8g} (gap {record['policy_value_gap']:.3g}); "
         f"normalized return {record['normalized_return']:.4g}",
-        f"  compared         {int(np.sum(record['support']))} supported pairs"
+        f"  compared         {_pairs(int(np.sum(record['support'])))} (supported)"
         + (f", gauge {record['gauge']}" if record["gauge"] != "none" else "")
         + (
-            f"; {record['unsupported_pairs']} unsupported (not compared)"
+            f"; {_pairs(record['unsupported_pairs'])} unsupported (not compared)"
             if record["unsupported_pairs"]
             else ""
         ),

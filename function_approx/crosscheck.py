@@ -39,10 +39,21 @@ __all__ = ["DEFAULTS", "DEFAULT_RTOL", "crosscheck"]
 DEFAULT_RTOL = 1e-3
 
 #: Config values per learner for the default cross-check (module docstring); what is not here
-#: is the config's default. Measured on nchain:gamma=0.9 with the default dataset (100 uniform
-#: episodes, 2000 transitions): iql 2000 steps, lr 0.1 -> max_abs_error 1.5e-3 (tolerance 0.031).
+#: is the config's default. Measured max_abs_error on nchain:gamma=0.9, the default data (100
+#: uniform episodes = 2000 transitions; Q-REPS/REPS 10^4 transitions), one-hot, expected loss:
+#: iql 2000 steps 8.3e-5 (tolerance 0.027; 1000 steps: 0.36, fails). The others were measured
+#: with the learners of branches offline/qreps/reps as they stood, unmerged, at 12:20 UTC on
+#: 2026-12-17 (re-measure once merged): eiql 3000 steps 2.2e-4 (tol 0.035; 1000: 2.7);
+#: cql 5000 1.4e-4 (tol 0.032; 2000: 0.024, a thin margin); cql-im 5000 1.4e-4 (tol 0.032);
+#: bc 1000 5.6e-8 (tol 1e-3); qreps 1000 2.2e-6 (tol 0.097); reps 2000 1.6e-6 (tol 0.064).
 DEFAULTS: dict[str, dict[str, Any]] = {
     "iql": {"steps": 2000, "lr": 0.1},
+    "eiql": {"steps": 3000, "lr": 0.1},
+    "cql": {"steps": 5000, "lr": 0.1},
+    "cql-im": {"steps": 5000, "lr": 0.1},
+    "bc": {"steps": 1000, "lr": 0.1},
+    "qreps": {"steps": 1000, "lr": 0.1},
+    "reps": {"steps": 2000, "lr": 0.1},
 }
 
 
