@@ -185,14 +185,14 @@ def learner_fields(fa: types.ModuleType) -> dict[str, _Field]:
     return dict(sorted(fields.items(), key=lambda item: not item[1].shared))
 
 
-def _field_help(field: _Field) -> str:
+def _field_help(field: _Field, extra: str = "") -> str:
     by_default: dict[str, list[str]] = {}
     for learner, value in field.defaults.items():
         by_default.setdefault(str(value), []).append(learner)
     if len(by_default) == 1:
-        return f"{field.help} (default {next(iter(by_default))})"
+        return f"{field.help}{extra} (default {next(iter(by_default))})"
     text = "; ".join(f"{d} for {', '.join(names)}" for d, names in by_default.items())
-    return f"{field.help} (default {text})"
+    return f"{field.help}{extra} (default {text})"
 
 
 def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | None) -> None:
@@ -227,14 +227,17 @@ def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | Non
     group = parser.add_argument_group(
         "config (every field of the learners' config dataclasses; unset: the learner's default)"
     )
+    from function_approx.features import FEATURE_KINDS
+
     for field in fields.values():
+        extra = f" {', '.join(FEATURE_KINDS)}" if field.name == "features" else ""
         group.add_argument(
             field.flag,
             dest=field.name,
             type=field.parse,
             default=None,
             metavar=field.name.upper(),
-            help=_field_help(field)
+            help=_field_help(field, extra)
             + ("" if field.shared else f"; applies to {', '.join(field.defaults)}"),
         )
 
