@@ -11,6 +11,7 @@ over: every read must parse (they are written atomically).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -29,6 +31,7 @@ import function_approx as fa
 from exactrl import cli_train, datasets, envs
 from exactrl.cli import main
 from exactrl.iql import iql
+from function_approx.learners.iql import IQL, IQLConfig
 from function_approx.trainer import CHECKPOINT, TIME_COLUMNS
 
 torch.set_num_threads(1)
@@ -104,8 +107,6 @@ def test_list_table_matches_the_registry(capsys):
 
 
 def test_options_are_the_config_fields(capsys):
-    import dataclasses
-
     fields = cli_train.learner_fields(fa)
     for name in fa.LEARNERS:
         for field in dataclasses.fields(fa.learner_class(name).config_class):
@@ -122,6 +123,37 @@ def test_options_are_the_config_fields(capsys):
     assert (parsed.tau, parsed.batch_size, parsed.weight_clip) == (0.8, None, None)
 
 
+@dataclasses.dataclass
+class _FakeConfig(IQLConfig):
+    """IQL's config and one more objective parameter.
+
+    Attributes
+    ----------
+    alpha : float
+        A parameter iql does not have.
+    """
+
+    learner: ClassVar[str] = "fake"
+
+    alpha: float = 1.0
+
+
+class FakeLearner(IQL):
+    name = "fake"
+    config_class = _FakeConfig
+
+
+def test_an_option_of_another_learner_is_refused(capsys, monkeypatch):
+    monkeypatch.setitem(fa.LEARNERS, "fake", ("tests.test_cli_train", "FakeLearner"))
+    status, out, _ = _run(["train", "fake", ENV, "--help"], capsys)
+    assert status == 0
+    text = " ".join(out.split())  # argparse wraps by the terminal's width
+    assert "--alpha ALPHA A parameter iql does not have. (default 1.0); applies to fake" in text
+    status, out, err = _run(["train", "iql", ENV, "--alpha", "2"], capsys)
+    assert status == 2 and out == ""
+    assert err == "exactrl: error: --alpha does not apply to iql; it applies to: fake\n"
+
+
 def test_train_without_torch_names_the_extra(capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ImportError
     status, out, err = _run(["train", "iql", ENV], capsys)
@@ -132,11 +164,16 @@ def test_train_without_torch_names_the_extra(capsys, monkeypatch):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["train", "iql", ENV, "--transitions", "10"], "--transitions does not apply to iql"),
         (["train", "nope", ENV], "unknown learner 'nope'"),
         (["train", "iql", ENV, "--tau", "1.5"], "tau must be in (0, 1); got 1.5"),
         (["train", "iql", ENV, "--weight-clip", "x"], "argument --weight-clip"),
         (["crosscheck", "iql", ENV, "--rtol", "-1"], "--rtol must be a positive number"),
+        (["train", "iql", ENV, "--transitions", "10"], "--transitions does not apply to iql"),
+        pytest.param(
+            ["train", "iql", ENV, "--device", "cuda"],
+            "--device cuda: torch sees no CUDA device here",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present"),
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2(argv, message, capsys, tmp_path):
