@@ -38,7 +38,8 @@ torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "nchain:gamma=0.9"
-#: The resume runs: minibatches of 32 (a generator state to restore), a row every 20 steps.
+#: The resume runs: minibatches of 32 (a generator state to restore), a row every 2 steps (the
+#: files are rewritten often while the test reads them).
 RESUME_ARGS = [
     "train",
     "iql",
@@ -48,7 +49,7 @@ RESUME_ARGS = [
     "--batch-size",
     "32",
     "--log-every",
-    "20",
+    "2",
     "--checkpoint-every",
     "50",
 ]
@@ -240,13 +241,14 @@ def _parse_run_files(folder: Path) -> int:
     rows = -1
     if (folder / "metrics.csv").exists():
         table = list(csv.reader(io.StringIO((folder / "metrics.csv").read_text())))
+        assert table, "metrics.csv is empty: a reader saw a half-written file"
         header, body = table[0], table[1:]
         for row in body:
             assert len(row) == len(header), row
             for value in row:
                 if value:
                     float(value)
-            assert int(row[0]) % 20 == 0 or int(row[0]) == 300, row
+            assert int(row[0]) % 2 == 0, row
         rows = len(body)
     return rows
 
@@ -265,16 +267,15 @@ def killed_run(tmp_path_factory):
     reads = 0
     deadline = time.monotonic() + 60
     try:
-        while not (folder / CHECKPOINT).exists():
+        while not (folder / CHECKPOINT).exists():  # reading as fast as we can
             assert process.poll() is None, process.stderr.read()
             assert time.monotonic() < deadline, "no checkpoint within 60 s"
             _parse_run_files(folder)
             reads += 1
-            time.sleep(0.005)
-        for _ in range(20):  # and while it goes on, past the first checkpoint
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:  # and while it goes on, past the first checkpoint
             _parse_run_files(folder)
             reads += 1
-            time.sleep(0.01)
     finally:
         process.send_signal(signal.SIGKILL)
         process.wait()
@@ -284,7 +285,9 @@ def killed_run(tmp_path_factory):
 
 
 def test_run_files_always_parse(killed_run):
-    assert killed_run["reads"] >= 20
+    """Fails with a plain open(path, "w") in the trainer's writes (checked: an empty
+    metrics.csv is read within the first second)."""
+    assert killed_run["reads"] >= 100
     assert _parse_run_files(killed_run["folder"]) >= 2  # what the kill left parses too
     assert not (killed_run["folder"] / "summary.json").exists()  # the run did not finish
 
@@ -310,7 +313,7 @@ def test_sigkill_then_resume_is_bit_identical(killed_run, capsys, tmp_path):
         return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in rows]
 
     assert table(folder) == table(reference)
-    assert len(table(reference)) == 15
+    assert len(table(reference)) == 150
     a = json.loads((folder / "summary.json").read_text())
     b = json.loads((reference / "summary.json").read_text())
     timing = {*TIME_COLUMNS, "steps_per_s"}
