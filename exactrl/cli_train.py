@@ -16,6 +16,10 @@ and each learner's objective parameters, ``tau``, ``beta``, ``alpha``, ``eta``, 
 the dataclass's docstring line as help. Without torch that is one line naming the extra to
 install, exit 2.
 
+``train`` also runs on CartPole (``cartpole``: offline learners on ``--dataset
+cartpole:QUALITY[,...]``, REPS/Q-REPS online, :mod:`function_approx.runs`); ``crosscheck`` needs
+a tabular ENV.
+
 The run folder (``train``): ``--out DIR``, by default ``runs/ALG-ENV-seedS`` (ENV with every
 character other than letters, digits and ``._=+-`` made ``-``; an ``.npz`` ENV by its file stem),
 holds ``config.json``, ``metrics.csv``, ``summary.json`` and ``checkpoints/last.pt``
@@ -201,20 +205,25 @@ def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | Non
         metavar="ALG",
         help="a learner: " + ", ".join(LEARNERS) + " (exactrl list describes them)",
     )
-    parser.add_argument("env", metavar="ENV", help="name[:key=value,...], gym:ID or a .npz path")
+    parser.add_argument(
+        "env",
+        metavar="ENV",
+        help="name[:key=value,...], gym:ID or a .npz path (train also: cartpole)",
+    )
     parser.add_argument(
         "--dataset",
         metavar="SPEC",
         help="offline learners: the dataset, as for solve: umaze-iql, "
         "POLICY[,episodes=N][,horizon=H][,seed=S] or PATH.npz (default: 100 episodes of the "
-        "default behaviour policy, always:0 on lineworld, else uniform)",
+        "default behaviour policy, always:0 on lineworld, else uniform); on cartpole "
+        "cartpole:QUALITY[,episodes=N][,seed=S] (default cartpole:medium)",
     )
     parser.add_argument(
         "--transitions",
         type=int,
         metavar="N",
-        help="qreps/reps: N i.i.d. transitions from the uniform policy's occupancy measure, "
-        "drawn with --seed (default 10000)",
+        help="qreps/reps on a tabular ENV: N i.i.d. transitions from the uniform policy's "
+        "occupancy measure, drawn with --seed (default 10000); on cartpole they train online",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     if fields is None:
@@ -318,8 +327,25 @@ def _config_values(args: argparse.Namespace, algorithm: str, fields: dict[str, _
 def _data(args: argparse.Namespace, algorithm: str, kind: str) -> tuple[Any, str]:
     """``(data for create, its description)`` from ``--dataset``/``--transitions``."""
     from exactrl.cli import default_behavior
+    from function_approx import runs
 
     takers = {k: [n for n, (_, d) in LEARNERS.items() if d == k] for k in _DATA_KINDS}
+    if runs.is_gym(args.env):
+        if kind == "transitions":
+            for flag, value in (("--dataset", args.dataset), ("--transitions", args.transitions)):
+                if value is not None:
+                    raise InvalidInputError(
+                        f"{flag} does not apply to {algorithm} on {args.env.strip()}: it trains "
+                        f"online (--iteration-episodes, --iteration-steps)"
+                    )
+            return None, "online"
+        if args.transitions is not None:
+            raise InvalidInputError(
+                f"--transitions does not apply to {algorithm} (an offline learner: --dataset "
+                f"cartpole:QUALITY[,episodes=N][,seed=S])"
+            )
+        spec = args.dataset or runs.DEFAULT_GYM_DATASET
+        return spec, spec
     if kind == "transitions":
         if args.dataset is not None:
             raise InvalidInputError(
@@ -415,24 +441,30 @@ def _train_lines(summary: dict[str, Any], run: Any, described: str) -> str:
     config = run.config
     mode = "expected loss" if config.batch_size is None else f"minibatch {config.batch_size}"
     resumed = f", resumed at step {summary['resumed_from']}" if summary["resumed_from"] else ""
+    rows = [k for k in summary if k not in _HEADER and k not in ("out", "resumed_from")]
+    width = max([14, *map(len, rows)])
+    mdp = getattr(run, "mdp", None)  # None on CartPole
+    sizes = "" if mdp is None else f"S = {mdp.num_states}, A = {mdp.num_actions}, "
+    gamma = run.gamma if mdp is None else mdp.gamma
+    data = run.data
+    size = None if data is None else len(data) if hasattr(data, "__len__") else len(data.obs)
+    count = "" if size is None else f" ({size} transitions)"
     lines = [
-        f"{summary['algorithm']} on {summary['env']}: S = {run.mdp.num_states}, A = "
-        f"{run.mdp.num_actions}, gamma = {run.mdp.gamma:g}; data {described} ({len(run.data)} "
-        f"transitions); features {config.features}, {mode}, {config.optimizer} lr {config.lr:g} "
-        f"({config.lr_schedule}), seed {config.seed}",
-        f"  steps          {summary['steps']}{resumed} ({summary['time_s']:.2f} s: sample "
+        f"{summary['algorithm']} on {summary['env']}: {sizes}gamma = {gamma:g}; data "
+        f"{described}{count}; features {config.features}, {mode}, {config.optimizer} lr "
+        f"{config.lr:g} ({config.lr_schedule}), seed {config.seed}",
+        f"  {'steps':<{width}} {summary['steps']}{resumed} ({summary['time_s']:.2f} s: sample "
         f"{summary['sample_s']:.2f}, update {summary['update_s']:.2f}, eval "
         f"{summary['eval_s']:.2f})",
     ]
-    for key, value in summary.items():
-        if key in _HEADER or key in ("out", "resumed_from"):
-            continue
+    for key in rows:
+        value = summary[key]
         note = ""
         if key == "policy_value":
             note = "   (<nu0, V^pi> of the extracted policy, exact, in the true MDP)"
         text = f"{value:.6g}" if isinstance(value, float) else str(value)
-        lines.append(f"  {key:<14} {text}{note}")
-    lines.append(f"  run folder     {summary['out']}")
+        lines.append(f"  {key:<{width}} {text}{note}")
+    lines.append(f"  {'run folder':<{width}} {summary['out']}")
     return "\n".join(lines)
 
 
@@ -449,6 +481,13 @@ def crosscheck(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     from exactrl.cli import EXIT_OK, EXIT_SOLVER_FAILED, _json_line
 
     _, cls, values = _prepare(args)
+    from function_approx.runs import is_gym
+
+    if is_gym(args.env):
+        raise InvalidInputError(
+            f"crosscheck needs a tabular ENV (an MDP with an exact answer); {args.env.strip()} "
+            f"has none: train on it with 'exactrl train {cls.name} {args.env.strip()}'"
+        )
     from function_approx.crosscheck import DEFAULT_RTOL
     from function_approx.crosscheck import crosscheck as run_crosscheck
 

@@ -232,6 +232,21 @@ def test_train_writes_the_run_folder_and_refuses_to_overwrite(capsys, tmp_path):
     assert "steps          200, resumed at step 200" in out
 
 
+def test_train_on_cartpole_and_no_crosscheck_there(capsys, tmp_path):
+    argv = ["train", "iql", "cartpole", "--features", "mlp:16", "--steps", "20"]
+    argv += ["--batch-size", "32", "--eval-every", "20", "--eval-episodes", "1"]
+    argv += ["--dataset", "cartpole:medium,episodes=5", "--out", str(tmp_path / "run"), "--json"]
+    status, out, err = _run(argv, capsys)
+    assert status == 0, err
+    summary = json.loads(out)
+    assert summary["steps"] == 20 and summary["dataset"] == "cartpole:medium,episodes=5"
+    assert {"return", "q_s0", "mc_return_s0"} <= set(summary)
+    status, out, err = _run(["crosscheck", "iql", "cartpole"], capsys)
+    assert status == 2 and out == "" and "crosscheck needs a tabular ENV" in err, err
+    status, out, err = _run(["train", "iql", "cartpole", "--transitions", "9"], capsys)
+    assert status == 2 and "--transitions does not apply to iql" in err, err
+
+
 def _parse_run_files(folder: Path) -> int:
     """Parse every file of the run folder that exists; the number of metrics rows (or -1)."""
     if (folder / "config.json").exists():
