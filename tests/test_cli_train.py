@@ -130,13 +130,13 @@ class _FakeConfig(IQLConfig):
 
     Attributes
     ----------
-    alpha : float
-        A parameter iql does not have.
+    knob : float
+        A parameter no other learner has.
     """
 
     learner: ClassVar[str] = "fake"
 
-    alpha: float = 1.0
+    knob: float = 1.0
 
 
 class FakeLearner(IQL):
@@ -149,10 +149,10 @@ def test_an_option_of_another_learner_is_refused(capsys, monkeypatch):
     status, out, _ = _run(["train", "fake", ENV, "--help"], capsys)
     assert status == 0
     text = " ".join(out.split())  # argparse wraps by the terminal's width
-    assert "--alpha ALPHA A parameter iql does not have. (default 1.0); applies to fake" in text
-    status, out, err = _run(["train", "iql", ENV, "--alpha", "2"], capsys)
+    assert "--knob KNOB A parameter no other learner has. (default 1.0); applies to fake" in text
+    status, out, err = _run(["train", "iql", ENV, "--knob", "2"], capsys)
     assert status == 2 and out == ""
-    assert err == "exactrl: error: --alpha does not apply to iql; it applies to: fake\n"
+    assert err == "exactrl: error: --knob does not apply to iql; it applies to: fake\n"
 
 
 def test_train_without_torch_names_the_extra(capsys, monkeypatch):
