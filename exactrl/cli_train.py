@@ -244,7 +244,7 @@ def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | Non
             field.flag,
             dest=field.name,
             type=field.parse,
-            default=None,
+            default=argparse.SUPPRESS,  # unset: absent (None is a value: --weight-clip none)
             metavar=field.name.upper(),
             help=_field_help(field, extra)
             + ("" if field.shared else f"; applies to {', '.join(field.defaults)}"),
@@ -312,9 +312,9 @@ def _config_values(args: argparse.Namespace, algorithm: str, fields: dict[str, _
     """The config fields set on the command line, refused where ``algorithm`` lacks one."""
     values = {}
     for field in fields.values():
-        value = getattr(args, field.name, None)
-        if value is None:
+        if not hasattr(args, field.name):
             continue
+        value = getattr(args, field.name)
         if algorithm not in field.defaults:
             raise InvalidInputError(
                 f"{field.flag} does not apply to {algorithm}; it applies to: "

@@ -204,7 +204,8 @@ def test_default_out():
 
 def test_train_writes_the_run_folder_and_refuses_to_overwrite(capsys, tmp_path):
     out_dir = tmp_path / "run"
-    argv = ["train", "iql", ENV, "--steps", "200", "--lr", "0.1", "--out", str(out_dir)]
+    argv = ["train", "iql", ENV, "--steps", "200", "--lr", "0.1", "--weight-clip", "none"]
+    argv += ["--out", str(out_dir)]
     status, out, err = _run([*argv, "--json"], capsys)
     assert status == 0, err
     summary = json.loads(out)
@@ -214,6 +215,7 @@ def test_train_writes_the_run_folder_and_refuses_to_overwrite(capsys, tmp_path):
     assert (out_dir / CHECKPOINT).is_file()
     config = json.loads((out_dir / "config.json").read_text())
     assert config["config"]["steps"] == 200 and config["config"]["lr"] == 0.1
+    assert config["config"]["weight_clip"] is None and config["config"]["tau"] == 0.7
     assert config["algorithm"] == "iql" and "torch" in config["versions"]
     rows = list(csv.DictReader(io.StringIO((out_dir / "metrics.csv").read_text())))
     assert [int(r["step"]) for r in rows] == [100, 200]
