@@ -336,7 +336,7 @@ def _data(args: argparse.Namespace, algorithm: str, kind: str) -> tuple[Any, str
                 if value is not None:
                     raise InvalidInputError(
                         f"{flag} does not apply to {algorithm} on {args.env.strip()}: it trains "
-                        f"online (--iteration-episodes, --iteration-steps)"
+                        f"online, on the episodes that --iteration-episodes and --iteration-steps set"
                     )
             return None, "online"
         if args.transitions is not None:
