@@ -336,7 +336,8 @@ def _data(args: argparse.Namespace, algorithm: str, kind: str) -> tuple[Any, str
                 if value is not None:
                     raise InvalidInputError(
                         f"{flag} does not apply to {algorithm} on {args.env.strip()}: it trains "
-                        f"online, on the episodes that --iteration-episodes and --iteration-steps set"
+                        f"online, on the episodes that --iteration-episodes and "
+                        f"--iteration-steps set"
                     )
             return None, "online"
         if args.transitions is not None:
