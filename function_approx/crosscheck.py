@@ -53,7 +53,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "cql-im": {"steps": 5000, "lr": 0.1},
     "bc": {"steps": 1000, "lr": 0.1},
     "qreps": {"steps": 1000, "lr": 0.1},
-    "reps": {"steps": 2000, "lr": 0.1},
+    "reps": {"steps": 2000, "lr": 1.0},
 }
 
 
@@ -150,6 +150,10 @@ def crosscheck(
     if cls.name == "reps" and learned_V is not None:
         learned_Q = exact.empirical_backup(learned_V, run.data, run.mdp)
     params = _exact_params(cls.name, cfg, run.learner.task.features)
+    if cls.name == "reps" and getattr(cfg, "epsilon", None) is not None:
+        # The constrained dual at its learned temperature is the regularized one at 1/η
+        # (exactrl's convention: δ/η there, ηδ here; function_approx.learners.reps).
+        params["eta"] = 1.0 / run.learner.eta
     target = exact.exact_target(cls.name, params, run.mdp, run.data)
     result = target.compare(learned_Q, learned_policy, run.mdp, learned_V=learned_V)
     time_s = time.perf_counter() - start

@@ -139,6 +139,7 @@ __all__ = [
     "ExactTarget",
     "empirical_backup",
     "exact_target",
+    "identified_states",
 ]
 
 #: The learners with an exact target, and the parameters each accepts (the exact solvers' names).
@@ -488,6 +489,53 @@ def empirical_backup(V: np.ndarray, data, mdp: TabularMDP) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def identified_states(s: np.ndarray, s_next: np.ndarray, nu0: np.ndarray) -> np.ndarray:
+    r"""The states whose V the empirical REPS dual of the transitions ``(s, s_next)`` determines
+    (up to the gauge).
+
+    The largest set :math:`\mathcal I` of sampled sources in which every state has a sampled
+    successor in :math:`\mathcal I` (a sampled cycle ahead), restricted to the states reached
+    from :math:`\operatorname{supp}\nu_0` along sampled transitions inside it. Elsewhere V runs
+    off to :math:`\pm\infty` (module docstring).
+
+    Parameters
+    ----------
+    s, s_next : ndarray of int, shape (N,)
+        The sampled transitions' states and next states.
+    nu0 : ndarray, shape (S,)
+        The start distribution.
+
+    Returns
+    -------
+    ndarray of bool, shape (S,)
+
+    Examples
+    --------
+    0 -> 1 -> 1 (a cycle), 0 -> 2 (never left: V(2) -> -inf), 3 -> 1 (never reached: V(3) ->
+    +inf):
+
+    >>> s, s_next = np.array([0, 1, 0, 3]), np.array([1, 1, 2, 1])
+    >>> identified_states(s, s_next, np.eye(4)[0]).tolist()
+    [True, True, False, False]
+    """
+    S = len(nu0)
+    s, s_next = np.asarray(s), np.asarray(s_next)
+    alive = np.bincount(s, minlength=S) > 0
+    while True:  # drop sources with no sampled successor left in the set, to the fixed point
+        keep = np.zeros(S, dtype=bool)
+        np.logical_or.at(keep, s, alive[s_next] & alive[s])
+        if np.array_equal(keep, alive):
+            break
+        alive = keep
+    reached = (np.asarray(nu0) > 0) & alive
+    while True:
+        grown = reached.copy()
+        grown[s_next[reached[s] & alive[s_next]]] = True
+        if np.array_equal(grown, reached):
+            return reached
+        reached = grown
+
+
 def _check_params(algorithm, params) -> dict[str, object]:
     if not isinstance(algorithm, str) or algorithm not in PARAMETERS:
         close = difflib.get_close_matches(str(algorithm), ALGORITHMS, n=1)
@@ -593,6 +641,12 @@ def exact_target(
         psi = params.pop("psi", None)
         step = sampled_reps_step(batch, mdp, psi=psi, policy=pi0, **params)
         features, rows = (None if psi is None else check_psi(psi, mdp)), S
+        if psi is None:  # tabular: compared where the empirical dual determines V(s) and the
+            # backup r + γV(s') of every sampled successor (identified_states)
+            identified = identified_states(batch.s, batch.s_next, mdp.nu0)
+            determined = identified[:, None] & np.ones((S, A), dtype=bool)
+            np.logical_and.at(determined, (batch.s, batch.a), identified[batch.s_next])
+            weights = np.where(determined, weights, 0.0)
     gauge = "none" if gauge_direction(features, rows) is None else "constant"
     return ExactTarget(
         algorithm=algorithm,

@@ -55,7 +55,7 @@ RESUME_ARGS = [
 ]
 #: Learners in the static table of ``exactrl list`` that are being written on other branches
 #: (offline, qreps, reps); the integrator empties this set once they are merged.
-PENDING = {"eiql", "cql", "cql-im", "bc", "qreps", "reps"}
+PENDING: set[str] = set()  # registered in the static table but not yet in function_approx
 
 
 def _run(argv, capsys):

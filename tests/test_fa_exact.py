@@ -625,3 +625,26 @@ def test_bad_input() -> None:
     with pytest.raises(InvalidInputError, match="true_mdp must be the TabularMDP"):
         target.compare(target.Q, target.policy, envs.make("lineworld"))
     assert set(ALGORITHMS) == {"iql", "eiql", "cql", "cql-im", "bc", "qreps", "reps"}
+
+
+def test_reps_compares_only_what_the_dual_determines() -> None:
+    """On Lineworld the uniform occupancy rarely reaches the far states: the empirical REPS dual
+    leaves V there unbounded (identified_states), so the target compares neither those states'
+    pairs nor a pair whose sampled successor is one of them (its backup r + γV(s') is
+    undetermined too). Without the restriction the learner and L-BFGS differ by ~38 there."""
+    from function_approx.exact import identified_states
+
+    mdp = envs.make("lineworld")
+    p0 = dp.occupancy_measure(mdp, mdp.uniform_policy())
+    batch = sample_transitions(mdp, p0, 10_000, np.random.default_rng(0))
+    identified = identified_states(batch.s, batch.s_next, mdp.nu0)
+    assert 0 < identified.sum() < mdp.num_states
+    target = exact_target("reps", {"eta": 1.0}, mdp, batch)
+    assert not target.support[~identified].any()
+    for s, a, s_next in zip(batch.s, batch.a, batch.s_next, strict=True):
+        if not identified[s_next]:
+            assert not target.support[s, a]
+    sampled = np.zeros_like(target.support)
+    sampled[batch.s, batch.a] = True
+    assert target.support.sum() < (sampled & identified[:, None]).sum()  # such a pair exists
+    assert np.isfinite(target.Q[target.support]).all()

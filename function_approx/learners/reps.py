@@ -101,6 +101,7 @@ from torch import nn
 
 from exactrl.errors import InvalidInputError
 from function_approx.config import TrainConfig, _choice, _positive_real
+from function_approx.exact import identified_states
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net, build_state_net
 
@@ -260,50 +261,3 @@ class REPS(Learner):
         """The (S,) float64 values :math:`V(s)` over the states of a tabular ``mdp`` (gauge-free:
         compare up to a constant)."""
         return self.v(self._table_obs(mdp.num_states)).double().cpu().numpy()
-
-
-def identified_states(s: np.ndarray, s_next: np.ndarray, nu0: np.ndarray) -> np.ndarray:
-    r"""The states whose V the empirical REPS dual of the transitions ``(s, s_next)`` determines
-    (up to the gauge).
-
-    The largest set :math:`\mathcal I` of sampled sources in which every state has a sampled
-    successor in :math:`\mathcal I` (a sampled cycle ahead), restricted to the states reached
-    from :math:`\operatorname{supp}\nu_0` along sampled transitions inside it. Elsewhere V runs
-    off to :math:`\pm\infty` (module docstring).
-
-    Parameters
-    ----------
-    s, s_next : ndarray of int, shape (N,)
-        The sampled transitions' states and next states.
-    nu0 : ndarray, shape (S,)
-        The start distribution.
-
-    Returns
-    -------
-    ndarray of bool, shape (S,)
-
-    Examples
-    --------
-    0 -> 1 -> 1 (a cycle), 0 -> 2 (never left: V(2) -> -inf), 3 -> 1 (never reached: V(3) ->
-    +inf):
-
-    >>> s, s_next = np.array([0, 1, 0, 3]), np.array([1, 1, 2, 1])
-    >>> identified_states(s, s_next, np.eye(4)[0]).tolist()
-    [True, True, False, False]
-    """
-    S = len(nu0)
-    s, s_next = np.asarray(s), np.asarray(s_next)
-    alive = np.bincount(s, minlength=S) > 0
-    while True:  # drop sources with no sampled successor left in the set, to the fixed point
-        keep = np.zeros(S, dtype=bool)
-        np.logical_or.at(keep, s, alive[s_next] & alive[s])
-        if np.array_equal(keep, alive):
-            break
-        alive = keep
-    reached = (np.asarray(nu0) > 0) & alive
-    while True:
-        grown = reached.copy()
-        grown[s_next[reached[s] & alive[s_next]]] = True
-        if np.array_equal(grown, reached):
-            return reached
-        reached = grown
