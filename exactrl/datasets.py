@@ -422,19 +422,7 @@ class Dataset:
         if not np.all(np.isfinite(r)):
             n = int(np.flatnonzero(~np.isfinite(r))[0])
             raise InvalidInputError(f"Dataset.r must be finite; r[{n}] = {r[n]}")
-        if episode.size and episode.min() < 0:
-            n = int(np.flatnonzero(episode < 0)[0])
-            raise InvalidInputError(
-                f"Dataset.episode must be nonnegative; episode[{n}] = {int(episode[n])}"
-            )
-        drops = np.flatnonzero(np.diff(episode) < 0)
-        if drops.size:
-            n = int(drops[0]) + 1
-            raise InvalidInputError(
-                f"Dataset.episode must be non-decreasing (each episode contiguous): "
-                f"episode[{n}] = {int(episode[n])} < episode[{n - 1}] = {int(episode[n - 1])}; "
-                "sort the transitions by episode"
-            )
+        check_episode_ids("Dataset", episode)
         self._check_terminal(arrays, S)
         for name, value in arrays.items():
             object.__setattr__(self, name, _readonly(value))
@@ -545,6 +533,24 @@ a dataset .npz written by Dataset.save
             return cls(**{key: arrays[key] for key in _FIELDS}, **sizes)
         except InvalidInputError as error:
             raise InvalidInputError(f"{path}: {error}") from None
+
+
+def check_episode_ids(owner: str, episode: np.ndarray) -> None:
+    """Episode ids are nonnegative and non-decreasing (each episode contiguous, in time order);
+    one error line naming ``owner`` and the first offending entry."""
+    if episode.size and episode.min() < 0:
+        n = int(np.flatnonzero(episode < 0)[0])
+        raise InvalidInputError(
+            f"{owner}.episode must be nonnegative; episode[{n}] = {int(episode[n])}"
+        )
+    drops = np.flatnonzero(np.diff(episode) < 0)
+    if drops.size:
+        n = int(drops[0]) + 1
+        raise InvalidInputError(
+            f"{owner}.episode must be non-decreasing (each episode contiguous): "
+            f"episode[{n}] = {int(episode[n])} < episode[{n - 1}] = {int(episode[n - 1])}; "
+            "sort the transitions by episode"
+        )
 
 
 def _concatenate(parts: list[Dataset]) -> Dataset:

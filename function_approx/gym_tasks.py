@@ -88,7 +88,7 @@ import scipy.linalg
 
 import exactrl
 from exactrl._atomic import atomic_open
-from exactrl.datasets import _check_int, _options
+from exactrl.datasets import _check_int, _options, check_episode_ids
 from exactrl.envs.npz import read_arrays
 from exactrl.errors import InvalidInputError
 
@@ -401,18 +401,7 @@ class GymDataset:
             raise InvalidInputError(
                 f"GymDataset.action must lie in [0, {NUM_ACTIONS}); action[{n}] = {action[n]}"
             )
-        if episode.size and episode.min() < 0:
-            n = int(np.flatnonzero(episode < 0)[0])
-            raise InvalidInputError(
-                f"GymDataset.episode must be nonnegative; episode[{n}] = {episode[n]}"
-            )
-        drops = np.flatnonzero(np.diff(episode) < 0)
-        if drops.size:
-            n = int(drops[0]) + 1
-            raise InvalidInputError(
-                f"GymDataset.episode must be non-decreasing (each episode contiguous): "
-                f"episode[{n}] = {episode[n]} < episode[{n - 1}] = {episode[n - 1]}"
-            )
+        check_episode_ids("GymDataset", episode)
         same = episode[1:] == episode[:-1]
         ended = arrays["terminated"][:-1] | arrays["truncated"][:-1]
         bad = np.flatnonzero(ended & same)

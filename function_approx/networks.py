@@ -138,28 +138,22 @@ class _Deep(nn.Module):
         return out.squeeze(-1) if self.squeeze else out
 
 
-class ActionNet(nn.Module):
+class _Net(nn.Module):
+    def __init__(self, net: nn.Module, spec: FeatureSpec) -> None:
+        super().__init__()
+        self.net = net
+        self.spec = spec
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class ActionNet(_Net):
     """``obs -> (B, A)``: Q-values or a discrete policy's logits."""
 
-    def __init__(self, net: nn.Module, spec: FeatureSpec) -> None:
-        super().__init__()
-        self.net = net
-        self.spec = spec
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
-
-
-class StateNet(nn.Module):
+class StateNet(_Net):
     """``obs -> (B,)``: state values."""
-
-    def __init__(self, net: nn.Module, spec: FeatureSpec) -> None:
-        super().__init__()
-        self.net = net
-        self.spec = spec
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
 
 
 def _missing(task: Task, what: str):
