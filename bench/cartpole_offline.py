@@ -3,21 +3,24 @@ r"""The README's CartPole offline table: IQL, EIQL, CQL(H) and BC on datasets co
 
 Usage::
 
-    python bench/cartpole_offline.py [--seeds 5] [--steps 10000]
-                                     [--datasets medium,medium-expert] [--algos iql,eiql,cql,bc]
+    python bench/cartpole_offline.py [--seeds 5] [--steps 6000]
+                                     [--datasets medium,medium-expert,random]
+                                     [--algos iql,eiql,cql,bc]
                                      [--out bench/cartpole_offline_results] [--estimate] [--fresh]
 
 The datasets are :func:`function_approx.gym_tasks.make_dataset` ``(quality, episodes=100,
 seed=0)``: one dataset per quality, the same for every learner seed (as D4RL: seeds vary the
 learner, not the data). ``medium`` is the biased controller (it balances the pole about a tilt and
 drives the cart off the track, ~230 steps; its greedy version, what BC clones, still fails the
-same way), ``medium-expert`` half of it and half the LQR expert's 500-step episodes.
+same way), ``medium-expert`` half of it and half the LQR expert's 500-step episodes, ``random``
+the uniform policy's (~22 steps).
 
 Each cell (learner, dataset, seed) trains for ``--steps`` minibatch steps with the same budget and
-shared settings (:data:`COMMON`: batch 256, Adam with a cosine-decayed learning rate, Polyak rate
-0.005, γ = 0.99 from :data:`function_approx.runs.GYM_GAMMA`) and the learner's objective parameters
-(:data:`OBJECTIVE`), then evaluates the extracted policy's mode on ``--eval-episodes`` seeded
-episodes (:func:`function_approx.runs._gym_evaluator`: the same start states for every cell).
+shared settings (:data:`COMMON`: ``mlp:64,64`` networks, batch 256, Adam at lr 1e-3 decayed by a
+cosine to 0, Polyak rate 0.05, γ = 0.99 from :data:`function_approx.runs.GYM_GAMMA`) and the
+learner's objective parameters (:data:`OBJECTIVE`), then evaluates the extracted policy's mode on
+``--eval-episodes`` seeded episodes (:func:`function_approx.runs._gym_evaluator`: the same start
+states for every cell).
 
 Columns. Normalized score :math:`100 (R - R_{\rm random})/(R_{\rm expert} - R_{\rm random})` and
 raw return :math:`R`, mean ± std over seeds; the wall time of one training run; the two-sided
@@ -29,6 +32,17 @@ states, beside the Monte-Carlo discounted return of :math:`\pi` from the same st
 dataset, the behaviour policy's Monte-Carlo return from the data's start states
 (:func:`function_approx.gym_tasks.discounted_returns`) and its τ-expectile
 (:func:`exactrl.expectile.expectile`) at IQL's τ. BC has no value (its "Q" is log π): "—".
+
+How the settings were chosen (medium data, seed 0, 10k steps unless said; return R, learned Q(s0),
+MC return of the policy): Polyak 0.005, the usual deep-RL rate, leaves Q far from converged within
+such a budget (IQL Q(s0) 38 and CQL 42 against an MC return of 92: a value needs ~1/(1-γ) backups of
+the target, each ~1/polyak steps); at 0.05 IQL reaches R 500 with Q(s0) 98.1 (MC 99.3). CQL α: 0.1
+diverges (Q(s0) 2e5), 1 gives R 490 (Q 102), 5 gives R 279 (Q 106). IQL τ 0.9, β 10: R 17 (Q 118,
+above the bound 1/(1-γ) = 100); τ 0.7, β 3 (the paper's): R 500. EIQL τ 0.9: R 10 (Q 162); τ 0.7
+(8k steps): R 10 (Q 101). ``mlp:256,256`` is 2.5-3x slower per step here than ``mlp:64,64``
+(IQL 131 against 360 steps/s on a free core), so the table uses the small one. Every learner gets
+the same steps. EIQL's extracted policy is greedy in its Q, by definition; why that fails on
+``medium`` (IQL's Q, acted on greedily, fails alike) is in the README's section.
 
 Resumable: the JSON holds every finished cell; a rerun with the same settings skips them (other
 settings: refused, unless ``--fresh``). Both files are written atomically after every cell.
@@ -58,18 +72,18 @@ COMMON = {
     "lr": 1e-3,
     "lr_schedule": "cosine",
     "optimizer": "adam",
-    "polyak": 0.005,
+    "polyak": 0.05,
 }
 #: Each learner's objective parameters.
 OBJECTIVE = {
     "iql": {"tau": 0.7, "beta": 3.0, "weight_clip": 100.0},
-    "eiql": {"p": 0.1, "tau": 0.9, "policy": "greedy"},
+    "eiql": {"p": 0.1, "tau": 0.7, "policy": "greedy"},
     "cql": {"alpha": 1.0},
     "cql-im": {"alpha": 1.0, "temp": 0.01},
     "bc": {},
 }
 ALGOS = ("iql", "eiql", "cql", "bc")
-DATASETS = ("medium", "medium-expert")
+DATASETS = ("medium", "medium-expert", "random")
 #: Episodes per dataset (``--data-episodes``) and the seed of its collection.
 DATA_EPISODES, DATA_SEED = 100, 0
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "cartpole_offline_results")
@@ -270,7 +284,7 @@ def write(results: dict, out: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=10_000)
+    parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--datasets", default=",".join(DATASETS))
     parser.add_argument("--algos", default=",".join(ALGOS))
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -325,8 +339,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     todo = [
         (algo, quality, seed)
+        for seed in range(args.seeds)  # seed-major: a cut-short run has every dataset alike
         for quality in datasets
-        for seed in range(args.seeds)
         for algo in algos
         if cell_key(algo, quality, seed) not in results["cells"]
     ]
