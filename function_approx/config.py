@@ -63,6 +63,11 @@ class TrainConfig:
         Online tasks (REPS/Q-REPS on CartPole): steps per iteration, on that iteration's data.
     iteration_episodes : int
         Online tasks: episodes the current policy runs at the start of each iteration.
+    obs_scale : tuple of float or None
+        Vector tasks: each observation coordinate is divided by this before the features (the
+        input layer of ``random-relu`` and ``mlp``); None: raw observations. On CartPole the
+        frozen random features of PyTorch's default initialization barely vary over the raw
+        states (:data:`function_approx.gym_tasks.OBS_SCALE`).
     diagnostics : bool
         Log the critic's Hessian condition number κ (and λ_max, λ_min) and the effective rank of
         its last layer at every evaluation (:mod:`function_approx.diagnostics`; learners with a
@@ -88,6 +93,7 @@ class TrainConfig:
     checkpoint_every: int = 1000
     iteration_steps: int = 300
     iteration_episodes: int = 1
+    obs_scale: tuple[float, ...] | None = None
     diagnostics: bool = False
 
     def __post_init__(self) -> None:
@@ -114,6 +120,18 @@ class TrainConfig:
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
             raise InvalidInputError(f"device must be cpu or cuda; got {self.device!r}")
         parse_features(self.features)
+        if self.obs_scale is not None:
+            scale = self.obs_scale
+            if isinstance(scale, str | bytes) or not hasattr(scale, "__len__"):
+                raise InvalidInputError(
+                    f"obs_scale must be a sequence of positive numbers (one per observation "
+                    f"coordinate) or None; got {scale!r}"
+                )
+            if not scale or not all(_real(x) and x > 0 for x in scale):
+                raise InvalidInputError(
+                    f"obs_scale must hold positive finite numbers; got {list(scale)!r}"
+                )
+            self.obs_scale = tuple(float(x) for x in scale)
 
 
 def _real(value: Any) -> bool:

@@ -97,6 +97,7 @@ __all__ = [
     "ENV_ID",
     "NUM_ACTIONS",
     "OBS_DIM",
+    "OBS_SCALE",
     "POLICIES",
     "QUALITIES",
     "R_EXPERT",
@@ -119,6 +120,13 @@ __all__ = [
 ENV_ID = "CartPole-v1"
 OBS_DIM = 4
 NUM_ACTIONS = 2
+#: ``TrainConfig.obs_scale`` for CartPole (cart position, velocity, pole angle, angular
+#: velocity): about the spread of each coordinate before termination. PyTorch's default first
+#: layer (weights and biases uniform in +-1/2 for 4 inputs) on raw observations sees the pole
+#: angle (|theta| < 0.21 rad, std 0.018 under ``medium``) only through pre-activations of
+#: ~0.01 against biases of ~0.25: the frozen 200x2 features hardly depend on it (measured on 20
+#: ``medium`` episodes: feature std over states / mean |feature| = 0.58 raw, 0.75 scaled).
+OBS_SCALE = (0.5, 0.5, 0.05, 0.5)
 #: Episodes of a dataset when the spec does not say.
 DEFAULT_EPISODES = 100
 

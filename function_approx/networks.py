@@ -42,6 +42,8 @@ class Task:
     online : bool
         The learner trains online, one iteration of ``iteration_steps`` steps per batch of fresh
         episodes (:class:`function_approx.data.OnlineBatches`).
+    obs_scale : tuple of float or None
+        Vector tasks: the networks see ``obs / obs_scale`` (``TrainConfig.obs_scale``).
     """
 
     num_actions: int
@@ -50,6 +52,7 @@ class Task:
     obs_dim: int | None = None
     features: Features | None = None
     online: bool = False
+    obs_scale: tuple[float, ...] | None = None
 
     @property
     def tabular(self) -> bool:
@@ -70,7 +73,20 @@ def _encoder(task: Task) -> tuple[nn.Module, int]:
     """State index -> one-hot on tabular tasks; the observation itself on vector tasks."""
     if task.tabular:
         return _OneHot(task.num_states), task.num_states
+    if task.obs_scale is not None:
+        return _Scale(task.obs_scale), task.obs_dim
     return nn.Identity(), task.obs_dim
+
+
+class _Scale(nn.Module):
+    """``obs / scale`` per coordinate (``TrainConfig.obs_scale``): the input normalization."""
+
+    def __init__(self, scale: tuple[float, ...]) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(scale), persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs / self.scale
 
 
 class _OneHot(nn.Module):

@@ -156,7 +156,13 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
         gamma=gamma,
         obs_dim=gym_tasks.OBS_DIM,
         online=online,
+        obs_scale=cfg.obs_scale,
     )
+    if cfg.obs_scale is not None and len(cfg.obs_scale) != gym_tasks.OBS_DIM:
+        raise InvalidInputError(
+            f"obs_scale needs one number per observation coordinate ({gym_tasks.OBS_DIM} on "
+            f"CartPole); got {len(cfg.obs_scale)}: {list(cfg.obs_scale)}"
+        )
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -344,6 +350,10 @@ def create(
             raise InvalidInputError("CartPole has no tabular features; use features='mlp:...'")
         return _create_gym(cfg, cls, env, data, out, evaluate, meta)
     mdp, env_name = _mdp(env)
+    if cfg.obs_scale is not None:
+        raise InvalidInputError(
+            f"obs_scale scales vector observations; {env_name} is tabular (state indices): drop it"
+        )
     data, table = tabular_data(cls.data, mdp, env, data, cfg.seed)
     task = Task(
         num_actions=mdp.num_actions,
