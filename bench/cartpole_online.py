@@ -1,0 +1,260 @@
+r"""Benchmark: Q-REPS and REPS online on CartPole-v1, 5 seeds each, 50 training episodes (issue 9,
+part 4).
+
+Usage::
+
+    python bench/cartpole_online.py [--seeds 5] [--runs bench/cartpole_online_runs]
+                                    [--out bench/cartpole_online_results]
+
+Each (algorithm, seed) run is one :func:`function_approx.create` ``(config, "cartpole")`` with
+the settings of :data:`SETTINGS` and ``fit()``: every iteration runs the current policy for
+``iteration_episodes`` episodes, then takes ``iteration_steps`` full-batch Adam steps on those
+transitions only (:class:`function_approx.data.OnlineBatches`), until 50 episodes. A finished
+run is written to ``RUNS/ALGO_seedS.json`` (its returns, seconds, settings) and skipped when the
+script runs again with the same settings, so an interrupted benchmark resumes per (algorithm,
+seed). The report (``OUT.md``, ``OUT.json``): the learning curve (mean ± std over seeds of the
+training episodes' returns), the final return (mean of the last 5 training episodes, the issue's
+bar: >= 475 in >= 4 of 5 seeds), the episodes until the 5-episode running mean first reaches 475,
+the compute time, and the two-sided Mann-Whitney U p-value of the final returns, Q-REPS against
+REPS (``scipy.stats.mannwhitneyu``).
+
+The settings, against the validation paper's (``papers/validating-logistic-q-learning.txt``,
+Tables I-II: Q-REPS η 4.8, β 0.02, γ 0.99, T 300, Adam, BR; REPS η 5, dual lr 0.01, γ 1, T 300;
+frozen 2×200 ReLU features, PyTorch's default initialization; one episode per iteration):
+
+- the observations are divided by :data:`function_approx.gym_tasks.OBS_SCALE` before the frozen
+  features (on raw observations the features hardly see the pole angle; no setting learned
+  without it: returns 10-30 after 50 episodes);
+- 5 episodes per iteration (10 iterations), not 1: with one episode Q-REPS's empirical LBE pushes
+  the Q of the actions not taken down (they enter only through V(s'), which the objective
+  lowers), so π_{k+1} ∝ π_k e^{αQ_k} repeats the actions taken and the returns fall to 10;
+- Q-REPS: Adam lr 0.005 (the paper's 0.02: 179 after 50 episodes on seed 0, 432 with 0.005);
+- REPS: γ 0.99 (the library's CartPole discount; REPS has no γ field here), policy lr = dual lr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+#: Training episodes per run, the bar and the window of the issue.
+EPISODES, TARGET, WINDOW = 50, 475.0, 5
+
+#: make_config(...) of each algorithm (module docstring).
+SETTINGS: dict[str, dict] = {
+    "qreps": dict(
+        sampler="br",
+        eta=4.8,
+        alpha=4.8,
+        lr=0.005,
+        optimizer="adam",
+        features="random-relu:200x2",
+        iteration_steps=300,
+        iteration_episodes=5,
+        obs_scale=(0.5, 0.5, 0.05, 0.5),
+    ),
+    "reps": dict(
+        eta=5.0,
+        lr=0.01,
+        optimizer="adam",
+        features="random-relu:200x2",
+        iteration_steps=300,
+        iteration_episodes=5,
+        obs_scale=(0.5, 0.5, 0.05, 0.5),
+    ),
+}
+
+NAMES = {"qreps": "Q-REPS (BR)", "reps": "REPS"}
+
+
+def run_one(algo: str, seed: int) -> dict:
+    """Train ``algo`` with :data:`SETTINGS` for :data:`EPISODES` episodes; its returns and time."""
+    import torch
+
+    import function_approx as fa
+
+    torch.set_num_threads(1)
+    values = SETTINGS[algo]
+    iterations = EPISODES // values["iteration_episodes"]
+    cfg = fa.make_config(
+        algo,
+        steps=iterations * values["iteration_steps"],
+        seed=seed,
+        eval_every=10**9,  # one evaluation, at the end
+        log_every=10**9,
+        checkpoint_every=10**9,
+        eval_episodes=10,
+        **values,
+    )
+    run = fa.create(cfg, "cartpole")
+    start = time.perf_counter()
+    summary = run.fit()
+    seconds = time.perf_counter() - start
+    return {
+        "algorithm": algo,
+        "seed": seed,
+        "settings": _jsonable(values),
+        "returns": [float(x) for x in run.source.returns],
+        "eval_return": float(summary.get("return", float("nan"))),
+        "time_s": seconds,
+    }
+
+
+def _jsonable(values: dict) -> dict:
+    return json.loads(json.dumps(values))
+
+
+def episodes_to_target(returns: list[float]) -> int | None:
+    """The first episode (1-based) at which the mean of the last :data:`WINDOW` training
+    episodes reaches :data:`TARGET`; None if it never does."""
+    r = np.asarray(returns, dtype=np.float64)
+    for e in range(WINDOW, len(r) + 1):
+        if r[e - WINDOW : e].mean() >= TARGET:
+            return e
+    return None
+
+
+def _cached(path: Path, algo: str) -> dict | None:
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    return record if record.get("settings") == _jsonable(SETTINGS[algo]) else None
+
+
+def _write(path: Path, text: str) -> None:
+    from exactrl._atomic import atomic_open
+
+    with atomic_open(path, "w") as f:
+        f.write(text)
+
+
+def summarize(records: dict[str, list[dict]]) -> dict:
+    """The report's numbers (module docstring)."""
+    from scipy.stats import mannwhitneyu
+
+    out: dict = {"episodes": EPISODES, "target": TARGET, "window": WINDOW, "algorithms": {}}
+    finals = {}
+    for algo, runs in records.items():
+        curves = np.array([r["returns"][:EPISODES] for r in runs])
+        final = curves[:, -WINDOW:].mean(axis=1)
+        finals[algo] = final
+        reach = [episodes_to_target(r["returns"]) for r in runs]
+        times = np.array([r["time_s"] for r in runs])
+        out["algorithms"][algo] = {
+            "settings": _jsonable(SETTINGS[algo]),
+            "seeds": [r["seed"] for r in runs],
+            "curve_mean": curves.mean(axis=0).tolist(),
+            "curve_std": curves.std(axis=0).tolist(),
+            "final_returns": final.tolist(),
+            "final_mean": float(final.mean()),
+            "final_std": float(final.std()),
+            "seeds_at_target": int((final >= TARGET).sum()),
+            "episodes_to_target": reach,
+            "eval_return": [r["eval_return"] for r in runs],
+            "time_s": times.tolist(),
+            "time_mean_s": float(times.mean()),
+            "time_std_s": float(times.std()),
+        }
+    if {"qreps", "reps"} <= set(finals):
+        test = mannwhitneyu(finals["qreps"], finals["reps"], alternative="two-sided")
+        out["mannwhitneyu_qreps_vs_reps"] = {
+            "statistic": float(test.statistic),
+            "p_value": float(test.pvalue),
+        }
+    return out
+
+
+def markdown(summary: dict, command: str) -> str:
+    """The report as Markdown."""
+    from bench._common import machine
+
+    lines = [
+        "# CartPole-v1 online: Q-REPS and REPS (issue 9, part 4)",
+        "",
+        f"Command: `{command}` (see `bench/cartpole_online.py` for the settings and why they",
+        "differ from the paper's).",
+        "",
+        f"{len(next(iter(summary['algorithms'].values()))['seeds'])} seeds, "
+        f"{summary['episodes']} training episodes each. Final = mean return of the last "
+        f"{summary['window']} training episodes (sampled from the learner's policy); the bar: "
+        f">= {summary['target']:g} in >= 4 of 5 seeds. Time: wall seconds of one run "
+        "(training, rollouts and one 10-episode evaluation), one thread.",
+        "",
+        "| algorithm | final (mean ± std) | seeds >= 475 | episodes to 475 (per seed) | "
+        "eval return (greedy, 10 ep.) | time per run (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for algo, s in summary["algorithms"].items():
+        reach = ", ".join("-" if e is None else str(e) for e in s["episodes_to_target"])
+        evals = np.asarray(s["eval_return"])
+        lines.append(
+            f"| {NAMES[algo]} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | "
+            f"{s['seeds_at_target']}/{len(s['seeds'])} | {reach} | "
+            f"{evals.mean():.1f} ± {evals.std():.1f} | "
+            f"{s['time_mean_s']:.1f} ± {s['time_std_s']:.1f} |"
+        )
+    test = summary.get("mannwhitneyu_qreps_vs_reps")
+    if test:
+        lines += [
+            "",
+            f"Mann-Whitney U (final returns, Q-REPS vs REPS, two-sided): U = "
+            f"{test['statistic']:g}, p = {test['p_value']:.3g}.",
+        ]
+    lines += ["", "Learning curve (training-episode return, mean ± std over seeds):", ""]
+    marks = [e for e in (1, 5, 10, 20, 30, 40, 50) if e <= summary["episodes"]]
+    lines.append("| algorithm | " + " | ".join(f"ep. {e}" for e in marks) + " |")
+    lines.append("|---|" + "---|" * len(marks))
+    for algo, s in summary["algorithms"].items():
+        cells = [f"{s['curve_mean'][e - 1]:.0f} ± {s['curve_std'][e - 1]:.0f}" for e in marks]
+        lines.append(f"| {NAMES[algo]} | " + " | ".join(cells) + " |")
+    lines += ["", "Final return per seed:", ""]
+    for algo, s in summary["algorithms"].items():
+        values = ", ".join(f"{x:.1f}" for x in s["final_returns"])
+        lines.append(f"- {NAMES[algo]}: {values}")
+    lines += ["", "Machine:", "", *machine("torch", "gymnasium", "scipy"), ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--algos", default="qreps,reps")
+    parser.add_argument("--runs", default=str(ROOT / "bench" / "cartpole_online_runs"))
+    parser.add_argument("--out", default=str(ROOT / "bench" / "cartpole_online_results"))
+    args = parser.parse_args(argv)
+    runs_dir = Path(args.runs)
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    records: dict[str, list[dict]] = {}
+    for algo in args.algos.split(","):
+        records[algo] = []
+        for seed in range(args.seeds):
+            path = runs_dir / f"{algo}_seed{seed}.json"
+            record = _cached(path, algo)
+            if record is None:
+                record = run_one(algo, seed)
+                _write(path, json.dumps(record, indent=1) + "\n")
+            final = np.mean(record["returns"][-WINDOW:])
+            print(f"{algo} seed {seed}: final {final:.1f}, {record['time_s']:.1f} s", flush=True)
+            records[algo].append(record)
+    summary = summarize(records)
+    command = "python bench/cartpole_online.py" + (
+        "" if args.seeds == 5 else f" --seeds {args.seeds}"
+    )
+    _write(Path(args.out + ".json"), json.dumps(summary, indent=1) + "\n")
+    _write(Path(args.out + ".md"), markdown(summary, command))
+    print(f"wrote {args.out}.md and .json")
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    raise SystemExit(main())
