@@ -28,8 +28,24 @@ frozen 2×200 ReLU features, PyTorch's default initialization; one episode per i
 - 5 episodes per iteration (10 iterations), not 1: with one episode Q-REPS's empirical LBE pushes
   the Q of the actions not taken down (they enter only through V(s'), which the objective
   lowers), so π_{k+1} ∝ π_k e^{αQ_k} repeats the actions taken and the returns fall to 10;
-- Q-REPS: Adam lr 0.005 (the paper's 0.02: 179 after 50 episodes on seed 0, 432 with 0.005);
+- Q-REPS: Adam lr 0.005 (the paper's 0.02: 179 on seed 0; 0.005: 432 on seed 0, but 165 ± 146
+  over the 5 seeds, the table);
 - REPS: γ 0.99 (the library's CartPole discount; REPS has no γ field here), policy lr = dual lr.
+
+Neither reaches the issue's bar (Q-REPS >= 475 in >= 4 of 5 seeds). Tried on seed 0 (mean of the
+last 5 of 50 episodes; BR, lr 0.02, η = α = 4.8, obs scaled, 5 episodes per iteration unless said):
+paper settings, raw obs, 1 episode/iteration 11; the same with (η, α) = (0.01, 0.01) 10, (4.8,
+0.05) 19, (0.1, 0.1) 13; raw obs, 5 episodes, η = α = 0.01, lr 0.08 (the original authors' CartPole
+values) 25; scaled obs 179; obs scale /2 or /5 of OBS_SCALE 114, 26; 3 or 10 episodes per iteration
+29, 41; obs scale /2 with 2 episodes per iteration 11, with lr 0.1 108; α 1, 15 181, 275; η 1, 20
+117, 160; T = 1000 148; the ELBE sampler 120; replaying all past episodes 62 (1 episode/iteration:
+127, 239 s); lr 0.002 88; lr 0.005 with α 1, 10 71, 104; one hidden layer 96; last iterate 162. On
+seeds 0-2: lr 0.005 α 1 (71, 115, 159), lr 0.01 α 1 (127, 172, 94), α 0.3 (116, 97, 46), obs scale
+2x (110, 115, 133).
+The reference implementations differ from the paper's table: sebimarkgraf/q_reps (the validation
+paper's code) divides the rewards by 1000, runs 5 episodes per iteration of CartPole-v0 (200 steps)
+and trains a 128x128 MLP Q; sebascuri/qreps (the Logistic Q-learning authors) uses η = α = 0.01, lr
+0.08, weight decay 1e-4, 4 episodes per iteration, one frozen 200-unit layer.
 """
 
 from __future__ import annotations

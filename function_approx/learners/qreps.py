@@ -108,11 +108,23 @@ warm-started at :math:`\theta_k` (as :func:`exactrl.sampled.minmax_qreps`), so u
 update of iteration k + 1 :meth:`QREPS.policy_logits` returns the reference :math:`\pi_{k+1}`
 itself — the policy whose transitions the iteration must train on
 (:class:`function_approx.data.OnlineBatches` samples right after :meth:`QREPS.next_iteration`) —
-not :math:`\pi_{k+1} e^{\alpha(Q_{\theta_k} - V)}`. Measured on CartPole-v1
-(``random-relu:200x2``, η = 4.8, α = 0.5, BR, Adam lr 0.02, 300 steps and 10 episodes per
-iteration, seed 0): mean return per iteration 25 -> 94 in 10 iterations; with 1 episode per
-iteration (the validation paper's setting) it stays at 10-30 for α in {0.1, 1, 4.8} (not
-investigated; some 20 transitions against 402 trained weights is the suspect).
+not :math:`\pi_{k+1} e^{\alpha(Q_{\theta_k} - V)}`.
+
+Online with little data (CartPole)
+----------------------------------
+With one episode per iteration (the validation paper's setting) every visited state has one
+sampled action. The other action's :math:`Q(s', \cdot)` enters :math:`\hat{\mathcal G}` only
+through :math:`V_\theta(s')`, which the objective lowers (both the log term and the
+:math:`\nu_0` term increase in V), so the ELBE minimizer pushes the Q of the actions *not
+taken* down wherever the features let it, and :math:`\pi_{k+1} \propto \pi_k e^{\alpha Q_k}`
+repeats the actions taken, failures included. Measured (``random-relu:200x2``, η = α = 4.8, BR,
+Adam lr 0.02, seed 0, after 1-3 iterations of one episode): :math:`Q(s,a_{\rm taken}) >
+Q(s,a_{\rm other})` on 75-81 % of the visited states and :math:`\pi(a_{\rm taken}\mid s)`
+0.63 -> 0.76 -> 0.80; over 50 episodes the mean of the last 5 is 10-19 (10 is one push all
+along) for (η, α) = (4.8, 4.8), (0.01, 0.01), (4.8, 0.05), (0.1, 0.1). Besides, on raw
+observations the frozen features with PyTorch's default initialization hardly see the pole
+angle (:data:`function_approx.gym_tasks.OBS_SCALE`). With the observations scaled and 5 episodes per
+iteration Q-REPS learns (``bench/cartpole_online.py``, which gives the 5-seed numbers).
 
 References
 ----------
