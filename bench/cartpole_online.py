@@ -41,7 +41,10 @@ values) 25; scaled obs 179; obs scale /2 or /5 of OBS_SCALE 114, 26; 3 or 10 epi
 117, 160; T = 1000 148; the ELBE sampler 120; replaying all past episodes 62 (1 episode/iteration:
 127, 239 s); lr 0.002 88; lr 0.005 with α 1, 10 71, 104; one hidden layer 96; last iterate 162. On
 seeds 0-2: lr 0.005 α 1 (71, 115, 159), lr 0.01 α 1 (127, 172, 94), α 0.3 (116, 97, 46), obs scale
-2x (110, 115, 133).
+2x (110, 115, 133). On seeds 1-3 (lr 0.005: 170, 57, 12 in the table): a policy network fitted by
+the weighted NLL of the sampled actions with the BR weights z (the validation paper's §IV-D; not in
+the library) with lr 0.005 (139, 140, 72), 0.01 (165, 130, 133); iterations of at least 200 (500)
+transitions instead of 5 episodes (67, 500, 68), (33, 42, 54).
 The reference implementations differ from the paper's table: sebimarkgraf/q_reps (the validation
 paper's code) divides the rewards by 1000, runs 5 episodes per iteration of CartPole-v0 (200 steps)
 and trains a 128x128 MLP Q; sebascuri/qreps (the Logistic Q-learning authors) uses η = α = 0.01, lr
