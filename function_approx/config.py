@@ -40,8 +40,10 @@ class TrainConfig:
         ``"constant"``.
     optimizer : str
         ``"adam"`` or ``"sgd"``.
-    features : str
-        The ``--features`` spec (:mod:`function_approx.features`).
+    features : str or None
+        The ``--features`` spec (:mod:`function_approx.features`); None: the task's default,
+        ``onehot`` on tabular tasks, on CartPole ``random-relu:200x2`` for REPS/Q-REPS (the Q-REPS
+        paper's) and ``mlp:64,64`` for the offline learners (the results table's).
     polyak : float
         Target-network rate: ``target <- target + polyak (net - target)`` after each step; 1
         copies the network.
@@ -82,7 +84,7 @@ class TrainConfig:
     lr: float = 0.01
     lr_schedule: str = "cosine"
     optimizer: str = "adam"
-    features: str = "onehot"
+    features: str | None = None
     polyak: float = 1.0
     seed: int = 0
     device: str = "cpu"
@@ -119,7 +121,8 @@ class TrainConfig:
             raise InvalidInputError(f"seed must be an integer; got {self.seed!r}")
         if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
             raise InvalidInputError(f"device must be cpu or cuda; got {self.device!r}")
-        parse_features(self.features)
+        if self.features is not None:
+            parse_features(self.features)
         if self.obs_scale is not None:
             scale = self.obs_scale
             if isinstance(scale, str | bytes) or not hasattr(scale, "__len__"):

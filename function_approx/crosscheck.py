@@ -41,14 +41,14 @@ DEFAULT_RTOL = 1e-3
 #: Config values per learner for the default cross-check (module docstring); what is not here
 #: is the config's default. Measured max_abs_error on nchain:gamma=0.9, the default data (100
 #: uniform episodes = 2000 transitions; Q-REPS/REPS 10^4 transitions), one-hot, expected loss:
-#: iql 2000 steps 8.3e-5 (tolerance 0.027; 1000 steps: 0.36, fails). The others were measured
-#: with the learners of branches offline/qreps/reps as they stood, unmerged, at 12:20 UTC on
-#: 2026-12-17 (re-measure once merged): eiql 3000 steps 2.2e-4 (tol 0.035; 1000: 2.7);
+#: iql 2000 steps 8.3e-5 (tolerance 0.027; 1000 steps: 0.36, fails); eiql 4000 steps lr 0.05
+#: 4.1e-3 (tol 0.035; on gridmaze:map=umaze 2.0e-5, tol 0.01, where lr 0.1 fails at 11);
 #: cql 5000 1.4e-4 (tol 0.032; 2000: 0.024, a thin margin); cql-im 5000 1.4e-4 (tol 0.032);
-#: bc 1000 5.6e-8 (tol 1e-3); qreps 1000 2.2e-6 (tol 0.097); reps 2000 1.6e-6 (tol 0.064).
+#: bc 1000 5.6e-8 (tol 1e-3); qreps 1000 9.2e-7 (tol 0.097); reps 2000 lr 1.0 1.95e-6 (tol
+#: 0.064; lineworld 1.3e-4, tol 1e-3, where lr 0.1 fails at 1.4e-3).
 DEFAULTS: dict[str, dict[str, Any]] = {
     "iql": {"steps": 2000, "lr": 0.1},
-    "eiql": {"steps": 3000, "lr": 0.1},
+    "eiql": {"steps": 4000, "lr": 0.05},
     "cql": {"steps": 5000, "lr": 0.1},
     "cql-im": {"steps": 5000, "lr": 0.1},
     "bc": {"steps": 1000, "lr": 0.1},
@@ -77,7 +77,7 @@ def crosscheck(
     env,
     *,
     data=None,
-    features=None,
+    linear_features=None,
     rtol: float = DEFAULT_RTOL,
     progress: TextIO | None = None,
     dataset: str | None = None,
@@ -94,9 +94,10 @@ def crosscheck(
     data : Dataset, str, Transitions or int, optional
         As :func:`function_approx.runs.create` takes it (default: the environment's default
         dataset, or 10^4 transitions for Q-REPS/REPS).
-    features : Features, optional
+    linear_features : Features, optional
         The user's ``phi``/``psi`` for ``features="linear"`` (then the exact target is the
-        feature-constrained one where the objective has one: Q-REPS, REPS).
+        feature-constrained one where the objective has one: Q-REPS, REPS; so is it for
+        ``features="coarse:B"``).
     rtol : float
         The tolerance relative to :math:`\max(1, \max|Q_{\rm exact}|)`.
     progress : text stream, optional
@@ -117,7 +118,9 @@ def crosscheck(
         support), ``gauge``, ``unsupported_pairs``, ``exact_policy_value``,
         ``learned_policy_value``, ``optimal_value``, ``uniform_value``, ``exact_policy``,
         ``learned_policy``, ``config`` (the learner's config), ``train_s``/``exact_s``, and
-        ``max_abs_error_V`` for a learner with ``v_table`` (REPS).
+        ``max_abs_error_V`` for a learner with ``v_table`` (REPS); for constrained REPS
+        (``epsilon``) ``eta``, ``kl`` and ``kl_error`` = :math:`|KL - \epsilon|`, which must be
+        within ``rtol * epsilon`` to pass.
         Arrays stay numpy arrays (``-inf`` kept; JSON's ``null`` is the CLI's job).
 
     Examples
@@ -140,33 +143,47 @@ def crosscheck(
     values = {**DEFAULTS.get(cls.name, {}), **config}
     cfg = function_approx.make_config(cls.name, **values)
     start = time.perf_counter()
-    run = function_approx.create(cfg, env, data=data, features=features)
+    run = function_approx.create(cfg, env, data=data, linear_features=linear_features)
+    created = time.perf_counter()
+    # the exact target first: data without an exact answer fail before any training
+    params = _exact_params(cls.name, cfg, run.learner.task.features)
+    if cls.name != "reps" or getattr(cfg, "epsilon", None) is None:
+        target = exact.exact_target(cls.name, params, run.mdp, run.data)
+    exact_s = time.perf_counter() - created
     run.fit(progress=progress)
-    train_s = time.perf_counter() - start
+    train_s = time.perf_counter() - start - exact_s
     learned_Q, learned_policy = run.q_table(), run.policy_table()
     # A learner of state values (REPS) also has v_table: its V is compared too, and REPS's Q
     # table is the empirical backup of its V, as the exact target's (function_approx.exact).
     learned_V = run.learner.v_table(run.mdp) if hasattr(run.learner, "v_table") else None
     if cls.name == "reps" and learned_V is not None:
         learned_Q = exact.empirical_backup(learned_V, run.data, run.mdp)
-    params = _exact_params(cls.name, cfg, run.learner.task.features)
     if cls.name == "reps" and getattr(cfg, "epsilon", None) is not None:
         # The constrained dual at its learned temperature is the regularized one at 1/η
         # (exactrl's convention: δ/η there, ηδ here; function_approx.learners.reps).
+        start_exact = time.perf_counter()
         params["eta"] = 1.0 / run.learner.eta
-    target = exact.exact_target(cls.name, params, run.mdp, run.data)
+        target = exact.exact_target(cls.name, params, run.mdp, run.data)
+        exact_s += time.perf_counter() - start_exact
     result = target.compare(learned_Q, learned_policy, run.mdp, learned_V=learned_V)
     time_s = time.perf_counter() - start
     supported = target.support & np.isfinite(target.Q)
     scale = max(1.0, float(np.abs(target.Q[supported]).max(initial=0.0)))
     tolerance = rtol * scale
+    passed = bool(result["max_abs_error"] <= tolerance)
+    constrained = {}
+    if cls.name == "reps" and getattr(cfg, "epsilon", None) is not None:
+        # θ is checked at the learned η above; η itself by the constraint KL(p‖p_k) = ε
+        kl = float(run.rows[-1]["kl"])
+        constrained = {"eta": run.learner.eta, "kl": kl, "kl_error": abs(kl - cfg.epsilon)}
+        passed = passed and constrained["kl_error"] <= rtol * cfg.epsilon
     return {
         "algorithm": cls.name,
         "env": run.meta["env"],
         "max_abs_error": result["max_abs_error"],
         "rel_error": result["rel_error"],
         "tolerance": tolerance,
-        "passed": bool(result["max_abs_error"] <= tolerance),
+        "passed": passed,
         "exact_Q": result["exact_Q"],
         "learned_Q": result["learned_Q"],
         "weighted_error": result["weighted_error"],
@@ -180,7 +197,7 @@ def crosscheck(
         "num_actions": run.mdp.num_actions,
         "dataset": str(data) if dataset is None else dataset,
         "transitions": len(run.data),
-        "features": cfg.features,
+        "features": run.config.features,
         "mode": "expected loss" if cfg.batch_size is None else f"minibatch {cfg.batch_size}",
         "seed": cfg.seed,
         "support": result["support"],
@@ -196,5 +213,6 @@ def crosscheck(
         "config": dataclasses.asdict(cfg),
         **({"max_abs_error_V": result["max_abs_error_V"]} if learned_V is not None else {}),
         "train_s": train_s,
-        "exact_s": time_s - train_s,
+        "exact_s": exact_s,
+        **constrained,
     }

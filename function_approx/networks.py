@@ -118,7 +118,8 @@ class _Linear(nn.Module):
 
     def __init__(self, features: np.ndarray) -> None:
         super().__init__()
-        self.register_buffer("features", torch.as_tensor(features, dtype=torch.float32))
+        # float64 until Learner.place casts it to the learner's dtype
+        self.register_buffer("features", torch.as_tensor(features, dtype=torch.float64))
         self.theta = nn.Parameter(torch.zeros(features.shape[-1]))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

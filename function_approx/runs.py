@@ -33,6 +33,7 @@ log ``episodes`` and ``train_return_last5``, the mean return of the last 5 train
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -232,6 +233,17 @@ def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> No
     run.evaluate_fn = diagnostics_evaluator(batch, run.evaluate_fn)
 
 
+#: ``features=None`` on each kind of task (TrainConfig.features).
+DEFAULT_FEATURES = {"tabular": "onehot", "online": "random-relu:200x2", "offline": "mlp:64,64"}
+
+
+def _with_default_features(cfg: TrainConfig, *, gym: bool, online: bool) -> TrainConfig:
+    if cfg.features is not None:
+        return cfg
+    kind = "tabular" if not gym else "online" if online else "offline"
+    return dataclasses.replace(cfg, features=DEFAULT_FEATURES[kind])
+
+
 def _mdp(env) -> tuple[TabularMDP, str]:
     if isinstance(env, TabularMDP):
         return env, "<TabularMDP>"
@@ -260,8 +272,9 @@ def _features(cfg: TrainConfig, env, mdp: TabularMDP, features: Features | None)
         return Features.from_matrices(mdp.num_states, mdp.num_actions, phi, psi)
     if spec.kind == "linear" and features is None:
         raise InvalidInputError(
-            "--features linear needs your features: create(..., features=Features.from_matrices(S, "
-            "A, phi=..., psi=...)); from the command line use onehot, coarse:B, random-relu or mlp"
+            "--features linear needs your features: create(..., linear_features=Features."
+            "from_matrices(S, A, phi=..., psi=...)); from the command line use onehot, coarse:B, "
+            "random-relu or mlp"
         )
     return features
 
@@ -315,7 +328,7 @@ def create(
     env,
     *,
     data=None,
-    features: Features | None = None,
+    linear_features: Features | None = None,
     out=None,
     evaluate=None,
     meta: dict[str, Any] | None = None,
@@ -331,8 +344,8 @@ def create(
     data : Dataset, str, Transitions or int, optional
         Offline learners: a Dataset or a ``--dataset`` spec. REPS/Q-REPS: Transitions or their
         number N.
-    features : Features, optional
-        The user's ``phi``/``psi`` for ``features="linear"``.
+    linear_features : Features, optional
+        The user's ``phi``/``psi`` for the config's ``features="linear"``.
     out : path, optional
         The run folder (:mod:`function_approx.trainer`).
     evaluate : callable, optional
@@ -345,8 +358,11 @@ def create(
     if not isinstance(cfg, TrainConfig):
         raise InvalidInputError(f"create needs a learner config; got {type(cfg).__name__}")
     cls = function_approx.learner_class(cfg.learner)
+    cfg = _with_default_features(cfg, gym=is_gym(env), online=cls.data == "transitions")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise InvalidInputError("--device cuda: torch sees no CUDA device here; use --device cpu")
     if is_gym(env):
-        if features is not None:
+        if linear_features is not None:
             raise InvalidInputError("CartPole has no tabular features; use features='mlp:...'")
         return _create_gym(cfg, cls, env, data, out, evaluate, meta)
     mdp, env_name = _mdp(env)
@@ -354,16 +370,20 @@ def create(
         raise InvalidInputError(
             f"obs_scale scales vector observations; {env_name} is tabular (state indices): drop it"
         )
+    if mdp.has_infeasible:
+        raise InvalidInputError(
+            f"the MDP has {int((~mdp.actions).sum())} infeasible (s, a) pairs; the torch learners "
+            f"do not mask actions yet (their policies and maxes range over all actions): solve it "
+            f"exactly with 'exactrl solve', or give the learners an MDP without an action mask"
+        )
     data, table = tabular_data(cls.data, mdp, env, data, cfg.seed)
     task = Task(
         num_actions=mdp.num_actions,
         gamma=mdp.gamma,
         num_states=mdp.num_states,
-        features=_features(cfg, env, mdp, features),
+        features=_features(cfg, env, mdp, linear_features),
     )
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise InvalidInputError("--device cuda: torch sees no CUDA device here; use --device cpu")
     torch.manual_seed(cfg.seed)
     learner = cls(cfg, task)
     source = make_source(table, cfg.batch_size, cfg.seed, dtype, torch.device(cfg.device))

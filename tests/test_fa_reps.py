@@ -23,7 +23,7 @@ from exactrl.errors import InvalidInputError
 from exactrl.features import gridmaze_coarse
 from exactrl.sampled import distance_to_exact, sampled_reps_step
 from function_approx.data import TransitionTable, make_source
-from function_approx.learners.reps import identified_states
+from function_approx.exact import identified_states
 
 torch.set_num_threads(1)
 

@@ -71,10 +71,10 @@ class Learner(nn.Module):
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         """``(B, A)`` logits of the policy the learner extracts (default: greedy in
-        :meth:`q_values`, as a large-temperature softmax would be, with ties split evenly)."""
+        :meth:`q_values`, ties to the lowest action, as :func:`exactrl.dp.greedy_policy`)."""
         q = self.q_values(obs)
-        best = q == q.max(dim=-1, keepdim=True).values
-        return torch.where(best, 0.0, -torch.inf)
+        best = torch.nn.functional.one_hot(q.argmax(dim=-1), q.shape[-1]).bool()
+        return torch.where(best, 0.0, -torch.inf).to(q.dtype)
 
     def next_iteration(self) -> None:
         """Iterated learners (REPS, Q-REPS online): make the current policy the reference of the

@@ -105,6 +105,7 @@ class EIQL(IQL):
 
     name = "eiql"
     config_class = EIQLConfig
+    awr = False  # its policy is greedy (or softmax) in Q: no AWR network
 
     def __init__(self, config: EIQLConfig, task: Task) -> None:
         super().__init__(config, task)

@@ -68,16 +68,19 @@ class IQL(Learner):
 
     name = "iql"
     config_class = IQLConfig
+    #: Train the AWR policy network (EIQL extracts its policy from Q instead).
+    awr: ClassVar[bool] = True
 
     def __init__(self, config: IQLConfig, task: Task) -> None:
         super().__init__(config, task)
         self.q = self.place(build_action_net(config.features, task))
         self.v = self.place(build_state_net(config.features, task))
-        self.pi = self.place(build_action_net(config.features, task))
         self.q_target = self.target(self.q)
         self.optimize("v", self.v.parameters())
         self.optimize("q", self.q.parameters())
-        self.optimize("pi", self.pi.parameters())
+        if self.awr:
+            self.pi = self.place(build_action_net(config.features, task))
+            self.optimize("pi", self.pi.parameters())
 
     def value_loss(self, batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """:math:`\\ell_V` (EIQL overrides it with its mixed loss)."""
@@ -95,21 +98,20 @@ class IQL(Learner):
         with torch.no_grad():
             y = batch.reward + batch.discount * self.v(batch.next_obs)
             advantage = q_target.gather(1, batch.action[:, None]).squeeze(1) - self.v(batch.obs)
-            weight = torch.exp(self.config.beta * advantage)
-            if self.config.weight_clip is not None:
-                weight = weight.clamp(max=self.config.weight_clip)
         q = self.q(batch.obs).gather(1, batch.action[:, None]).squeeze(1)
         q_loss = (w * 0.5 * (y - q).square()).sum()
         self.minimize("q", q_loss)
-
-        log_prob = self.head.log_prob(self.pi(batch.obs), batch.action)
-        policy_loss = -(w * weight * log_prob).sum()
-        self.minimize("pi", policy_loss)
-        return {
-            "value_loss": value_loss.detach(),
-            "q_loss": q_loss.detach(),
-            "policy_loss": policy_loss.detach(),
-        }
+        losses = {"value_loss": value_loss.detach(), "q_loss": q_loss.detach()}
+        if self.awr:
+            with torch.no_grad():
+                weight = torch.exp(self.config.beta * advantage)
+                if self.config.weight_clip is not None:
+                    weight = weight.clamp(max=self.config.weight_clip)
+            log_prob = self.head.log_prob(self.pi(batch.obs), batch.action)
+            policy_loss = -(w * weight * log_prob).sum()
+            self.minimize("pi", policy_loss)
+            losses["policy_loss"] = policy_loss.detach()
+        return losses
 
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
         return self.q(obs)

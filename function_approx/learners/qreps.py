@@ -40,7 +40,7 @@ Samplers (``sampler``)
 
     (:math:`b_j = 1/N` gives the paper's :math:`\log(N z(n))`; aggregating equal transitions
     changes nothing: the maximizer is :math:`z \propto b\,e^{\eta\hat\Delta}`). Each step
-    computes :math:`\hat\Delta(\theta_{\tau-1})` once; the sampler moves :math:`z`,
+    computes :math:`\hat\Delta(\theta_{t-1})` once; the sampler moves :math:`z`,
 
     .. math::
 
@@ -55,12 +55,12 @@ Samplers (``sampler``)
     :math:`\gamma\phi(X',A') - \phi(X,A) + (1-\gamma)\phi(\bar X,\bar A)`) and an unbiased
     estimate of it on uniform minibatches.
 
-    *Order.* By default the sampler moves first and θ steps against the new :math:`z_\tau`
+    *Order.* By default the sampler moves first and θ steps against the new :math:`z_t`
     (alternating). With the best response that step is exactly one on :math:`\nabla\hat{\mathcal
-    G}(\theta_{\tau-1})` (Danskin: :math:`\nabla\hat{\mathcal G}(\theta) = \nabla_\theta
+    G}(\theta_{t-1})` (Danskin: :math:`\nabla\hat{\mathcal G}(\theta) = \nabla_\theta
     S(\theta, z_{\rm BR}(\theta))`), so in the expected-loss mode ``"br"`` retraces ``"elbe"``.
     Algorithm 1 (``simultaneous=True``, as exactrl's ``minmax_qreps_step``) steps θ against
-    :math:`z_{\tau-1}`, one step stale; the fixed point is the same, but with Adam the stale
+    :math:`z_{t-1}`, one step stale; the fixed point is the same, but with Adam the stale
     weights steer the rarely visited pairs, whose gradients are tiny: measured on
     ``gridmaze:map=umaze`` (N = 20000, η = α = 1, Adam, cosine lr 0.3, 4000 steps, last
     iterate) 0.27 from the ELBE minimizer simultaneous against 1.1e-4 alternating.
@@ -72,9 +72,9 @@ Samplers (``sampler``)
     converges for :math:`0 < \beta' < 2\eta` (β' = η is the best response) and diverges
     otherwise, hence the check; for β' < η it is a lagged best response, slower on badly
     conditioned tasks. The reported Q (:meth:`QREPS.q_values`) is the running average of the
-    iterates :math:`\theta_\tau` after ``burn_in`` steps of the iteration (by default half of
+    iterates :math:`\theta_t` after ``burn_in`` steps of the iteration (by default half of
     ``steps``, the suffix averaging of Rakhlin, Shamir & Sridharan 2012; Algorithm 1 averages
-    from :math:`\tau = 1`; its transient then decays only as :math:`1/T` — measured on
+    from :math:`t = 1`; its transient then decays only as :math:`1/T` — measured on
     ``nchain:gamma=0.9``, 0.49 after 2000 steps against 1e-4 with ``burn_in=1000`` — so a
     burn-in makes the average usable at finite T), or the last iterate with ``average=False``.
 
@@ -177,7 +177,7 @@ class QREPSConfig(TrainConfig):
         MinMax: steps of each iteration left out of the average (Algorithm 1: 0); None: half
         an iteration (of ``steps``, or of ``iteration_steps`` online: suffix averaging).
     simultaneous : bool
-        MinMax: update θ and z both at :math:`(\theta_{\tau-1}, z_{\tau-1})`, as Algorithm 1
+        MinMax: update θ and z both at :math:`(\theta_{t-1}, z_{t-1})`, as Algorithm 1
         and :func:`exactrl.sampled.minmax_qreps_step` do; default False: the sampler moves
         first and θ steps against the new z (module docstring).
     """
@@ -250,6 +250,8 @@ class QREPS(Learner):
     def __init__(self, config: QREPSConfig, task: Task) -> None:
         super().__init__(config, task)
         self.q = self.place(build_action_net(config.features, task))
+        if task.online:
+            self._check_iterable()
         self.q_avg = copy.deepcopy(self.q).requires_grad_(False)
         self.prior = _zeroed(self.q)
         self.optimize("q", self.q.parameters())
@@ -316,7 +318,7 @@ class QREPS(Learner):
         with torch.no_grad():
             self.delta_memory[rows] = delta.detach()
             log_ratio = self.log_z - self.log_base  # log(z / b)
-            # S(theta_{tau-1}, z_{tau-1}) (over the remembered errors on minibatches)
+            # S(theta_{t-1}, z_{t-1}) (over the remembered errors on minibatches)
             saddle = (torch.exp(self.log_z) * (self.delta_memory - log_ratio / config.eta)).sum()
             saddle = saddle + nu_term.detach()
             if config.sampler == "eg":
@@ -324,14 +326,14 @@ class QREPS(Learner):
             else:
                 new = config.eta * self.delta_memory + self.log_base
             new = new - torch.logsumexp(new, dim=0)
-            if not config.simultaneous:  # the sampler moves first: theta sees z_tau
+            if not config.simultaneous:  # the sampler moves first: theta sees z_t
                 self.log_z.copy_(new)
             weight = batch.weight * torch.exp(self.log_z[rows] - self.log_base[rows])
         # grad_theta S(theta, z): z_j / b_j reweights the batch's (expected-loss or uniform) w.
         loss = (weight * delta).sum() + nu_term
         self.minimize("q", loss)
         with torch.no_grad():
-            if config.simultaneous:  # Algorithm 1: theta saw z_{tau-1}
+            if config.simultaneous:  # Algorithm 1: theta saw z_{t-1}
                 self.log_z.copy_(new)
             self._average()
         return {
@@ -394,6 +396,15 @@ class QREPS(Learner):
 
     # ------------------------------------------------------------------ the iterated algorithm
 
+    def _check_iterable(self) -> None:
+        spec = self.q.spec
+        if not (spec.is_linear or spec.kind == "random-relu"):
+            raise InvalidInputError(
+                f"next_iteration keeps pi_k ~ pi_0 exp(alpha sum_i Q_i) as one network with the "
+                f"summed parameters, exact only for features linear in the trained parameters "
+                f"(onehot, coarse:B, linear, random-relu); got --features {spec}"
+            )
+
     @torch.no_grad()
     def next_iteration(self) -> None:
         """Freeze the current policy as the prior: :math:`\\pi_0 \\leftarrow \\pi_\\theta`.
@@ -405,13 +416,7 @@ class QREPS(Learner):
         learning-rate schedule start afresh (over :attr:`schedule_steps`: each iteration is a new
         saddle-point run). Until the next update :meth:`policy_logits` is :math:`\\pi_{k+1}`.
         """
-        spec = self.q.spec
-        if not (spec.is_linear or spec.kind == "random-relu"):
-            raise InvalidInputError(
-                f"next_iteration keeps pi_k ~ pi_0 exp(alpha sum_i Q_i) as one network with the "
-                f"summed parameters, exact only for features linear in the trained parameters "
-                f"(onehot, coarse:B, linear, random-relu); got --features {spec}"
-            )
+        self._check_iterable()
         reported = self._reported()
         trained = [p.requires_grad for p in self.q.parameters()]
         for keep, prior, p in zip(

@@ -45,17 +45,18 @@ transitions (:math:`d_n = 0`, e.g. CartPole) the flat direction is gone and V is
 
 ``q_table`` convention. REPS learns V, not Q (its exact solvers report :math:`r + \gamma PV`, which
 needs the model). :meth:`REPS.q_values` is **V broadcast over the actions**, :math:`Q(s, a) :=
-V(s)`: the cross-check compares it with ``np.broadcast_to(step.V[:, None], (S, A))`` on the sampled
-pairs of the :func:`identified_states`, gauge-free (a constant shift of V shifts every entry
-alike), and compares the policy (:meth:`REPS.policy_table` against ``step.policy``) separately, on
-the same states; :meth:`REPS.v_table` gives V itself.
+V(s)`, and :meth:`REPS.v_table` gives V itself. The cross-check (:mod:`function_approx.crosscheck`)
+compares the sample backup of the learned V, :func:`function_approx.exact.empirical_backup` (the
+mean of :math:`r_n + \gamma V(s'_n)` over the samples of each pair), with the exact one, gauge-free,
+on the pairs where the dual determines V and every sampled successor's V
+(:func:`function_approx.exact.identified_states`), and the policy separately.
 
 Where the empirical dual has no minimizer. A state never sampled as a source enters only the
 terms of the transitions into it, which fall as its V falls: V -> -inf there, and then the same at
 every state all of whose sampled paths end in such states; a set of states that no sampled path
 from :math:`\nu_0`'s support reaches has V -> +inf. Both L-BFGS and the learner stop somewhere
 along those rays (on lineworld with 10^4 transitions, V = -188 and -34 at state 8): compare only
-on :func:`identified_states`.
+on :func:`function_approx.exact.identified_states`.
 
 The iterated (online) algorithm. REPS iterates :math:`p_{k+1} \propto p_k e^{\eta\delta_k}`,
 :math:`\pi_{k+1} \propto p_{k+1}`. From samples (:func:`exactrl.sampled.sampled_reps`, and CartPole
@@ -101,11 +102,10 @@ from torch import nn
 
 from exactrl.errors import InvalidInputError
 from function_approx.config import TrainConfig, _choice, _positive_real
-from function_approx.exact import identified_states
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net, build_state_net
 
-__all__ = ["REPS", "REPSConfig", "identified_states"]
+__all__ = ["REPS", "REPSConfig"]
 
 #: η when neither ``eta`` nor ``epsilon`` is given.
 DEFAULT_ETA = 1.0
