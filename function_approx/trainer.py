@@ -100,6 +100,19 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         f.write(text.getvalue())
 
 
+def _differences(saved: dict[str, Any], mine: dict[str, Any]) -> list[str]:
+    """``"key saved, not mine"`` for each setting of a run folder that differs from ours."""
+    out = []
+    for key in ("algorithm", "env", "dataset"):
+        if saved.get(key) != mine.get(key):
+            out.append(f"{key} {json.dumps(saved.get(key))}, not {json.dumps(mine.get(key))}")
+    old, new = saved.get("config", {}), mine.get("config", {})
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != new.get(key):
+            out.append(f"{key} {json.dumps(old.get(key))}, not {json.dumps(new.get(key))}")
+    return out
+
+
 class _Bar:
     """A one-line progress bar on a terminal; nothing off a terminal."""
 
@@ -179,23 +192,19 @@ class Trainer:
         checkpoint = self.out / CHECKPOINT
         config_path = self.out / "config.json"
         if resume:
-            if not checkpoint.exists():
-                if config_path.exists():
-                    raise InvalidInputError(
-                        f"--resume: {self.out} has no checkpoint yet ({CHECKPOINT}); remove the "
-                        f"folder to start again"
-                    )
-                self.prepare(resume=False)
-                return
-            saved = json.loads(config_path.read_text())
+            saved = json.loads(config_path.read_text()) if config_path.exists() else None
             mine = json.loads(json.dumps(self.config_record(), allow_nan=True))
-            for key in ("algorithm", "env", "dataset", "config"):
-                if saved.get(key) != mine.get(key):
+            if saved is not None:
+                differences = _differences(saved, mine)
+                if differences:
                     raise InvalidInputError(
-                        f"--resume: the run in {self.out} was made with {key} "
-                        f"{json.dumps(saved.get(key))}, not {json.dumps(mine.get(key))}; "
-                        f"give the same settings or another --out"
+                        f"--resume: the run in {self.out} was made with "
+                        f"{'; '.join(differences)}; give the same settings or another --out"
                     )
+            if not checkpoint.exists():  # killed before its first checkpoint: start it again
+                (self.out / "checkpoints").mkdir(parents=True, exist_ok=True)
+                _write_json(config_path, self.config_record())
+                return
             self.load(checkpoint)
             return
         if config_path.exists() or checkpoint.exists():

@@ -399,3 +399,49 @@ def test_crosscheck_too_few_steps_fails_with_exit_1(capsys):
     assert status == 1, err
     assert "FAILED" in out and "exact Q" in out and "learned Q" in out
     # Measured: max_abs_error 12.8 at 300 steps (tolerance 0.027).
+
+
+def test_crosscheck_with_coarse_features_against_the_feature_constrained_answer(capsys):
+    """--features reaches the learner's config and the exact side (REPS with the U-maze coarse
+    map against exactrl's feature-constrained step; measured 7.8e-6 within 6.7e-3): the
+    features were once taken for the Python-only linear-features object and crashed."""
+    status, out, err = _run(
+        [
+            "crosscheck",
+            "reps",
+            "gridmaze:map=umaze",
+            "--features",
+            "coarse:2",
+            "--steps",
+            "2000",
+            "--json",
+        ],
+        capsys,
+    )
+    assert status == 0, err
+    record = json.loads(out)
+    assert record["features"] == "coarse:2" and record["passed"] is True
+    assert record["max_abs_error"] <= record["tolerance"]
+
+
+def test_constrained_reps_crosscheck_checks_the_kl(capsys):
+    """Constrained REPS passes only with KL(p||p_k) within rtol * epsilon of epsilon: at 100
+    steps theta matches at the learned eta but KL is 0.10059 (5.9e-3 relative), so it fails."""
+    argv = ["crosscheck", "reps", "nchain:gamma=0.9", "--epsilon", "0.1", "--json"]
+    status, out, _ = _run([*argv, "--steps", "100"], capsys)
+    short = json.loads(out)
+    assert status == 1 and short["passed"] is False
+    assert short["kl_error"] > 1e-3 * 0.1
+    status, out, _ = _run(argv, capsys)
+    full = json.loads(out)
+    assert status == 0 and full["kl_error"] <= 1e-3 * 0.1  # measured 9.5e-8
+    assert full["eta"] > 0
+
+
+def test_cuda_without_a_device_is_one_line_on_cartpole(capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    status, _, err = _run(["train", "iql", "cartpole", "--device", "cuda", "--steps", "5"], capsys)
+    assert status == 2 and err.count("\n") == 1 and "no CUDA device" in err

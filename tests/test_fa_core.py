@@ -178,7 +178,7 @@ def test_a_run_folder_is_never_overwritten(tmp_path):
     first.fit()
     with pytest.raises(InvalidInputError, match="already holds a run; pass --resume"):
         _run(tmp_path / "run", steps=100).prepare()
-    with pytest.raises(InvalidInputError, match="was made with config"):
+    with pytest.raises(InvalidInputError, match="was made with steps 100, not 200; give"):
         _run(tmp_path / "run", steps=200).prepare(resume=True)
 
 
@@ -208,3 +208,37 @@ def test_expected_mode_reaches_the_exact_iql_fixed_point():
     exact = iql(emp.mdp, emp.pi_b, tau=0.7, beta=3.0, weight_clip=100.0)
     error = np.abs(run.q_table() - exact.Q)[emp.seen].max()
     assert error < 1e-3 * np.abs(exact.Q[emp.seen]).max()
+
+
+def test_resume_before_the_first_checkpoint_starts_again(tmp_path):
+    """A run killed before its first checkpoint left only config.json: --resume starts it again
+    (nothing was saved to continue from) and ends as an uninterrupted run."""
+    first = _run(tmp_path / "run", steps=100, checkpoint_every=100)
+    first.prepare()  # config.json written, no checkpoint yet
+    again = _run(tmp_path / "run", steps=100, checkpoint_every=100)
+    again.prepare(resume=True)
+    assert again.step == 0
+    again.fit()
+    whole = _run(None, steps=100)
+    whole.fit()
+    assert np.array_equal(again.q_table(), whole.q_table())
+
+
+def test_masked_mdps_are_refused_in_one_line():
+    mdp = envs.make("nchain:gamma=0.9")
+    mask = np.ones((mdp.num_states, mdp.num_actions), dtype=bool)
+    mask[2, 1] = False
+    masked = type(mdp)(P=mdp.P, r=mdp.r, gamma=mdp.gamma, nu0=mdp.nu0, actions=mask)
+    with pytest.raises(InvalidInputError, match=r"1 infeasible .* do not mask actions yet"):
+        fa.create(fa.make_config("iql"), masked)
+
+
+def test_default_features_follow_the_task():
+    assert fa.create(fa.make_config("iql", steps=1), "nchain").config.features == "onehot"
+    assert fa.create(fa.make_config("qreps", steps=1), "cartpole").config.features == (
+        "random-relu:200x2"
+    )
+    offline = fa.create(
+        fa.make_config("bc", steps=1), "cartpole", data="cartpole:random,episodes=2"
+    )
+    assert offline.config.features == "mlp:64,64"
