@@ -6,11 +6,11 @@ A learner is one objective of ``DESIGN.md`` (:data:`LEARNERS`): its config datac
 the exact solver) -> :func:`create` -> a :class:`~function_approx.trainer.Trainer` with ``fit``,
 ``evaluate``, ``save``/``load`` and ``q_table``:
 
->>> import function_approx as fa                                        # doctest: +SKIP
->>> run = fa.create(fa.make_config("iql", steps=2000, lr=0.1), "nchain:gamma=0.9")  # doctest: +SKIP
->>> summary = run.fit()                                                  # doctest: +SKIP
->>> run.q_table().shape                                                  # doctest: +SKIP
-(5, 2)
+>>> import function_approx as fa
+>>> run = fa.create(fa.make_config("iql", steps=300, lr=0.3), "nchain:gamma=0.9")
+>>> summary = run.fit()
+>>> summary["steps"], run.q_table().shape, run.q_table().dtype
+(300, (5, 2), dtype('float64'))
 
 This package imports torch; :mod:`exactrl` never imports it (the command line loads it lazily for
 ``train`` and ``crosscheck``).

@@ -125,9 +125,13 @@ def crosscheck(
 
     Examples
     --------
-    >>> out = crosscheck("iql", "nchain:gamma=0.9", steps=300, lr=0.1)  # doctest: +SKIP
-    >>> out["passed"], out["max_abs_error"] <= out["tolerance"]         # doctest: +SKIP
-    (False, False)
+    Too few steps to reach the exact fixed point, then BC with its defaults:
+
+    >>> crosscheck("iql", "nchain:gamma=0.9", steps=300, lr=0.1)["passed"]
+    False
+    >>> out = crosscheck("bc", "nchain:gamma=0.9")
+    >>> out["passed"], bool(out["max_abs_error"] <= out["tolerance"])
+    (True, True)
     """
     import dataclasses
 
