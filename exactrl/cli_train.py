@@ -142,7 +142,19 @@ def _parser_for(hint: Any) -> Callable[[str], Any]:
         return _parse_bool
     if hint in (int, float, str):
         return hint
+    if typing.get_origin(hint) is tuple and typing.get_args(hint)[:1] == (float,):
+        return _parse_floats
     return str
+
+
+def _parse_floats(text: str) -> tuple[float, ...]:
+    """``"0.5,0.5,0.05,0.5"`` -> a tuple of floats (e.g. ``--obs-scale``)."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, e.g. 0.5,0.5,0.05,0.5; got {text!r}"
+        ) from None
 
 
 def _attribute_help(cls: type) -> dict[str, str]:

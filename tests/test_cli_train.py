@@ -445,3 +445,17 @@ def test_cuda_without_a_device_is_one_line_on_cartpole(capsys):
         return
     status, _, err = _run(["train", "iql", "cartpole", "--device", "cuda", "--steps", "5"], capsys)
     assert status == 2 and err.count("\n") == 1 and "no CUDA device" in err
+
+
+def test_tuple_options_parse_from_the_command_line(tmp_path, capsys):
+    """--obs-scale takes comma-separated numbers (a tuple field of TrainConfig); a bad one is one
+    line, exit 2."""
+    argv = ["train", "qreps", "cartpole", "--steps", "4", "--iteration-steps", "2", "--json"]
+    status, _, err = _run(
+        [*argv, "--obs-scale", "0.5,0.5,0.05,0.5", "--out", str(tmp_path / "a")], capsys
+    )
+    assert status == 0, err
+    saved = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert saved["config"]["obs_scale"] == [0.5, 0.5, 0.05, 0.5]
+    status, _, err = _run([*argv, "--obs-scale", "0.5,x", "--out", str(tmp_path / "b")], capsys)
+    assert status == 2 and "comma-separated numbers" in err and err.count("\n") == 1
