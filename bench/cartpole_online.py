@@ -45,6 +45,30 @@ seeds 0-2: lr 0.005 α 1 (71, 115, 159), lr 0.01 α 1 (127, 172, 94), α 0.3 (11
 the weighted NLL of the sampled actions with the BR weights z (the validation paper's §IV-D; not in
 the library) with lr 0.005 (139, 140, 72), 0.01 (165, 130, 133); iterations of at least 200 (500)
 transitions instead of 5 episodes (67, 500, 68), (33, 42, 54).
+The scale of η and α (obs scaled, BR, 5 episodes per iteration, 300 Adam steps; seeds 0, 1 unless
+said). Every CartPole reward is 1, so r shifts every ηΔ̂ by the same ηr and drops out of
+z ∝ b e^{ηΔ̂} and of the gradient Σ z ∇Δ̂ + (1-γ)∇V (BR and ELBE alike): the rewards' scale
+changes nothing here (dividing them by 1000, as sebimarkgraf/q_reps does, is no remedy). With Q
+zero-initialized, (cη, cα, lr/c) takes the same gradients with steps 1/c as large, so Q/c, the
+same policies and the same episodes: a run depends on (η, α, lr) only through η/α and α·lr
+(measured bit-identical for (0.05, 0.5, 0.3) ~ (0.1, 1, 0.15): 309, 41 and (0.05, 1, 0.3) ~
+(0.1, 2, 0.15): 47, 246). (η, α, lr): seed 0, seed 1 — η 0.01, α 0.02/0.1/0.5,
+lr 0.01/0.03/0.08: all 10-53;
+(0.05, 0.02, 0.01/0.03/0.08) 23, 28 / 30, 39 / 104, 123; (0.05, 0.1, ·) 12, 26 / 11, 81 /
+258, 113; (0.05, 0.5, ·) 38, 16 / 10, 42 / 256, 181; (0.1, 0.02, ·) 15, 47 / 24, 72 / 61, 69;
+(0.1, 0.1, ·) 12, 64 / 15, 44 / 102, 81; (0.1, 0.5, ·) 17, 95 / 47, 23 / 380, 121 (seeds 2-4:
+54, 37, 18; 5 seeds 122 ± 134); lr 0.15/0.3: (0.05, 0.5) 14, 62 / 309, 41; (0.1, 0.5) 122, 207 /
+102, 91; α 1, 2 with η 0.05, 0.1, 0.3 and lr 0.08/0.15/0.3: (0.05, 1) 102, 60 / 100, 78 /
+47, 246; (0.05, 2) 149, 102 / 78, 43 / 87, 100; (0.1, 1) 80, 73 / 309, 41 / 115, 139; (0.1, 2)
+157, 33 / 47, 246 / 90, 64; (0.3, 0.5) 93, 45 / 129, 122 / 42, 249; (0.3, 1) 144, 176 / 88, 119 /
+216, 79; (0.3, 2) 184, 86 / 410, 87 / 416, 98 (seeds 2-4: 58, 30, 44; 5 seeds 129 ± 145);
+α 1, lr 0.04/0.1 with η 1: 48, 92 / 184, 83; η 2: 116, 105 / 217, 101; η 5: 162, 78 / 118, 163;
+η 10: 100, 91 / 123, 87. ELBE, lr 0.08: (0.1, 0.5) 346, 82; (0.05, 0.1) 80, 109; (0.3, 1)
+29, 100. (0.1, 0.5, 0.08) with 2/3/4 episodes per iteration: 12, 10 / 41, 500 / 500, 77 (seeds
+2-4: 42, 29, 147; 5 seeds 159 ± 175); (0.05, 0.5, 0.08): 13, 10 / 13, 112 / 291, 91. None beats
+the table's setting (432, 170 on seeds 0, 1; 165 ± 146, 0/5 seeds at 475): η 0.01 does not learn
+(10-53 at every α and lr), elsewhere the seeds scatter from 10 to 500 and no setting has both
+seeds 0 and 1 above 400.
 The reference implementations differ from the paper's table: sebimarkgraf/q_reps (the validation
 paper's code) divides the rewards by 1000, runs 5 episodes per iteration of CartPole-v0 (200 steps)
 and trains a 128x128 MLP Q; sebascuri/qreps (the Logistic Q-learning authors) uses η = α = 0.01, lr
