@@ -68,7 +68,9 @@ lr 0.01/0.03/0.08: all 10-53;
 2-4: 42, 29, 147; 5 seeds 159 ± 175); (0.05, 0.5, 0.08): 13, 10 / 13, 112 / 291, 91. None beats
 the table's setting (432, 170 on seeds 0, 1; 165 ± 146, 0/5 seeds at 475): η 0.01 does not learn
 (10-53 at every α and lr), elsewhere the seeds scatter from 10 to 500 and no setting has both
-seeds 0 and 1 above 400.
+seeds 0 and 1 above 400. Adam weight decay 1e-4/1e-3/1e-2 (torch's ``weight_decay``, patched in
+for the test; not a config field): (0.1, 0.5, 0.08) 179, 27 / 11, 30 / 13, 35; (4.8, 4.8, 0.005)
+371, 93 / 97, 132 / 18, 117; (0.01, 0.01, 0.08) 14, 46 / 15, 24 / 19, 25.
 The reference implementations differ from the paper's table: sebimarkgraf/q_reps (the validation
 paper's code) divides the rewards by 1000, runs 5 episodes per iteration of CartPole-v0 (200 steps)
 and trains a 128x128 MLP Q; sebascuri/qreps (the Logistic Q-learning authors) uses η = α = 0.01, lr
