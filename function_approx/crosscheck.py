@@ -31,7 +31,9 @@ import numpy as np
 
 import function_approx
 from exactrl.errors import InvalidInputError
+from exactrl.mdp import TabularMDP
 from function_approx.config import objective_params
+from function_approx.features import Features
 
 __all__ = ["DEFAULTS", "DEFAULT_RTOL", "crosscheck"]
 
@@ -74,10 +76,10 @@ def _exact_params(algorithm: str, config, features) -> dict[str, Any]:
 
 def crosscheck(
     algorithm: str,
-    env,
+    env: str | TabularMDP,
     *,
-    data=None,
-    linear_features=None,
+    data: Any = None,
+    linear_features: Features | None = None,
     rtol: float = DEFAULT_RTOL,
     progress: TextIO | None = None,
     dataset: str | None = None,

@@ -565,7 +565,7 @@ def exact_target(
     algorithm: str,
     params: Mapping[str, object] | None,
     mdp: TabularMDP,
-    data,
+    data: Dataset | Transitions | None,
 ) -> ExactTarget:
     r"""The exact answer of a learner's objective on its data (module docstring).
 

@@ -279,7 +279,9 @@ def _features(cfg: TrainConfig, env, mdp: TabularMDP, features: Features | None)
     return features
 
 
-def tabular_data(kind: str, mdp: TabularMDP, env, data, seed: int):
+def tabular_data(
+    kind: str, mdp: TabularMDP, env: str | TabularMDP, data: Any, seed: int
+) -> tuple[Any, TransitionTable]:
     """``(data, TransitionTable)`` for a learner that trains on ``kind`` data (module docstring)."""
     if kind == "transitions":
         from exactrl import dp, sampling
@@ -325,9 +327,9 @@ def _policy_value(run: TabularRun):
 
 def create(
     cfg: TrainConfig,
-    env,
+    env: str | TabularMDP,
     *,
-    data=None,
+    data: Any = None,
     linear_features: Features | None = None,
     out=None,
     evaluate=None,

@@ -13,7 +13,7 @@ Everything a resume needs is in :meth:`Learner.state_dict`: the networks and tar
 from __future__ import annotations
 
 import copy
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -21,6 +21,12 @@ from torch import nn
 
 from function_approx.config import TrainConfig
 from function_approx.networks import DiscreteHead, Task
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    from exactrl.mdp import TabularMDP
+    from function_approx.data import Batch
 
 __all__ = ["Learner", "expectile_loss"]
 
@@ -60,7 +66,7 @@ class Learner(nn.Module):
 
     # ------------------------------------------------------------------ what a learner writes
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         """One step on ``batch``: losses -> gradient steps. Returns the losses to log (tensors;
         the trainer converts them only on log steps)."""
         raise NotImplementedError
@@ -103,7 +109,7 @@ class Learner(nn.Module):
         """``module`` on the config's device, in its float dtype (call before :meth:`optimize`)."""
         return module.to(device=self.device, dtype=self.dtype)
 
-    def optimize(self, name: str, parameters) -> torch.optim.Optimizer:
+    def optimize(self, name: str, parameters: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
         """Register an optimizer (and the config's learning-rate schedule) for ``parameters``."""
         parameters = [p for p in parameters if p.requires_grad]
         config = self.config
@@ -167,12 +173,12 @@ class Learner(nn.Module):
         return torch.arange(S, device=self.device)
 
     @torch.no_grad()
-    def q_table(self, mdp) -> np.ndarray:
+    def q_table(self, mdp: TabularMDP) -> np.ndarray:
         """The (S, A) float64 table of :meth:`q_values` over the states of a tabular ``mdp``."""
         return self.q_values(self._table_obs(mdp.num_states)).double().cpu().numpy()
 
     @torch.no_grad()
-    def policy_table(self, mdp) -> np.ndarray:
+    def policy_table(self, mdp: TabularMDP) -> np.ndarray:
         """The (S, A) float64 policy the learner extracts, on a tabular ``mdp``."""
         logits = self.policy_logits(self._table_obs(mdp.num_states)).double()
         return self.head.probs(logits).cpu().numpy()

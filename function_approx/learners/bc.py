@@ -20,7 +20,7 @@ falling logits shifts a row). :func:`nll_loss` is also CQL-IM's behaviour-clonin
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 
@@ -28,10 +28,13 @@ from function_approx.config import TrainConfig
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net
 
+if TYPE_CHECKING:
+    from function_approx.data import Batch
+
 __all__ = ["BC", "BCConfig", "nll_loss"]
 
 
-def nll_loss(head, logits: torch.Tensor, batch) -> torch.Tensor:
+def nll_loss(head: type, logits: torch.Tensor, batch: Batch) -> torch.Tensor:
     r""":math:`-\sum_n w_n \log\pi(a_n\mid s_n)` for the policy ``head`` on ``logits`` (B, A)."""
     return -(batch.weight * head.log_prob(logits, batch.action)).sum()
 
@@ -55,7 +58,7 @@ class BC(Learner):
         self.pi = self.place(build_action_net(config.features, task))
         self.optimize("pi", self.pi.parameters())
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         policy_loss = nll_loss(self.head, self.pi(batch.obs), batch)
         self.minimize("pi", policy_loss)
         return {"policy_loss": policy_loss.detach()}

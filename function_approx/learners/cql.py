@@ -35,7 +35,7 @@ the same 0 value), which is what the cross-check tests pass.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 
@@ -44,6 +44,9 @@ from function_approx.config import TrainConfig, _real
 from function_approx.learners.base import Learner
 from function_approx.learners.bc import nll_loss
 from function_approx.networks import Task, build_action_net
+
+if TYPE_CHECKING:
+    from function_approx.data import Batch
 
 __all__ = ["CQL", "CQLIM", "CQLConfig", "CQLIMConfig"]
 
@@ -97,7 +100,7 @@ class CQL(Learner):
         """The reward of the target, :math:`\\tilde r` (no gradient). CQL(H): the data's."""
         return batch.reward
 
-    def critic_loss(self, batch) -> torch.Tensor:
+    def critic_loss(self, batch: Batch) -> torch.Tensor:
         """:math:`\\ell_Q` of ``batch`` (module docstring), the target held fixed."""
         with torch.no_grad():
             y = self.target_reward(batch)
@@ -107,7 +110,7 @@ class CQL(Learner):
         penalty = torch.logsumexp(q, dim=-1) - taken
         return (batch.weight * (self.config.alpha * penalty + 0.5 * (taken - y).square())).sum()
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         logged = self.fit_behavior(batch)
         q_loss = self.critic_loss(batch)
         self.minimize("q", q_loss)

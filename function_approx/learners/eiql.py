@@ -37,7 +37,7 @@ The extracted policy (:meth:`EIQL.policy_logits`) is :math:`\pi` itself, greedy 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -47,6 +47,9 @@ from function_approx.config import _real
 from function_approx.learners.base import expectile_loss
 from function_approx.learners.iql import IQL, IQLConfig
 from function_approx.networks import Task
+
+if TYPE_CHECKING:
+    from function_approx.data import Batch
 
 __all__ = ["EIQL", "EIQLConfig"]
 
@@ -122,7 +125,7 @@ class EIQL(IQL):
         best = q.argmax(dim=-1, keepdim=True)  # the first maximum
         return torch.zeros_like(q).scatter_(-1, best, 1.0)
 
-    def value_loss(self, batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def value_loss(self, batch: Batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """:math:`\\ell_V` of the module docstring (expected, or Bernoulli-drawn per entry)."""
         config = self.config
         tau_out = config.tau if config.tau_out is None else config.tau_out

@@ -19,7 +19,7 @@ the data show; the policy's is :func:`exactrl.iql.awr_policy` (with the clip ``c
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 
@@ -27,6 +27,9 @@ from exactrl.errors import InvalidInputError
 from function_approx.config import TrainConfig
 from function_approx.learners.base import Learner, expectile_loss
 from function_approx.networks import Task, build_action_net, build_state_net
+
+if TYPE_CHECKING:
+    from function_approx.data import Batch
 
 __all__ = ["IQL", "IQLConfig"]
 
@@ -82,12 +85,12 @@ class IQL(Learner):
             self.pi = self.place(build_action_net(config.features, task))
             self.optimize("pi", self.pi.parameters())
 
-    def value_loss(self, batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def value_loss(self, batch: Batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """:math:`\\ell_V` (EIQL overrides it with its mixed loss)."""
         taken = q_target.gather(1, batch.action[:, None]).squeeze(1)
         return (batch.weight * expectile_loss(taken - v, self.config.tau)).sum()
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         w = batch.weight
         with torch.no_grad():
             q_target = self.q_target(batch.obs)

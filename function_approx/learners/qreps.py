@@ -137,7 +137,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 
@@ -146,6 +146,9 @@ from exactrl.qreps import DEFAULT_ALPHA, DEFAULT_ETA
 from function_approx.config import TrainConfig, _choice, _positive_real
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net
+
+if TYPE_CHECKING:
+    from function_approx.data import Batch
 
 __all__ = ["QREPS", "SAMPLERS", "QREPSConfig"]
 
@@ -301,7 +304,7 @@ class QREPS(Learner):
 
     # ------------------------------------------------------------------ the update
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         self.iteration_step += 1
         self._fresh = False
         delta, nu_term = self.bellman_errors(batch)

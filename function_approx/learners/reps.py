@@ -94,7 +94,7 @@ Table I.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import torch
@@ -104,6 +104,10 @@ from exactrl.errors import InvalidInputError
 from function_approx.config import TrainConfig, _choice, _positive_real
 from function_approx.learners.base import Learner
 from function_approx.networks import Task, build_action_net, build_state_net
+
+if TYPE_CHECKING:
+    from exactrl.mdp import TabularMDP
+    from function_approx.data import Batch
 
 __all__ = ["REPS", "REPSConfig"]
 
@@ -222,7 +226,7 @@ class REPS(Learner):
             log_partition = torch.logsumexp(x, 0)
         return x, scale * log_partition + offset + start
 
-    def update(self, batch, step: int) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         x, dual = self.logits(batch)
         self.minimize("v", dual)
 
@@ -257,7 +261,7 @@ class REPS(Learner):
         return self.pi(obs)
 
     @torch.no_grad()
-    def v_table(self, mdp) -> np.ndarray:
+    def v_table(self, mdp: TabularMDP) -> np.ndarray:
         """The (S,) float64 values :math:`V(s)` over the states of a tabular ``mdp`` (gauge-free:
         compare up to a constant)."""
         return self.v(self._table_obs(mdp.num_states)).double().cpu().numpy()
