@@ -535,8 +535,10 @@ def gauss_seidel_mpi(
     >>> P = np.zeros((2, 2, 2)); P[0, 0] = [0.5, 0.5]; P[0, 1, 1] = P[1, :, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95, nu0=[1.0, 0.0])
     >>> sol = gauss_seidel_mpi(mdp, tol=1e-10)
-    >>> np.round(sol.V, 6), sol.policy.argmax(axis=1), sol.certificate["error_bound"] <= 1e-10
-    (array([ -8.571429, -20.      ]), array([0, 0]), True)
+    >>> bool(np.allclose(sol.V, [-60 / 7, -20.0], rtol=0.0, atol=1e-8))
+    True
+    >>> sol.policy.argmax(axis=1).tolist(), sol.certificate["error_bound"] <= 1e-10
+    ([0, 0], True)
     """
     require_discounted(mdp.gamma, "mpi")
     tol, max_iter = _check_arguments(tol, max_iter, progress)

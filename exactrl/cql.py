@@ -1423,8 +1423,8 @@ def cql_q_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_q_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.round(12).tolist()
-    (True, [[4.0, 2.0]])
+    >>> bound.holds, bool(np.allclose(bound.gap, [[4.0, 2.0]], rtol=0.0, atol=1e-12))
+    (True, True)
     """
     pi_b, mask, policy, alpha, true_mdp, atol, mu = _lower_bound_inputs(
         mdp, pi_b, policy, alpha, true_mdp, atol, mu
@@ -1463,8 +1463,8 @@ def cql_v_lower_bound(
     --------
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[1.0, 0.0]], gamma=0.5)
     >>> bound = cql_v_lower_bound(mdp, np.array([[0.5, 0.5]]), np.array([[1.0, 0.0]]), alpha=1.0)
-    >>> bound.holds, bound.gap.round(12).tolist()
-    (True, [2.0])
+    >>> bound.holds, bool(np.allclose(bound.gap, [2.0], rtol=0.0, atol=1e-12))
+    (True, True)
     """
     pi_b, mask, policy, alpha, true_mdp, atol, _ = _lower_bound_inputs(
         mdp, pi_b, policy, alpha, true_mdp, atol

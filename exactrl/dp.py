@@ -589,8 +589,10 @@ def modified_policy_iteration(
     >>> P[0, 1] = P[1, 1] = [0.0, 1.0]
     >>> mdp = TabularMDP(P=P, r=[[0.0, 1.0], [0.0, 2.0]], gamma=0.5)
     >>> solution = modified_policy_iteration(mdp, backend="numpy")
-    >>> np.round(solution.V, 8), solution.policy[:, 1]
-    (array([3., 4.]), array([1., 1.]))
+    >>> bool(np.allclose(solution.V, [3.0, 4.0], rtol=0.0, atol=1e-8))
+    True
+    >>> solution.policy[:, 1].tolist()
+    [1.0, 1.0]
     """
     start = time.perf_counter()
     require_discounted(mdp.gamma, "mpi")
@@ -753,8 +755,10 @@ def policy_iteration(
     >>> P[0, 1] = P[1, 0] = P[1, 1] = [0.0, 1.0]
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95)
     >>> solution = policy_iteration(mdp)
-    >>> np.round(solution.V, 6), int(solution.policy[0].argmax()), solution.iterations
-    (array([ -8.571429, -20.      ]), 0, 2)
+    >>> bool(np.allclose(solution.V, [-60 / 7, -20.0], rtol=0.0, atol=1e-8))
+    True
+    >>> int(solution.policy[0].argmax()), solution.iterations
+    (0, 2)
     """
     start = time.perf_counter()
     require_discounted(mdp.gamma, "pi")

@@ -412,8 +412,10 @@ def solve_occupancy_lp(
     >>> P[0, 0] = [0.5, 0.5]; P[0, 1] = [0.0, 1.0]; P[1, :, 1] = 1.0
     >>> mdp = TabularMDP(P=P, r=[[5.0, 10.0], [-1.0, -1.0]], gamma=0.95, nu0=[1.0, 0.0])
     >>> sol = solve_occupancy_lp(mdp)
-    >>> np.round(sol.V, 6), round(sol.objective, 6), int(sol.policy[0].argmax())
-    (array([ -8.571429, -20.      ]), -0.428571, 0)
+    >>> bool(np.allclose(sol.V, [-60 / 7, -20.0], rtol=0.0, atol=1e-8)), int(sol.policy[0].argmax())
+    (True, 0)
+    >>> bool(abs(sol.objective - 0.05 * (-60 / 7)) < 1e-8)
+    True
     >>> sol.certificate["duality_gap"] < 1e-7, bool(abs(sol.V[0] + 60 / 7) < 1e-12)
     (True, True)
 
