@@ -123,7 +123,7 @@ from exactrl.eiql import eiql
 from exactrl.errors import InvalidInputError
 from exactrl.features import check_phi, check_psi
 from exactrl.iql import iql
-from exactrl.mdp import TabularMDP
+from exactrl.mdp import TabularMDP, as_real_array
 from exactrl.sampled import (
     empirical_qreps_step,
     population_empirical_qreps_step,
@@ -359,12 +359,7 @@ class ExactTarget:
 
 
 def _table(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidInputError(
-            f"{name} must be a float array of shape {shape}; got {type(value).__name__}"
-        ) from None
+    array = np.array(as_real_array(name, value))  # a copy: the caller's table is never aliased
     if array.shape != shape:
         raise InvalidInputError(f"{name} must have shape {shape}; got {array.shape}")
     if np.isnan(array).any():

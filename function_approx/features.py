@@ -161,8 +161,3 @@ class Features:
         phi3 = None if phi is None else _dense("phi", phi, S * A).reshape(S, A, -1)
         psi2 = None if psi is None else _dense("psi", psi, S)
         return cls(phi3, psi2)
-
-    @classmethod
-    def onehot(cls, S: int, A: int) -> Features:
-        """The tabular features :math:`\\phi = I_{SA}`, :math:`\\psi = I_S`."""
-        return cls(np.eye(S * A).reshape(S, A, S * A), np.eye(S))

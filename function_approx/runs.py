@@ -111,6 +111,17 @@ def is_gym(env) -> bool:
     return isinstance(env, str) and env.strip().lower() in {e.lower() for e in GYM_ENVS}
 
 
+#: CartPole's discount unless a learner's config sets ``gamma`` (the Q-REPS paper's 0.99).
+GYM_GAMMA = 0.99
+
+
+def cfg_gamma(cfg: TrainConfig) -> float:
+    """The discount of a CartPole run: the config's ``gamma`` if it has one, else
+    :data:`GYM_GAMMA`."""
+    gamma = getattr(cfg, "gamma", None)
+    return GYM_GAMMA if gamma is None else float(gamma)
+
+
 def _gym_evaluator(run: GymRun):
     from function_approx import gym_tasks
 
@@ -204,17 +215,6 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
             raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
         _with_diagnostics(run, table, dtype, device)
     return run
-
-
-#: CartPole's discount unless a learner's config sets ``gamma`` (the Q-REPS paper's 0.99).
-GYM_GAMMA = 0.99
-
-
-def cfg_gamma(cfg: TrainConfig) -> float:
-    """The discount of a CartPole run: the config's ``gamma`` if it has one, else
-    :data:`GYM_GAMMA`."""
-    gamma = getattr(cfg, "gamma", None)
-    return GYM_GAMMA if gamma is None else float(gamma)
 
 
 def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> None:

@@ -442,7 +442,7 @@ def test_cuda_without_a_device_is_one_line_on_cartpole(capsys):
     import torch
 
     if torch.cuda.is_available():
-        return
+        pytest.skip("a CUDA device is present: nothing to refuse")
     status, _, err = _run(["train", "iql", "cartpole", "--device", "cuda", "--steps", "5"], capsys)
     assert status == 2 and err.count("\n") == 1 and "no CUDA device" in err
 
