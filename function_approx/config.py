@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 
 from exactrl.errors import InvalidInputError
 from function_approx.features import parse_features
+from function_approx.networks import ACTORS
 
 __all__ = ["LR_SCHEDULES", "OPTIMIZERS", "TrainConfig", "config_from_dict", "objective_params"]
 
@@ -70,6 +71,10 @@ class TrainConfig:
         input layer of ``random-relu`` and ``mlp``); None: raw observations. On CartPole the
         frozen random features of PyTorch's default initialization barely vary over the raw
         states (:data:`function_approx.gym_tasks.OBS_SCALE`).
+    actor : str
+        The policy head on a box of actions (MuJoCo): ``"gaussian"`` (a diagonal Gaussian, the
+        actions clipped to the box), ``"tanh-gaussian"`` (squashed into the box: SAC's and CQL's)
+        or ``"deterministic"`` (:mod:`function_approx.networks`); unused on finite action sets.
     diagnostics : bool
         Log the critic's Hessian condition number κ (and λ_max, λ_min) and the effective rank of
         its last layer at every evaluation (:mod:`function_approx.diagnostics`; learners with a
@@ -96,6 +101,7 @@ class TrainConfig:
     iteration_steps: int = 300
     iteration_episodes: int = 1
     obs_scale: tuple[float, ...] | None = None
+    actor: str = "gaussian"
     diagnostics: bool = False
 
     def __post_init__(self) -> None:
@@ -115,6 +121,7 @@ class TrainConfig:
         _choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _choice("optimizer", self.optimizer, OPTIMIZERS)
         _choice("dtype", self.dtype, DTYPES)
+        _choice("actor", self.actor, ACTORS)
         if not _real(self.polyak) or not 0.0 < self.polyak <= 1.0:
             raise InvalidInputError(f"polyak must be in (0, 1]; got {self.polyak!r}")
         if not isinstance(self.seed, numbers.Integral) or isinstance(self.seed, bool):

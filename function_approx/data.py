@@ -67,7 +67,8 @@ class TransitionTable:
     Attributes
     ----------
     obs, next_obs : ndarray, shape (N,) int64 or (N, obs_dim) float
-    action : ndarray of int64, shape (N,)
+    action : ndarray, shape (N,) int64 or (N, action_dim) float
+        Action indices, or vectors in a box (continuous tasks).
     reward, discount : ndarray of float64, shape (N,)
     init_obs : ndarray, shape (K,) or (K, obs_dim)
         Start states.
@@ -156,6 +157,8 @@ class _Tensors:
 
         self.obs, self.next_obs = obs(table.obs), obs(table.next_obs)
         self.action = torch.tensor(np.asarray(table.action), device=device)
+        if self.action.is_floating_point():  # a box of actions: the learner's float dtype
+            self.action = self.action.to(dtype)
         self.reward, self.discount = real(table.reward), real(table.discount)
         self.init_obs, self.init_weight = obs(table.init_obs), real(table.init_weight)
         self.n = len(table)

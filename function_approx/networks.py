@@ -3,9 +3,14 @@ r"""Networks built from a feature spec: action values, state values, policy head
 Every network maps a batch of observations (state indices on tabular tasks, float vectors on
 vector tasks) to one output per action (:class:`ActionNet`, for :math:`Q(s,\cdot)` and for a
 discrete policy's logits) or one output per state (:class:`StateNet`, for :math:`V(s)`).
-A policy is a network plus a *head* that turns its outputs into a distribution: the discrete
-learners use :class:`DiscreteHead`; continuous-action learners (MuJoCo) swap in a Gaussian head and
-change nothing else.
+A policy is a network plus a *head* that turns its outputs into a distribution, and the head also
+says how a critic reads an action. :func:`make_head` picks it from the task: :class:`DiscreteHead`
+on finite action sets (the critic has one output per action, :math:`Q(s,\cdot)`, and an action
+picks one), :class:`GaussianHead` (plain or tanh-squashed) or :class:`DeterministicHead` on a box of
+actions (the critic :class:`PairNet` takes the action as an input, :math:`Q(s, a)`). A learner
+builds its networks with ``head.critic(...)``/``head.policy(...)`` and reads them with
+``head.q_at``, ``head.log_prob``, ``head.sample``; that is all that differs between the discrete
+and the continuous version of a learner.
 
 Initialization. The linear kinds start at zero (Q = 0, uniform policy), as exactrl's exact solvers
 start; ``random-relu`` draws its frozen layers from the global torch generator (seeded by the
@@ -15,6 +20,7 @@ trainer) and zero-initializes its trained layer; ``mlp`` uses torch's default in
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import torch
@@ -22,7 +28,22 @@ from torch import nn
 
 from function_approx.features import Features, FeatureSpec, parse_features
 
-__all__ = ["ActionNet", "DiscreteHead", "StateNet", "Task", "build_action_net", "build_state_net"]
+__all__ = [
+    "ACTORS",
+    "ActionNet",
+    "DeterministicHead",
+    "DiscreteHead",
+    "GaussianHead",
+    "PairNet",
+    "StateNet",
+    "Task",
+    "build_action_net",
+    "build_state_net",
+    "make_head",
+]
+
+#: The policy heads on a box of actions (``TrainConfig.actor``).
+ACTORS = ("gaussian", "tanh-gaussian", "deterministic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +52,8 @@ class Task:
 
     Attributes
     ----------
-    num_actions : int
+    num_actions : int or None
+        The size of a finite action set; None on a box of actions (``action_dim``).
     gamma : float
     num_states : int or None
         Tabular tasks: observations are state indices in ``[0, num_states)``.
@@ -44,19 +66,32 @@ class Task:
         episodes (:class:`function_approx.data.OnlineBatches`).
     obs_scale : tuple of float or None
         Vector tasks: the networks see ``obs / obs_scale`` (``TrainConfig.obs_scale``).
+    action_dim : int or None
+        Continuous tasks: actions are float vectors of this length, in the box
+        ``[action_low, action_high]``.
+    action_low, action_high : tuple of float or None
+        The box's bounds, one per action coordinate.
     """
 
-    num_actions: int
+    num_actions: int | None
     gamma: float
     num_states: int | None = None
     obs_dim: int | None = None
     features: Features | None = None
     online: bool = False
     obs_scale: tuple[float, ...] | None = None
+    action_dim: int | None = None
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
 
     @property
     def tabular(self) -> bool:
         return self.num_states is not None
+
+    @property
+    def continuous(self) -> bool:
+        """Actions are vectors in a box (``action_dim``), not indices."""
+        return self.action_dim is not None
 
 
 def _check_tabular(spec: FeatureSpec, task: Task) -> None:
@@ -127,13 +162,17 @@ class _Linear(nn.Module):
 
 
 class _Deep(nn.Module):
-    """Encoder, hidden ReLU layers (frozen for ``random-relu``), and a trained linear output."""
+    """Encoder, hidden ReLU layers (frozen for ``random-relu``), and a trained linear output.
 
-    def __init__(self, spec: FeatureSpec, task: Task, out: int | None) -> None:
+    ``extra`` input coordinates (a continuous action) are appended to the encoded observation."""
+
+    def __init__(self, spec: FeatureSpec, task: Task, out: int | None, extra: int = 0) -> None:
         super().__init__()
         self.squeeze = out is None
         encoder, width = _encoder(task)
-        layers: list[nn.Module] = [encoder]
+        width += extra
+        self.encoder = encoder
+        layers: list[nn.Module] = []
         for hidden in spec.widths:
             layers += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
@@ -146,12 +185,15 @@ class _Deep(nn.Module):
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
 
-    def features(self, obs: torch.Tensor) -> torch.Tensor:
+    def features(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """The input of the last layer (the CQL paper's effective-rank diagnostic reads it)."""
-        return self.body(obs)
+        x = self.encoder(obs)
+        if action is not None:
+            x = torch.cat([x, action], dim=-1)
+        return self.body(x)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.out(self.body(obs))
+    def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        out = self.out(self.features(obs, action))
         return out.squeeze(-1) if self.squeeze else out
 
 
@@ -171,6 +213,16 @@ class ActionNet(_Net):
 
 class StateNet(_Net):
     """``obs -> (B,)``: state values."""
+
+
+class PairNet(_Net):
+    """``(obs, action) -> (B,)``: :math:`Q(s, a)` with the action an input (continuous tasks).
+
+    Any leading batch shape: ``obs`` (..., obs_dim) and ``action`` (..., action_dim) give (...,),
+    so a learner scores K sampled actions per state in one forward pass."""
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(obs, action)
 
 
 def _missing(task: Task, what: str):
@@ -194,6 +246,23 @@ def build_action_net(spec: str | FeatureSpec, task: Task) -> ActionNet:
     return ActionNet(_Deep(spec, task, task.num_actions), spec)
 
 
+def _check_deep(spec: FeatureSpec, what: str) -> None:
+    from exactrl.errors import InvalidInputError
+
+    if spec.kind not in ("mlp", "random-relu"):
+        raise InvalidInputError(
+            f"--features {spec}: a {what} on a box of actions needs mlp:W1,W2,... or "
+            f"random-relu:WxL features"
+        )
+
+
+def build_pair_net(spec: str | FeatureSpec, task: Task) -> PairNet:
+    """:math:`Q(s, a)` for a continuous task: the features' MLP on ``[obs / scale, action]``."""
+    spec = parse_features(spec)
+    _check_deep(spec, "critic")
+    return PairNet(_Deep(spec, task, None, extra=task.action_dim), spec)
+
+
 def build_state_net(spec: str | FeatureSpec, task: Task) -> StateNet:
     """A network with one output per state, for the feature spec (module docstring)."""
     spec = parse_features(spec)
@@ -208,11 +277,25 @@ def build_state_net(spec: str | FeatureSpec, task: Task) -> StateNet:
 
 
 class DiscreteHead:
-    r"""A categorical policy from logits: :math:`\pi(a\mid s) = \operatorname{softmax}(\ell(s))_a`.
+    r"""A categorical policy from logits: :math:`\pi(a\mid s) = \operatorname{softmax}(\ell(s))_a`;
+    the critic has one output per action and an action (an int64 index) picks one."""
 
-    The continuous learners of the next issue replace this head (a Gaussian over actions); the
-    learners call only these methods.
-    """
+    continuous: bool = False
+
+    @staticmethod
+    def critic(spec: str | FeatureSpec, task: Task) -> ActionNet:
+        r""":math:`Q(s,\cdot)`, (B, A)."""
+        return build_action_net(spec, task)
+
+    @staticmethod
+    def policy(spec: str | FeatureSpec, task: Task) -> ActionNet:
+        """The policy's logits, (B, A)."""
+        return build_action_net(spec, task)
+
+    @staticmethod
+    def q_at(critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:math:`Q(s_n, a_n)`, (B,), of a critic (a network or any ``obs -> (B, A)``)."""
+        return critic(obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)
 
     @staticmethod
     def log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -230,3 +313,147 @@ class DiscreteHead:
     @staticmethod
     def mode(logits: torch.Tensor) -> torch.Tensor:
         return logits.argmax(dim=-1)
+
+
+#: Bounds of a Gaussian head's log standard deviation (as SAC, CQL and IQL implementations clip).
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class _BoxHead:
+    """What the heads on a box of actions share: the critic :math:`Q(s, a)`, the bounds."""
+
+    continuous: bool = True
+
+    def __init__(self, task: Task) -> None:
+        self.action_dim = int(task.action_dim)
+        self.low = torch.tensor(task.action_low, dtype=torch.float64)
+        self.high = torch.tensor(task.action_high, dtype=torch.float64)
+
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.low.to(like), self.high.to(like)
+
+    @staticmethod
+    def critic(spec: str | FeatureSpec, task: Task) -> PairNet:
+        """:math:`Q(s, a)`, (B,)."""
+        return build_pair_net(spec, task)
+
+    @staticmethod
+    def q_at(critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:math:`Q(s_n, a_n)`, (B,)."""
+        return critic(obs, action)
+
+    def clip(self, action: torch.Tensor) -> torch.Tensor:
+        low, high = self._bounds(action)
+        return torch.maximum(torch.minimum(action, high), low)
+
+    def probs(self, out: torch.Tensor) -> torch.Tensor:
+        from exactrl.errors import InvalidInputError
+
+        raise InvalidInputError("a policy over a box of actions has no table of probabilities")
+
+
+class GaussianHead(_BoxHead):
+    r"""A diagonal Gaussian :math:`\mathcal N(\mu(s), \operatorname{diag}\sigma(s)^2)`, the network
+    giving :math:`(\mu, \log\sigma)` (``2 · action_dim`` outputs, :math:`\log\sigma` clipped to
+    [:data:`LOG_STD_MIN`, :data:`LOG_STD_MAX`]); actions sent to the environment are clipped to the
+    box. With ``tanh=True`` the action is :math:`a = c + h\tanh(u)`, :math:`u \sim \mathcal N`
+    (:math:`c, h` the box's centre and half-width): SAC's and CQL's actor, whose log-density
+    carries the change of variables :math:`-\sum_i \log(h_i(1 - \tanh^2 u_i))`.
+    """
+
+    def __init__(self, task: Task, tanh: bool = False) -> None:
+        super().__init__(task)
+        self.tanh = tanh
+
+    def policy(self, spec: str | FeatureSpec, task: Task) -> ActionNet:
+        spec = parse_features(spec)
+        _check_deep(spec, "policy")
+        return ActionNet(_Deep(spec, task, 2 * self.action_dim), spec)
+
+    def _split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = out.split(self.action_dim, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _squash(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r""":math:`a = c + h\tanh u` and :math:`\log|\det da/du|` (summed over coordinates)."""
+        low, high = self._bounds(u)
+        half = (high - low) / 2
+        t = torch.tanh(u)
+        # log(1 - tanh^2 u) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        log_1m_t2 = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+        log_det = (torch.log(half) + log_1m_t2).sum(-1)
+        return low + half * (t + 1.0), log_det
+
+    def log_prob(self, out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        r""":math:`\log\pi(a\mid s)`, (B,); with ``tanh`` the data's actions are pulled inside the
+        open box by 1e-6 of its half-width before :math:`u = \operatorname{atanh}`."""
+        mean, log_std = self._split(out)
+        if self.tanh:
+            low, high = self._bounds(action)
+            half = (high - low) / 2
+            t = ((action - low) / half - 1.0).clamp(-1.0 + 1e-6, 1.0 - 1e-6)
+            u = torch.atanh(t)
+            _, log_det = self._squash(u)
+        else:
+            u, log_det = action, 0.0
+        z = (u - mean) / torch.exp(log_std)
+        log_density = -0.5 * z.square() - log_std - 0.5 * math.log(2.0 * math.pi)
+        return log_density.sum(-1) - log_det
+
+    def rsample(
+        self, out: torch.Tensor, generator: torch.Generator | None = None, n: int | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        r"""A reparametrized draw and its :math:`\log\pi`: ``(B, d)`` and ``(B,)``, or with ``n``
+        draws per state ``(n, B, d)`` and ``(n, B)`` (differentiable in ``out``)."""
+        mean, log_std = self._split(out)
+        shape = mean.shape if n is None else (n, *mean.shape)
+        eps = torch.randn(shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        u = mean + torch.exp(log_std) * eps
+        log_density = (-0.5 * eps.square() - log_std - 0.5 * math.log(2.0 * math.pi)).sum(-1)
+        if not self.tanh:
+            return u, log_density
+        action, log_det = self._squash(u)
+        return action, log_density - log_det
+
+    def sample(self, out: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        with torch.no_grad():
+            return self.clip(self.rsample(out, generator)[0])
+
+    def mode(self, out: torch.Tensor) -> torch.Tensor:
+        mean, _ = self._split(out)
+        return self._squash(mean)[0] if self.tanh else self.clip(mean)
+
+
+class DeterministicHead(_BoxHead):
+    r"""A deterministic actor :math:`a = \mu(s)` (IQL's MuJoCo option): its "log-likelihood" is
+    :math:`-\frac12\lVert a - \mu(s)\rVert^2`, a unit-variance Gaussian's up to a constant, so
+    weighted NLL (AWR, BC) becomes weighted least squares."""
+
+    def policy(self, spec: str | FeatureSpec, task: Task) -> ActionNet:
+        spec = parse_features(spec)
+        _check_deep(spec, "policy")
+        return ActionNet(_Deep(spec, task, self.action_dim), spec)
+
+    @staticmethod
+    def log_prob(out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return -0.5 * (action - out).square().sum(-1)
+
+    def sample(self, out: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.mode(out)
+
+    def mode(self, out: torch.Tensor) -> torch.Tensor:
+        return self.clip(out)
+
+
+def make_head(task: Task, actor: str = "gaussian"):
+    """The head of ``task``: :class:`DiscreteHead` on a finite action set, else the ``actor``
+    (one of :data:`ACTORS`) on the box."""
+    if not task.continuous:
+        return DiscreteHead()
+    if actor == "deterministic":
+        return DeterministicHead(task)
+    if actor in ("gaussian", "tanh-gaussian"):
+        return GaussianHead(task, tanh=actor == "tanh-gaussian")
+    from exactrl.errors import InvalidInputError
+
+    raise InvalidInputError(f"actor must be one of {', '.join(ACTORS)}; got {actor!r}")

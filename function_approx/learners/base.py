@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from function_approx.config import TrainConfig
-from function_approx.networks import DiscreteHead, Task
+from function_approx.networks import Task, make_head
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -45,21 +45,30 @@ class Learner(nn.Module):
         The learner's config (a subclass with its objective's parameters).
     task : Task
         Sizes, discount, features.
-    head : type
-        The policy head (:class:`function_approx.networks.DiscreteHead`); continuous learners
-        change only this.
+    head : DiscreteHead, GaussianHead or DeterministicHead
+        The policy head (:func:`function_approx.networks.make_head`: discrete on a finite action
+        set, ``config.actor`` on a box); it builds the critic and the policy networks and reads
+        them, so a learner written with it runs on both kinds of action.
     """
 
     name: ClassVar[str] = ""
     config_class: ClassVar[type[TrainConfig]] = TrainConfig
-    head: ClassVar[type] = DiscreteHead
     #: What it trains on: "dataset" (offline) or "transitions" (i.i.d. from an occupancy measure).
     data: ClassVar[str] = "dataset"
+    #: Whether the learner is written for a box of actions too (through ``head`` only).
+    continuous: ClassVar[bool] = False
 
     def __init__(self, config: TrainConfig, task: Task) -> None:
         super().__init__()
         self.config = config
         self.task = task
+        if task.continuous and not self.continuous:
+            from exactrl.errors import InvalidInputError
+
+            raise InvalidInputError(
+                f"{self.name} needs a finite action set; on a box of actions use iql or bc"
+            )
+        self.head = make_head(task, config.actor)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
         self._schedulers: dict[str, torch.optim.lr_scheduler.LRScheduler] = {}
         self._targets: list[tuple[nn.Module, nn.Module]] = []
@@ -74,6 +83,11 @@ class Learner(nn.Module):
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
         """``(B, A)``: the table the cross-check compares (Q for value learners)."""
         raise NotImplementedError
+
+    def q_at(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(B,)``: :math:`Q(s_n, a_n)` of :meth:`q_values` (on a box of actions,
+        ``q_values(obs, action)`` itself)."""
+        return self.head.q_at(self.q_values, obs, action)
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         """``(B, A)`` logits of the policy the learner extracts (default: greedy in

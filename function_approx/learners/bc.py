@@ -26,7 +26,7 @@ import torch
 
 from function_approx.config import TrainConfig
 from function_approx.learners.base import Learner
-from function_approx.networks import Task, build_action_net
+from function_approx.networks import Task
 
 if TYPE_CHECKING:
     from function_approx.data import Batch
@@ -34,8 +34,9 @@ if TYPE_CHECKING:
 __all__ = ["BC", "BCConfig", "nll_loss"]
 
 
-def nll_loss(head: type, logits: torch.Tensor, batch: Batch) -> torch.Tensor:
-    r""":math:`-\sum_n w_n \log\pi(a_n\mid s_n)` for the policy ``head`` on ``logits`` (B, A)."""
+def nll_loss(head, logits: torch.Tensor, batch: Batch) -> torch.Tensor:
+    r""":math:`-\sum_n w_n \log\pi(a_n\mid s_n)` for the policy ``head`` on its network's
+    outputs ``logits``."""
     return -(batch.weight * head.log_prob(logits, batch.action)).sum()
 
 
@@ -52,10 +53,11 @@ class BC(Learner):
 
     name = "bc"
     config_class = BCConfig
+    continuous = True
 
     def __init__(self, config: BCConfig, task: Task) -> None:
         super().__init__(config, task)
-        self.pi = self.place(build_action_net(config.features, task))
+        self.pi = self.place(self.head.policy(config.features, task))
         self.optimize("pi", self.pi.parameters())
 
     def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
@@ -63,8 +65,11 @@ class BC(Learner):
         self.minimize("pi", policy_loss)
         return {"policy_loss": policy_loss.detach()}
 
-    def q_values(self, obs: torch.Tensor) -> torch.Tensor:
-        """:math:`\\log\\pi(\\cdot\\mid s)`, (B, A)."""
+    def q_values(self, obs: torch.Tensor, *action: torch.Tensor) -> torch.Tensor:
+        """:math:`\\log\\pi(\\cdot\\mid s)`, (B, A); on a box of actions
+        :math:`\\log\\pi(a\\mid s)`, (B,)."""
+        if action:
+            return self.head.log_prob(self.pi(obs), *action)
         return torch.log_softmax(self.pi(obs), dim=-1)
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:

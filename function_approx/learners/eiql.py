@@ -125,11 +125,12 @@ class EIQL(IQL):
         best = q.argmax(dim=-1, keepdim=True)  # the first maximum
         return torch.zeros_like(q).scatter_(-1, best, 1.0)
 
-    def value_loss(self, batch: Batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def value_loss(self, batch: Batch, taken: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """:math:`\\ell_V` of the module docstring (expected, or Bernoulli-drawn per entry)."""
         config = self.config
         tau_out = config.tau if config.tau_out is None else config.tau_out
-        taken = q_target.gather(1, batch.action[:, None]).squeeze(1)
+        with torch.no_grad():
+            q_target = self.q_target(batch.obs)
         inside = expectile_loss(taken - v, config.tau)
         if config.policy == "greedy":
             outside = expectile_loss(q_target.max(dim=-1).values - v, tau_out)

@@ -26,7 +26,7 @@ import torch
 from exactrl.errors import InvalidInputError
 from function_approx.config import TrainConfig
 from function_approx.learners.base import Learner, expectile_loss
-from function_approx.networks import Task, build_action_net, build_state_net
+from function_approx.networks import Task, build_state_net
 
 if TYPE_CHECKING:
     from function_approx.data import Batch
@@ -71,37 +71,38 @@ class IQL(Learner):
 
     name = "iql"
     config_class = IQLConfig
+    continuous = True
     #: Train the AWR policy network (EIQL extracts its policy from Q instead).
     awr: ClassVar[bool] = True
 
     def __init__(self, config: IQLConfig, task: Task) -> None:
         super().__init__(config, task)
-        self.q = self.place(build_action_net(config.features, task))
+        self.q = self.place(self.head.critic(config.features, task))
         self.v = self.place(build_state_net(config.features, task))
         self.q_target = self.target(self.q)
         self.optimize("v", self.v.parameters())
         self.optimize("q", self.q.parameters())
         if self.awr:
-            self.pi = self.place(build_action_net(config.features, task))
+            self.pi = self.place(self.head.policy(config.features, task))
             self.optimize("pi", self.pi.parameters())
 
-    def value_loss(self, batch: Batch, q_target: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """:math:`\\ell_V` (EIQL overrides it with its mixed loss)."""
-        taken = q_target.gather(1, batch.action[:, None]).squeeze(1)
+    def value_loss(self, batch: Batch, taken: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """:math:`\\ell_V`, with ``taken`` :math:`= \\bar Q(s_n, a_n)` (EIQL overrides it with
+        its mixed loss)."""
         return (batch.weight * expectile_loss(taken - v, self.config.tau)).sum()
 
     def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         w = batch.weight
         with torch.no_grad():
-            q_target = self.q_target(batch.obs)
+            taken = self.head.q_at(self.q_target, batch.obs, batch.action)
         v = self.v(batch.obs)
-        value_loss = self.value_loss(batch, q_target, v)
+        value_loss = self.value_loss(batch, taken, v)
         self.minimize("v", value_loss)
 
         with torch.no_grad():
             y = batch.reward + batch.discount * self.v(batch.next_obs)
-            advantage = q_target.gather(1, batch.action[:, None]).squeeze(1) - self.v(batch.obs)
-        q = self.q(batch.obs).gather(1, batch.action[:, None]).squeeze(1)
+            advantage = taken - self.v(batch.obs)
+        q = self.head.q_at(self.q, batch.obs, batch.action)
         q_loss = (w * 0.5 * (y - q).square()).sum()
         self.minimize("q", q_loss)
         losses = {"value_loss": value_loss.detach(), "q_loss": q_loss.detach()}
@@ -116,8 +117,9 @@ class IQL(Learner):
             losses["policy_loss"] = policy_loss.detach()
         return losses
 
-    def q_values(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.q(obs)
+    def q_values(self, obs: torch.Tensor, *action: torch.Tensor) -> torch.Tensor:
+        """:math:`Q(s,\\cdot)` (B, A), or :math:`Q(s, a)` (B,) on a box of actions."""
+        return self.q(obs, *action)
 
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.pi(obs)
