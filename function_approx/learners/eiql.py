@@ -32,6 +32,14 @@ support.
 
 The extracted policy (:meth:`EIQL.policy_logits`) is :math:`\pi` itself, greedy in Q (or
 :math:`\operatorname{softmax}(\beta Q)`), over all actions — the ``policy`` of the exact solution.
+
+On a box of actions (MuJoCo) neither the max nor the softmax over actions is computable, so the
+out-of-sample action comes from the current policy: EIQL trains IQL's AWR network
+:math:`\pi_\phi` there (with its ``beta``), and the out-of-sample residual is
+:math:`L_2^{\tau'}(\bar Q(s_n, a'_n) - V(s_n))` with :math:`a'_n` the mode of
+:math:`\pi_\phi(\cdot\mid s_n)` for ``policy="greedy"`` (the actor's estimate of the argmax) or a
+draw from it for ``policy="softmax"`` (drawn with the coins' generator). The extracted policy is
+then :math:`\pi_\phi`.
 """
 
 from __future__ import annotations
@@ -108,7 +116,8 @@ class EIQL(IQL):
 
     name = "eiql"
     config_class = EIQLConfig
-    awr = False  # its policy is greedy (or softmax) in Q: no AWR network
+    continuous = True
+    awr = False  # its policy is greedy (or softmax) in Q: no AWR network (but on a box)
 
     def __init__(self, config: EIQLConfig, task: Task) -> None:
         super().__init__(config, task)
@@ -129,12 +138,16 @@ class EIQL(IQL):
         """:math:`\\ell_V` of the module docstring (expected, or Bernoulli-drawn per entry)."""
         config = self.config
         tau_out = config.tau if config.tau_out is None else config.tau_out
-        with torch.no_grad():
-            q_target = self.q_target(batch.obs)
         inside = expectile_loss(taken - v, config.tau)
-        if config.policy == "greedy":
+        if self.head.continuous:
+            outside = expectile_loss(self._policy_q(batch.obs) - v, tau_out)
+        elif config.policy == "greedy":
+            with torch.no_grad():
+                q_target = self.q_target(batch.obs)
             outside = expectile_loss(q_target.max(dim=-1).values - v, tau_out)
         else:
+            with torch.no_grad():
+                q_target = self.q_target(batch.obs)
             pi = self.out_policy(q_target)
             outside = (pi * expectile_loss(q_target - v[:, None], tau_out)).sum(dim=-1)
         if config.batch_size is not None and config.bernoulli:
@@ -144,7 +157,19 @@ class EIQL(IQL):
             mixed = (1.0 - config.p) * inside + config.p * outside
         return (batch.weight * mixed).sum()
 
+    @torch.no_grad()
+    def _policy_q(self, obs: torch.Tensor) -> torch.Tensor:
+        """On a box: :math:`\\bar Q(s, a')` at the AWR actor's mode (``greedy``) or a draw."""
+        out = self.pi(obs)
+        if self.config.policy == "greedy":
+            action = self.head.mode(out)
+        else:
+            action = self.head.sample(out, self._coins)
+        return self.q_target(obs, action)
+
     def policy_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.head.continuous:
+            return self.pi(obs)
         q = self.q_values(obs)
         if self.config.policy == "softmax":
             return self.config.beta * q

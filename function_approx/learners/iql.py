@@ -82,9 +82,15 @@ class IQL(Learner):
         self.q_target = self.target(self.q)
         self.optimize("v", self.v.parameters())
         self.optimize("q", self.q.parameters())
-        if self.awr:
+        if self.trains_policy:
             self.pi = self.place(self.head.policy(config.features, task))
             self.optimize("pi", self.pi.parameters())
+
+    @property
+    def trains_policy(self) -> bool:
+        """Whether the AWR network is trained: IQL's; EIQL's only on a box of actions, where its
+        out-of-sample actions come from it."""
+        return self.awr or self.task.continuous
 
     def value_loss(self, batch: Batch, taken: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """:math:`\\ell_V`, with ``taken`` :math:`= \\bar Q(s_n, a_n)` (EIQL overrides it with
@@ -106,7 +112,7 @@ class IQL(Learner):
         q_loss = (w * 0.5 * (y - q).square()).sum()
         self.minimize("q", q_loss)
         losses = {"value_loss": value_loss.detach(), "q_loss": q_loss.detach()}
-        if self.awr:
+        if self.trains_policy:
             with torch.no_grad():
                 weight = torch.exp(self.config.beta * advantage)
                 if self.config.weight_clip is not None:
