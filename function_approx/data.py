@@ -34,6 +34,7 @@ __all__ = [
     "ExpectedBatches",
     "Minibatches",
     "OnlineBatches",
+    "ReplayBatches",
     "TransitionTable",
     "make_source",
 ]
@@ -335,3 +336,199 @@ class OnlineBatches:
         if state["table"] is not None:  # the iteration in progress
             self._start(TransitionTable(**state["table"]), (self.count - 1) // self.iteration_steps)
             self._inner.load_state_dict(state["inner"])
+
+
+class ReplayBatches:
+    r"""Online data for an off-policy actor-critic (SAC): before every gradient step, one step of
+    the environment, pushed into a replay buffer, then ``batch_size`` transitions drawn uniformly
+    from the buffer.
+
+    The action of an environment step is uniform in the box for the first ``start_steps`` steps
+    (SAC's warm-up), then a draw from the learner's policy (:meth:`Learner.act` with a generator).
+    A terminated transition does not bootstrap (:math:`d = \gamma(1 - \mathrm{terminated})`); a
+    truncated one (the time limit) does, and the next step starts a new episode.
+
+    Exact resume. :meth:`state_dict` holds the buffer, the counters, the returns so far and every
+    generator (numpy: episode seeds and warm-up actions; torch: the policy's draws and the
+    minibatch indices). The environment's state in the middle of an episode is not read out of the
+    simulator: the source keeps the episode's reset seed and its actions so far, and a resumed
+    source resets with that seed and replays them, which rebuilds the simulator's state bit for
+    bit (MuJoCo and gymnasium's classic-control are deterministic functions of the seed and the
+    actions; the replayed observations are checked against the buffer's).
+
+    Parameters
+    ----------
+    learner : Learner
+        Acts through :meth:`~function_approx.learners.base.Learner.act`.
+    make_env : callable
+        ``make_env() -> gymnasium.Env`` with a Box action space.
+    capacity : int
+        The buffer's size; when full, the oldest transitions are overwritten.
+    start_steps : int
+        Environment steps with uniform actions before the policy acts.
+    batch_size : int
+    seed : int
+    gamma : float
+    dtype, device
+        Of the batches' tensors.
+
+    Attributes
+    ----------
+    returns : list of float
+        The undiscounted return of every finished training episode (the learning curve).
+    """
+
+    _FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode")
+
+    def __init__(
+        self,
+        learner,
+        make_env,
+        *,
+        capacity: int,
+        start_steps: int,
+        batch_size: int,
+        seed: int,
+        gamma: float,
+        dtype: torch.dtype,
+        device: torch.device,
+    ) -> None:
+        self.learner = learner
+        self.env = make_env()
+        space = self.env.action_space
+        self.low = np.asarray(space.low, dtype=np.float64)
+        self.high = np.asarray(space.high, dtype=np.float64)
+        obs_dim = int(np.prod(self.env.observation_space.shape))
+        action_dim = int(np.prod(space.shape))
+        self.capacity, self.start_steps, self.batch_size = capacity, start_steps, batch_size
+        self.gamma, self.dtype, self.device = gamma, dtype, device
+        self.buffer = {
+            "obs": np.zeros((capacity, obs_dim), dtype=np.float32),
+            "action": np.zeros((capacity, action_dim), dtype=np.float32),
+            "reward": np.zeros(capacity, dtype=np.float64),
+            "next_obs": np.zeros((capacity, obs_dim), dtype=np.float32),
+            "terminated": np.zeros(capacity, dtype=bool),
+            "truncated": np.zeros(capacity, dtype=bool),
+            "episode": np.zeros(capacity, dtype=np.int64),
+        }
+        self.size = 0  # transitions held
+        self.env_steps = 0  # transitions ever pushed
+        self.episodes = 0  # episodes started
+        self.returns: list[float] = []
+        self.rng = np.random.default_rng(seed)
+        self._act = torch.Generator(device="cpu").manual_seed(seed + 1)
+        self._draw = torch.Generator(device="cpu").manual_seed(seed + 2)
+        self._obs: np.ndarray | None = None  # None: the next step resets
+        self._episode_seed = 0
+        self._episode_actions: list[np.ndarray] = []
+        self._episode_return = 0.0
+
+    # ------------------------------------------------------------------ the environment
+
+    def _reset(self) -> None:
+        self._episode_seed = int(self.rng.integers(2**31 - 1))
+        self._obs, _ = self.env.reset(seed=self._episode_seed)
+        self._episode_actions = []
+        self._episode_return = 0.0
+        self.episodes += 1
+
+    def _action(self) -> np.ndarray:
+        if self.env_steps < self.start_steps:
+            return self.rng.uniform(self.low, self.high).astype(np.float32)
+        x = torch.as_tensor(self._obs, dtype=self.dtype, device=self.device)[None]
+        return self.learner.act(x, self._act)[0].double().cpu().numpy().astype(np.float32)
+
+    def _env_step(self) -> None:
+        if self._obs is None:
+            self._reset()
+        action = self._action()
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        row = self.env_steps % self.capacity
+        values = (self._obs, action, reward, next_obs, terminated, truncated, self.episodes - 1)
+        for name, value in zip(self._FIELDS, values, strict=True):
+            self.buffer[name][row] = value
+        self.env_steps += 1
+        self.size = min(self.size + 1, self.capacity)
+        self._episode_actions.append(action)
+        self._episode_return += float(reward)
+        self._obs = next_obs
+        if terminated or truncated:
+            self.returns.append(self._episode_return)
+            self._obs = None
+
+    # ------------------------------------------------------------------ batches
+
+    def next(self) -> Batch:
+        self._env_step()
+        index = torch.randint(self.size, (self.batch_size,), generator=self._draw).numpy()
+
+        def real(x):
+            return torch.as_tensor(x, dtype=self.dtype, device=self.device)
+
+        b = self.buffer
+        obs = real(b["obs"][index])
+        weight = torch.full((self.batch_size,), 1.0 / self.batch_size, dtype=self.dtype)
+        return Batch(
+            obs=obs,
+            action=real(b["action"][index]),
+            reward=real(b["reward"][index]),
+            next_obs=real(b["next_obs"][index]),
+            discount=real(self.gamma * (1.0 - b["terminated"][index])),
+            weight=weight.to(self.device),
+            init_obs=obs[:1],  # unused by the off-policy learners
+            init_weight=torch.ones(1, dtype=self.dtype, device=self.device),
+            index=torch.as_tensor(index, device=self.device),
+            num_rows=self.size,
+        )
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The buffer's transitions in the order they were pushed (oldest first), copied."""
+        if self.env_steps <= self.capacity:
+            order = np.arange(self.size)
+        else:
+            start = self.env_steps % self.capacity
+            order = np.r_[start : self.capacity, 0:start]
+        return {name: self.buffer[name][order].copy() for name in self._FIELDS}
+
+    # ------------------------------------------------------------------ resume
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "buffer": {name: self.buffer[name][: self.size].copy() for name in self._FIELDS},
+            "size": self.size,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "returns": list(self.returns),
+            "rng": self.rng.bit_generator.state,
+            "act": self._act.get_state(),
+            "draw": self._draw.get_state(),
+            "in_episode": self._obs is not None,
+            "episode_seed": self._episode_seed,
+            "episode_actions": np.array(self._episode_actions, dtype=np.float32),
+            "episode_return": self._episode_return,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.size, self.env_steps = state["size"], state["env_steps"]
+        self.episodes, self.returns = state["episodes"], list(state["returns"])
+        for name in self._FIELDS:
+            self.buffer[name][: self.size] = state["buffer"][name]
+        self.rng.bit_generator.state = state["rng"]
+        self._act.set_state(state["act"])
+        self._draw.set_state(state["draw"])
+        self._obs = None
+        if state["in_episode"]:  # rebuild the simulator's state: reset, replay the actions
+            self._episode_seed = state["episode_seed"]
+            obs, _ = self.env.reset(seed=self._episode_seed)
+            actions = list(state["episode_actions"])
+            for k, action in enumerate(actions):
+                row = (self.env_steps - len(actions) + k) % self.capacity
+                if not np.array_equal(np.float32(obs), self.buffer["obs"][row]):
+                    raise InvalidInputError(
+                        "resume: replaying the episode in progress does not reproduce its "
+                        f"observations (step {k}); the environment is not deterministic here"
+                    )
+                obs, *_ = self.env.step(action)
+            self._obs = obs
+            self._episode_actions = actions
+            self._episode_return = state["episode_return"]
