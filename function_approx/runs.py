@@ -23,9 +23,17 @@ are float vectors (features ``random-relu:WxL`` or ``mlp:...``) and
   the current policy for ``iteration_episodes`` episodes and takes ``iteration_steps`` steps on
   them.
 
+On a MuJoCo task (``mujoco:ID``, :mod:`function_approx.mujoco_tasks`) actions are vectors in a
+box (the learners' continuous heads, default features ``mlp:256,256``) and
+
+- the offline learners (IQL, EIQL, CQL, BC) train on a dataset made here in Minari's format
+  (``exactrl dataset make``), named by ``--dataset`` (no default: a dataset is made on purpose);
+- SAC trains online from a replay buffer (:class:`~function_approx.data.ReplayBatches`).
+
 Every evaluation runs the extracted policy's mode for ``eval_episodes`` seeded episodes (the same
 start states every time: :data:`EVAL_SEED`) and reports the mean ``return``, its D4RL-style
-``normalized_return`` (100 (R - R_random)/(R_expert - R_random)), and the value check that needs
+``normalized_return`` (100 (R - R_random)/(R_expert - R_random), with the reference returns
+measured here and stored with the task), and the value check that needs
 no exact solver: ``q_s0``, the learned :math:`Q(s_0, \pi(s_0))` averaged over the start states,
 beside ``mc_return_s0``, the Monte-Carlo discounted return of the same episodes. Online runs also
 log ``episodes`` and ``train_return_last5``, the mean return of the last 5 training episodes.
@@ -47,7 +55,16 @@ from function_approx.features import Features, parse_features
 from function_approx.networks import Task
 from function_approx.trainer import Trainer
 
-__all__ = ["DEFAULT_TRANSITIONS", "EVAL_SEED", "GYM_ENVS", "GymRun", "TabularRun", "create"]
+__all__ = [
+    "DEFAULT_TRANSITIONS",
+    "EVAL_SEED",
+    "GYM_ENVS",
+    "GymRun",
+    "TabularRun",
+    "create",
+    "is_gym",
+    "is_mujoco",
+]
 
 #: REPS/Q-REPS transitions drawn when none are given (as ``exactrl sample``).
 DEFAULT_TRANSITIONS = 10_000
@@ -122,29 +139,34 @@ def cfg_gamma(cfg: TrainConfig) -> float:
     return GYM_GAMMA if gamma is None else float(gamma)
 
 
-def _gym_evaluator(run: GymRun):
+def _rollout_evaluator(run: GymRun, rollouts, normalized):
+    """The evaluation of a vector task (module docstring): ``rollouts(act, episodes, seed)``
+    gives the episodes of a policy, ``normalized(mean return)`` the D4RL-style score in percent.
+    """
     from function_approx import gym_tasks
 
     cfg = run.config
+    continuous = run.learner.head.continuous
 
     def evaluate(learner) -> dict[str, float]:
-        def act(obs: np.ndarray) -> int:
+        def act(obs: np.ndarray):
             x = torch.as_tensor(obs, dtype=learner.dtype, device=learner.device)[None]
-            return int(learner.act(x)[0])
+            action = learner.act(x)[0]
+            return action.double().cpu().numpy() if continuous else int(action)
 
-        episodes = gym_tasks.collect_episodes(
-            act, cfg.eval_episodes, np.random.default_rng(EVAL_SEED)
-        )
+        episodes = rollouts(act, cfg.eval_episodes, EVAL_SEED)
         returns = episodes.returns
         starts = episodes.starts
         s0 = torch.as_tensor(episodes.obs[starts], dtype=learner.dtype, device=learner.device)
         a0 = torch.as_tensor(episodes.action[starts], device=learner.device)
-        q0 = learner.q_values(s0).gather(1, a0[:, None]).squeeze(1)
+        if continuous:
+            a0 = a0.to(learner.dtype)
+        q0 = learner.q_at(s0, a0)
         mc = gym_tasks.discounted_returns(episodes.episode_rewards(), run.gamma)
         out = {
             "return": float(returns.mean()),
             "return_std": float(returns.std()),
-            "normalized_return": 100.0 * float(gym_tasks.normalized_return(returns.mean())),
+            "normalized_return": float(normalized(returns.mean())),
             "q_s0": float(q0.double().mean()),
             "mc_return_s0": float(mc.mean()),
         }
@@ -155,6 +177,16 @@ def _gym_evaluator(run: GymRun):
         return out
 
     return evaluate
+
+
+def _gym_evaluator(run: GymRun):
+    from function_approx import gym_tasks
+
+    return _rollout_evaluator(
+        run,
+        lambda act, n, seed: gym_tasks.collect_episodes(act, n, np.random.default_rng(seed)),
+        lambda mean: 100.0 * gym_tasks.normalized_return(mean),
+    )
 
 
 def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> GymRun:
@@ -217,6 +249,103 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
     return run
 
 
+def is_mujoco(env) -> bool:
+    """Whether ``env`` names a MuJoCo task, ``mujoco:ID`` (:mod:`function_approx.mujoco_tasks`)."""
+    return isinstance(env, str) and env.strip().lower().startswith("mujoco:")
+
+
+def _create_mujoco(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> GymRun:
+    """A run on a MuJoCo task (module docstring): offline learners on a Minari dataset made here
+    (``exactrl dataset make``), SAC online with a replay buffer."""
+    from function_approx import mujoco_tasks
+    from function_approx.data import ReplayBatches
+
+    spec = env.strip()
+    probe = mujoco_tasks.make_env(spec)
+    space = probe.action_space
+    obs_dim = int(np.prod(probe.observation_space.shape))
+    probe.close()
+    gamma = cfg_gamma(cfg)
+    if cfg.obs_scale is not None and len(cfg.obs_scale) != obs_dim:
+        raise InvalidInputError(
+            f"obs_scale needs one number per observation coordinate ({obs_dim} on {spec}); got "
+            f"{len(cfg.obs_scale)}: {list(cfg.obs_scale)}"
+        )
+    task = Task(
+        num_actions=None,
+        gamma=gamma,
+        obs_dim=obs_dim,
+        obs_scale=cfg.obs_scale,
+        action_dim=int(np.prod(space.shape)),
+        action_low=tuple(float(x) for x in np.ravel(space.low)),
+        action_high=tuple(float(x) for x in np.ravel(space.high)),
+    )
+    if not cls.continuous:
+        raise InvalidInputError(
+            f"{cfg.learner} needs a finite action set; on {spec} (a box of actions) use one of "
+            f"{', '.join(_continuous_learners())}"
+        )
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    learner = cls(cfg, task)
+    record = {"algorithm": cfg.learner, "env": spec, **(meta or {})}
+    table = None
+    if cls.data == "replay":
+        if data is not None:
+            raise InvalidInputError(f"{cfg.learner} trains online on {spec}; it takes no --dataset")
+        source = ReplayBatches(
+            learner,
+            lambda: mujoco_tasks.make_env(spec),
+            capacity=cfg.replay_capacity,
+            start_steps=cfg.start_steps,
+            batch_size=cfg.batch_size or DEFAULT_REPLAY_BATCH,
+            seed=cfg.seed,
+            gamma=gamma,
+            dtype=dtype,
+            device=device,
+        )
+    else:
+        if data is None:
+            raise InvalidInputError(
+                f"{cfg.learner} on {spec} needs --dataset NAME (make one with: exactrl dataset "
+                f"make {spec} --quality medium --episodes 100; list them with exactrl dataset list)"
+            )
+        if isinstance(data, str):
+            record.setdefault("dataset", data)
+            data = mujoco_tasks.load_dataset(data)
+        if not isinstance(data, mujoco_tasks.MujocoDataset):
+            raise InvalidInputError(
+                f"offline learners on {spec} train on a MujocoDataset or a dataset name; got "
+                f"{type(data).__name__}"
+            )
+        made_on = data.metadata.get("env_id")
+        if made_on is not None and made_on != mujoco_tasks.env_id(spec):
+            raise InvalidInputError(
+                f"the dataset was made on {made_on}, not {mujoco_tasks.env_id(spec)}; train on "
+                f"mujoco:{made_on} or make a dataset for {spec}"
+            )
+        table = TransitionTable(**mujoco_tasks.batch_arrays(data, gamma), tabular=False)
+        source = make_source(table, cfg.batch_size, cfg.seed, dtype, device)
+    run = GymRun(learner, source, data=data, gamma=gamma, out=out, meta=record)
+    run.evaluate_fn = evaluate or _rollout_evaluator(
+        run,
+        lambda act, n, seed: mujoco_tasks.rollouts(spec, act, n, seed),
+        lambda mean: mujoco_tasks.normalized_score(spec, mean),
+    )
+    if cfg.diagnostics:
+        if table is None:
+            raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
+        _with_diagnostics(run, table, dtype, device)
+    return run
+
+
+def _continuous_learners() -> list[str]:
+    import function_approx
+
+    return [n for n in function_approx.LEARNERS if function_approx.learner_class(n).continuous]
+
+
 def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> None:
     """Add the critic diagnostics to ``run``'s evaluation, on a batch fixed now: the expected
     loss, or one minibatch of a generator of its own (never the training source's)."""
@@ -233,14 +362,25 @@ def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> No
     run.evaluate_fn = diagnostics_evaluator(batch, run.evaluate_fn)
 
 
-#: ``features=None`` on each kind of task (TrainConfig.features).
-DEFAULT_FEATURES = {"tabular": "onehot", "online": "random-relu:200x2", "offline": "mlp:64,64"}
+#: ``features=None`` on each kind of task (TrainConfig.features); MuJoCo's are the IQL and CQL
+#: papers' two 256-unit layers.
+DEFAULT_FEATURES = {
+    "tabular": "onehot",
+    "online": "random-relu:200x2",
+    "offline": "mlp:64,64",
+    "mujoco": "mlp:256,256",
+}
+
+#: The minibatch of online replay learners (SAC) when ``batch_size`` is None.
+DEFAULT_REPLAY_BATCH = 256
 
 
-def _with_default_features(cfg: TrainConfig, *, gym: bool, online: bool) -> TrainConfig:
+def _with_default_features(
+    cfg: TrainConfig, *, gym: bool, online: bool, mujoco: bool = False
+) -> TrainConfig:
     if cfg.features is not None:
         return cfg
-    kind = "tabular" if not gym else "online" if online else "offline"
+    kind = "mujoco" if mujoco else "tabular" if not gym else "online" if online else "offline"
     return dataclasses.replace(cfg, features=DEFAULT_FEATURES[kind])
 
 
@@ -360,9 +500,15 @@ def create(
     if not isinstance(cfg, TrainConfig):
         raise InvalidInputError(f"create needs a learner config; got {type(cfg).__name__}")
     cls = function_approx.learner_class(cfg.learner)
-    cfg = _with_default_features(cfg, gym=is_gym(env), online=cls.data == "transitions")
+    cfg = _with_default_features(
+        cfg, gym=is_gym(env), online=cls.data == "transitions", mujoco=is_mujoco(env)
+    )
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise InvalidInputError("--device cuda: torch sees no CUDA device here; use --device cpu")
+    if is_mujoco(env):
+        if linear_features is not None:
+            raise InvalidInputError("MuJoCo tasks have no tabular features; use features='mlp:...'")
+        return _create_mujoco(cfg, cls, env, data, out, evaluate, meta)
     if is_gym(env):
         if linear_features is not None:
             raise InvalidInputError("CartPole has no tabular features; use features='mlp:...'")
