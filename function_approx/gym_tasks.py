@@ -303,38 +303,40 @@ def behavior_policy(name: str) -> LinearPolicy:
 # --------------------------------------------------------------------------------------------
 # the dataset container
 # --------------------------------------------------------------------------------------------
-def _float_array(name: str, value, shape_tail: tuple[int, ...], dtype) -> np.ndarray:
+def _float_array(
+    name: str, value, shape_tail: tuple[int, ...], dtype, owner: str = "GymDataset"
+) -> np.ndarray:
     try:
         array = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError):
-        raise InvalidInputError(f"GymDataset.{name} must hold numbers; got {value!r:.80}") from None
+        raise InvalidInputError(f"{owner}.{name} must hold numbers; got {value!r:.80}") from None
     if array.ndim != 1 + len(shape_tail) or array.shape[1:] != shape_tail:
         want = "(N, " + ", ".join(map(str, shape_tail)) + ")" if shape_tail else "(N,)"
-        raise InvalidInputError(f"GymDataset.{name} must have shape {want}; got {array.shape}")
+        raise InvalidInputError(f"{owner}.{name} must have shape {want}; got {array.shape}")
     bad = np.argwhere(~np.isfinite(array))
     if bad.size:
         index = tuple(int(i) for i in bad[0])
         raise InvalidInputError(
-            f"GymDataset.{name} must be finite; {name}{list(index)} = {array[index]}"
+            f"{owner}.{name} must be finite; {name}{list(index)} = {array[index]}"
         )
     return array
 
 
-def _int_array(name: str, value) -> np.ndarray:
+def _int_array(name: str, value, owner: str = "GymDataset") -> np.ndarray:
     array = np.asarray(value)
     if array.dtype == bool or not np.issubdtype(array.dtype, np.integer):
-        raise InvalidInputError(f"GymDataset.{name} must hold integers; got dtype {array.dtype}")
+        raise InvalidInputError(f"{owner}.{name} must hold integers; got dtype {array.dtype}")
     if array.ndim != 1:
-        raise InvalidInputError(f"GymDataset.{name} must have shape (N,); got {array.shape}")
+        raise InvalidInputError(f"{owner}.{name} must have shape (N,); got {array.shape}")
     return array.astype(np.int64)
 
 
-def _flag_array(name: str, value) -> np.ndarray:
+def _flag_array(name: str, value, owner: str = "GymDataset") -> np.ndarray:
     array = np.asarray(value)
     if array.dtype != bool:
-        raise InvalidInputError(f"GymDataset.{name} must hold booleans; got dtype {array.dtype}")
+        raise InvalidInputError(f"{owner}.{name} must hold booleans; got dtype {array.dtype}")
     if array.ndim != 1:
-        raise InvalidInputError(f"GymDataset.{name} must have shape (N,); got {array.shape}")
+        raise InvalidInputError(f"{owner}.{name} must have shape (N,); got {array.shape}")
     return array
 
 
@@ -344,8 +346,75 @@ def _readonly(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def _check_steps(owner: str, arrays: dict[str, np.ndarray], metadata: object) -> dict:
+    """The rules every episode container shares (:class:`GymDataset`, and the MuJoCo one of
+    :mod:`function_approx.mujoco_tasks`): one length N, contiguous episode ids, an episode's
+    terminated/truncated step is its last, ``next_obs[n] == obs[n + 1]`` inside an episode, and
+    JSON-ready metadata (returned as its JSON round trip)."""
+    lengths = {name: len(value) for name, value in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        listed = ", ".join(f"{name} {n}" for name, n in lengths.items())
+        raise InvalidInputError(f"{owner} fields must have one length N; got {listed}")
+    episode = arrays["episode"]
+    check_episode_ids(owner, episode)
+    same = episode[1:] == episode[:-1]
+    ended = arrays["terminated"][:-1] | arrays["truncated"][:-1]
+    bad = np.flatnonzero(ended & same)
+    if bad.size:
+        n = int(bad[0])
+        raise InvalidInputError(
+            f"{owner}: transition {n} ends episode {episode[n]} (terminated or truncated) "
+            f"but transition {n + 1} continues it; give it a new episode id"
+        )
+    jumps = np.flatnonzero(same & np.any(arrays["next_obs"][:-1] != arrays["obs"][1:], axis=1))
+    if jumps.size:
+        n = int(jumps[0])
+        raise InvalidInputError(
+            f"{owner}: next_obs[{n}] != obs[{n + 1}] inside episode {episode[n]}; "
+            "transitions of an episode must be consecutive steps"
+        )
+    if not isinstance(metadata, dict):
+        raise InvalidInputError(f"{owner}.metadata must be a dict; got {type(metadata).__name__}")
+    try:
+        return json.loads(json.dumps(metadata))
+    except (TypeError, ValueError) as error:
+        raise InvalidInputError(f"{owner}.metadata must be JSON-ready: {error}") from None
+
+
+class EpisodeSteps:
+    """Episode bookkeeping shared by the transition containers (``episode`` and ``reward``
+    arrays of length N, episodes contiguous and in time order)."""
+
+    episode: np.ndarray
+    reward: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.episode.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        """The number of distinct episode ids."""
+        return int(np.count_nonzero(np.diff(self.episode)) + 1) if len(self) else 0
+
+    @property
+    def starts(self) -> np.ndarray:
+        """Index of the first transition of each episode, shape (E,)."""
+        if not len(self):
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate([[0], np.flatnonzero(np.diff(self.episode)) + 1]).astype(np.int64)
+
+    def episode_rewards(self) -> list[np.ndarray]:
+        """The rewards of each episode, in time order (the input of :func:`discounted_returns`)."""
+        return np.split(self.reward, self.starts[1:])
+
+    @property
+    def returns(self) -> np.ndarray:
+        """Undiscounted return of each episode, shape (E,), float64."""
+        return np.add.reduceat(self.reward, self.starts) if len(self) else np.zeros(0)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
-class GymDataset:
+class GymDataset(EpisodeSteps):
     r"""``N`` CartPole transitions in episodes, validated once (arrays are read-only).
 
     Attributes
@@ -398,69 +467,17 @@ class GymDataset:
             "truncated": _flag_array("truncated", self.truncated),
             "episode": _int_array("episode", self.episode),
         }
-        lengths = {name: len(value) for name, value in arrays.items()}
-        if len(set(lengths.values())) != 1:
-            listed = ", ".join(f"{name} {n}" for name, n in lengths.items())
-            raise InvalidInputError(f"GymDataset fields must have one length N; got {listed}")
-        action, episode = arrays["action"], arrays["episode"]
+        metadata = _check_steps("GymDataset", arrays, self.metadata)
+        action = arrays["action"]
         bad = np.flatnonzero((action < 0) | (action >= NUM_ACTIONS))
         if bad.size:
             n = int(bad[0])
             raise InvalidInputError(
                 f"GymDataset.action must lie in [0, {NUM_ACTIONS}); action[{n}] = {action[n]}"
             )
-        check_episode_ids("GymDataset", episode)
-        same = episode[1:] == episode[:-1]
-        ended = arrays["terminated"][:-1] | arrays["truncated"][:-1]
-        bad = np.flatnonzero(ended & same)
-        if bad.size:
-            n = int(bad[0])
-            raise InvalidInputError(
-                f"GymDataset: transition {n} ends episode {episode[n]} (terminated or truncated) "
-                f"but transition {n + 1} continues it; give it a new episode id"
-            )
-        jumps = np.flatnonzero(same & np.any(arrays["next_obs"][:-1] != arrays["obs"][1:], axis=1))
-        if jumps.size:
-            n = int(jumps[0])
-            raise InvalidInputError(
-                f"GymDataset: next_obs[{n}] != obs[{n + 1}] inside episode {episode[n]}; "
-                "transitions of an episode must be consecutive steps"
-            )
-        if not isinstance(self.metadata, dict):
-            raise InvalidInputError(
-                f"GymDataset.metadata must be a dict; got {type(self.metadata).__name__}"
-            )
-        try:
-            metadata = json.loads(json.dumps(self.metadata))
-        except (TypeError, ValueError) as error:
-            raise InvalidInputError(f"GymDataset.metadata must be JSON-ready: {error}") from None
         for name, value in arrays.items():
             object.__setattr__(self, name, _readonly(value))
         object.__setattr__(self, "metadata", metadata)
-
-    def __len__(self) -> int:
-        return int(self.action.shape[0])
-
-    @property
-    def num_episodes(self) -> int:
-        """The number of distinct episode ids."""
-        return int(np.count_nonzero(np.diff(self.episode)) + 1) if len(self) else 0
-
-    @property
-    def starts(self) -> np.ndarray:
-        """Index of the first transition of each episode, shape (E,)."""
-        if not len(self):
-            return np.zeros(0, dtype=np.int64)
-        return np.concatenate([[0], np.flatnonzero(np.diff(self.episode)) + 1]).astype(np.int64)
-
-    def episode_rewards(self) -> list[np.ndarray]:
-        """The rewards of each episode, in time order (the input of :func:`discounted_returns`)."""
-        return np.split(self.reward, self.starts[1:])
-
-    @property
-    def returns(self) -> np.ndarray:
-        """Undiscounted return of each episode, shape (E,), float64."""
-        return np.add.reduceat(self.reward, self.starts) if len(self) else np.zeros(0)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the dataset to ``path`` (an ``.npz``, exactly that name), atomically.
