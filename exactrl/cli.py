@@ -7,6 +7,7 @@
     exactrl export ENV out.npz [--gamma G]
     exactrl train ALG ENV [...]       # torch learners: exactrl/cli_train.py
     exactrl crosscheck ALG ENV [...]
+    exactrl dataset make|list [...]   # MuJoCo datasets in Minari's format: exactrl/cli_dataset.py
 
 Errors are one line on stderr saying what is wrong and how to fix it; the exit status is 2 for bad
 input and 1 for a solver that failed. No traceback reaches the user unless ``EXACTRL_DEBUG=1``.
@@ -211,6 +212,9 @@ def _build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     from exactrl import cli_train  # torch only for a train/crosscheck command line
 
     cli_train.add_parsers(commands, list(sys.argv[1:] if argv is None else argv))
+    from exactrl import cli_dataset  # mujoco/minari only inside its handler
+
+    cli_dataset.add_parser(commands)
     return parser
 
 
@@ -1070,6 +1074,10 @@ def _run(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         from exactrl import cli_train
 
         return getattr(cli_train, args.command)(args, stdout, stderr)
+    if args.command == "dataset":
+        from exactrl import cli_dataset
+
+        return cli_dataset.dataset(args, stdout, stderr)
     return _export(args, stdout, stderr)
 
 

@@ -1,0 +1,1047 @@
+r"""MuJoCo tasks (gymnasium v5): behaviour policies, offline datasets in Minari's format, roll-outs.
+
+The continuous-control tasks of issue 10. D4RL's MuJoCo datasets cannot be downloaded here, so
+this module makes its own the way D4RL made them (a behaviour policy of stated quality, run for
+whole episodes) and writes them in Minari's format, so that ``minari.load_dataset(ID)`` reads
+them. numpy/gymnasium/mujoco/minari only (no torch); the trainer turns the arrays of
+:func:`batch_arrays` into a ``Batch``. Needs the ``mujoco`` extra: ``pip install -e
+'.[mujoco]'`` (``gymnasium[mujoco]`` and ``minari[hdf5]``).
+
+Environments
+------------
+``mujoco:ID`` with ``ID`` one of :data:`ENV_IDS` (``InvertedPendulum-v5``, ``HalfCheetah-v5``,
+``Hopper-v5``); :func:`make_env` builds it. Behaviour policies and datasets exist for
+InvertedPendulum-v5 only (HalfCheetah's SAC datasets are not built here).
+
+**InvertedPendulum-v5.** A cart on a rail (slide joint, :math:`|x| \le 1`) carries a hinged pole.
+Observation :math:`s = (x, \theta, \dot x, \dot\theta)` (qpos then qvel; float64, shape (4,)),
+action :math:`a \in [-3, 3]` (the motor's control, gear 100), one env step = ``frame_skip`` = 2
+MuJoCo steps of 0.02 s (RK4), :math:`\Delta t = 0.04` s. Reward :math:`1\{\text{not
+terminated}\}`: 1 on every step except the one that ends the episode. An episode **terminates**
+when :math:`|\theta| > 0.2` rad (a true terminal) and is **truncated** after 1000 steps (not a
+terminal: the state still has a value). Start state: qpos, qvel uniform in :math:`\pm 0.01`.
+So a return is the number of steps before the pole falls, 1000 at best.
+
+Behaviour policies (InvertedPendulum-v5)
+----------------------------------------
+Each is a :class:`BoxPolicy`: :math:`a = \mathrm{clip}(G s + \xi, \text{low}, \text{high})`,
+:math:`\xi \sim \mathcal N(0, \sigma^2 I)` (``noise``, 0 by default: deterministic), or uniform
+in the action box.
+
+- ``expert``: LQR, :math:`G = -K` from the discrete Riccati equation of the finite-difference
+  linearization of one env step about the upright rest state (:func:`linearize`,
+  :func:`lqr_gain`).
+- ``medium``: an angle-only PD controller, :math:`a = k_p \theta + k_d \dot\theta` with
+  :math:`(k_p, k_d) =` :data:`MEDIUM_GAINS` = (10, 2): it keeps the pole up but ignores the cart,
+  which drifts until it hits the end of the rail, where the pole falls (a biased policy: BC
+  recovers it, an offline RL learner can do better).
+- ``random``: uniform in the action box.
+- ``medium-expert`` (datasets only): the first half of the episodes from ``medium``, the rest
+  from ``expert`` (D4RL's medium-expert).
+
+Measured returns (``python -m function_approx.mujoco_tasks --episodes 100``, which runs
+``evaluate_policy("mujoco:InvertedPendulum-v5", behavior_policy(name), 100, seed=0)``; mean ±
+std over the episodes, min - max; mujoco 4.1.0, gymnasium 1.4.0):
+
+=========  =================  ===========  =================  ===========
+policy     20 episodes        min - max    100 episodes       min - max
+=========  =================  ===========  =================  ===========
+expert     1000.0 ± 0.0       1000 - 1000  1000.0 ± 0.0       1000 - 1000
+medium     264.9 ± 21.8       230 - 297    261.1 ± 23.5       216 - 311
+random     5.0 ± 3.5          2 - 14       4.6 ± 2.8          2 - 14
+=========  =================  ===========  =================  ===========
+
+The reference returns of the normalized score (:func:`reference_returns`) are
+:data:`REFERENCE_RETURNS`: R_random over 1000 episodes, R_expert over 20, seed 0.
+
+Datasets
+--------
+:func:`make_dataset` collects the episodes and writes them with
+``minari.create_dataset_from_buffers`` (HDF5) under Minari's root, ``MINARI_DATASETS_PATH``
+(default ``~/.minari/datasets``). The id is ``exactrl/invertedpendulum/QUALITY-v0`` unless a name
+is given (a name without Minari's ``-vN`` suffix gets ``-v0``: ``ip-medium`` is stored as
+``ip-medium-v0``, and :func:`load_dataset` finds it by either). Minari's ``ref_min_score`` /
+``ref_max_score`` are :data:`REFERENCE_RETURNS`; the metadata key ``exactrl`` records the
+behaviour policy (kind, parameters), the seed, the episode seeds, the measured mean/std return
+and the versions. Making a :math:`10^4`-transition ``medium`` dataset (38 episodes, seed 0:
+10071 transitions) takes 0.74 s on this machine (2 shared cores; 0.46 s collecting, the rest
+writing), and :func:`load_dataset` reads it back in 0.04 s.
+
+A dataset is written into a hidden folder under the root (``.exactrl-tmp-*``, which Minari's
+listing skips) and renamed into place when complete, so an interrupted write leaves no dataset
+visible (at most a hidden folder to delete); an existing id is never overwritten.
+
+Discount convention: :math:`d_n = \gamma (1 - \mathrm{terminated}_n)`; truncation bootstraps
+(as :mod:`function_approx.gym_tasks`).
+
+Randomness
+----------
+:func:`rollouts` draws everything from ``np.random.default_rng(seed)``: per episode the reset
+seed ``int(rng.integers(2**31))``, then, for a stochastic :class:`BoxPolicy`, its noise at each
+step. The same seed gives the same episodes.
+
+References
+----------
+Todorov, Erez & Tassa (2012), "MuJoCo: A physics engine for model-based control"; Fu et al.
+(2020), "D4RL: Datasets for deep data-driven reinforcement learning" (medium / medium-expert
+datasets and the normalized score :math:`100 (R - R_{\rm random}) / (R_{\rm expert} -
+R_{\rm random})`); Younis et al. (2024), Minari (the dataset format); Anderson & Moore,
+"Optimal Control: Linear Quadratic Methods" (the discrete LQR).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import dataclasses
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+
+import gymnasium
+import numpy as np
+import scipy.linalg
+
+import exactrl
+from exactrl.datasets import _check_int
+from exactrl.errors import InvalidInputError
+from function_approx import gym_tasks
+from function_approx.gym_tasks import (
+    EpisodeSteps,
+    _check_steps,
+    _flag_array,
+    _float_array,
+    _int_array,
+    _readonly,
+    _unknown,
+)
+
+__all__ = [
+    "ENV_IDS",
+    "MEDIUM_GAINS",
+    "MUJOCO_EXTRA",
+    "POLICY_NAMES",
+    "QUALITIES",
+    "REFERENCE_EPISODES",
+    "REFERENCE_RETURNS",
+    "BoxPolicy",
+    "MujocoDataset",
+    "batch_arrays",
+    "behavior_policy",
+    "dataset_id",
+    "datasets_root",
+    "env_id",
+    "evaluate_policy",
+    "linearize",
+    "list_datasets",
+    "load_dataset",
+    "lqr_gain",
+    "make_dataset",
+    "make_env",
+    "measure_reference_returns",
+    "normalized_score",
+    "reference_returns",
+    "rollouts",
+]
+
+#: The MuJoCo tasks, written ``mujoco:ID``.
+ENV_IDS = ("InvertedPendulum-v5", "HalfCheetah-v5", "Hopper-v5")
+#: How to install what this module needs.
+MUJOCO_EXTRA = "pip install -e '.[mujoco]'"
+_PREFIX = "mujoco:"
+#: The tasks that have behaviour policies (and so datasets).
+_POLICY_ENVS = ("InvertedPendulum-v5",)
+#: The behaviour policies of InvertedPendulum-v5.
+POLICY_NAMES = ("expert", "medium", "random")
+#: The dataset qualities: a behaviour policy, or ``medium-expert``.
+QUALITIES = (*POLICY_NAMES, "medium-expert")
+#: :math:`(k_p, k_d)` of ``medium``: :math:`a = k_p\theta + k_d\dot\theta`. Measured over 20
+#: episodes (seed 0) on a grid: (5, 1) 237.8 ± 22.0, (10, 1) 262.2 ± 13.7, (10, 2) 264.9 ± 21.8,
+#: (20, 1) 274.7 ± 10.4; (10, 2) is the closest to the issue's 261 ± 23.
+MEDIUM_GAINS = (10.0, 2.0)
+#: State and action costs of the expert's LQR (:func:`lqr_gain`).
+LQR_COSTS = ((1.0, 1.0, 1.0, 1.0), 1.0)
+
+#: Episodes and seed of :func:`measure_reference_returns`.
+REFERENCE_EPISODES = {"random": 1000, "expert": 20}
+REFERENCE_SEED = 0
+#: ``(R_random, R_expert)`` per task, the means of :func:`measure_reference_returns` with
+#: :data:`REFERENCE_EPISODES` and seed 0: ``python -c "from function_approx import
+#: mujoco_tasks as m; print(m.measure_reference_returns('InvertedPendulum-v5'))"`` (random:
+#: std 3.556, min 2, max 27; expert: every episode 1000). ~2 s.
+REFERENCE_RETURNS: dict[str, tuple[float, float]] = {"InvertedPendulum-v5": (5.092, 1000.0)}
+
+_NAMESPACE = "exactrl"
+_META_KEY = "exactrl"
+_FORMAT_VERSION = 1
+_TMP_PREFIX = ".exactrl-tmp-"
+_ARRAYS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode")
+
+
+# --------------------------------------------------------------------------------------------
+# environments
+# --------------------------------------------------------------------------------------------
+def env_id(spec: str) -> str:
+    """The gymnasium id of a MuJoCo env spec ``mujoco:ID`` (the bare ``ID`` is accepted too).
+
+    >>> env_id("mujoco:InvertedPendulum-v5")
+    'InvertedPendulum-v5'
+    >>> env_id("mujoco:InvertedPendulum-v4")
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: unknown MuJoCo env 'mujoco:InvertedPendulum-v4'; did you \
+mean 'mujoco:InvertedPendulum-v5'? valid: mujoco:InvertedPendulum-v5, mujoco:HalfCheetah-v5, \
+mujoco:Hopper-v5
+    """
+    text = spec.strip() if isinstance(spec, str) else spec
+    name = text[len(_PREFIX) :] if isinstance(text, str) and text.startswith(_PREFIX) else text
+    if name not in ENV_IDS:
+        raise _unknown("MuJoCo env", spec, [_PREFIX + e for e in ENV_IDS])
+    return name
+
+
+def _import_mujoco() -> None:
+    try:
+        import minari  # noqa: F401
+        import mujoco  # noqa: F401
+    except ImportError as error:
+        raise InvalidInputError(
+            f"the MuJoCo tasks need mujoco and minari ({error.name} is not installed): "
+            f"{MUJOCO_EXTRA}"
+        ) from None
+
+
+def make_env(spec: str, **kwargs) -> gymnasium.Env:
+    """``gymnasium.make(ID, **kwargs)`` for the spec ``mujoco:ID`` (:func:`env_id`).
+
+    >>> env = make_env("mujoco:InvertedPendulum-v5")
+    >>> env.observation_space.shape, env.action_space.shape, env.unwrapped.dt
+    ((4,), (1,), 0.04)
+    """
+    name = env_id(spec)
+    _import_mujoco()
+    return gymnasium.make(name, **kwargs)
+
+
+def _require_policies(name: str) -> None:
+    if name not in _POLICY_ENVS:
+        valid = ", ".join(_PREFIX + e for e in _POLICY_ENVS)
+        raise InvalidInputError(
+            f"behaviour policies and datasets exist for {valid} only; got {_PREFIX + name} "
+            "(its SAC datasets are not built yet)"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# the expert: LQR on a finite-difference linearization
+# --------------------------------------------------------------------------------------------
+def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
+    r"""The one-env-step map :math:`z_{t+1} = f(z_t, a_t)`, :math:`z = (q, \dot q)`, linearized at
+    the rest state :math:`z = 0, a = 0` by central finite differences.
+
+    :math:`f` runs ``frame_skip`` ``mujoco.mj_step`` calls on a fresh ``MjData`` of the env's
+    model with ``qpos``, ``qvel`` and ``ctrl`` set, as the env's ``step`` does;
+    :math:`A_{:,j} = (f(\epsilon e_j, 0) - f(-\epsilon e_j, 0)) / 2\epsilon`, and :math:`B`
+    likewise in :math:`a`. On InvertedPendulum-v5, :math:`z` is the observation, and the upright
+    rest state is an equilibrium (:math:`f(0, 0) = 0`).
+
+    Returns
+    -------
+    A : ndarray, shape (nq + nv, nq + nv)
+    B : ndarray, shape (nq + nv, nu)
+
+    Examples
+    --------
+    >>> A, B = linearize()
+    >>> bool(np.abs(np.linalg.eigvals(A)).max() > 1)  # upright is unstable without control
+    True
+    """
+    name = env_id(spec)
+    _require_policies(name)
+    import mujoco
+
+    env = make_env(spec)
+    model, frame_skip = env.unwrapped.model, env.unwrapped.frame_skip
+    env.close()
+    nq, nv, nu = model.nq, model.nv, model.nu
+
+    def step(z: np.ndarray, a: np.ndarray) -> np.ndarray:
+        data = mujoco.MjData(model)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = z[:nq], z[nq:], a
+        for _ in range(frame_skip):
+            mujoco.mj_step(model, data)
+        return np.concatenate([data.qpos, data.qvel])
+
+    z0, a0 = np.zeros(nq + nv), np.zeros(nu)
+    A = np.stack(
+        [(step(z0 + eps * e, a0) - step(z0 - eps * e, a0)) / (2 * eps) for e in np.eye(nq + nv)],
+        axis=1,
+    )
+    B = np.stack(
+        [(step(z0, a0 + eps * e) - step(z0, a0 - eps * e)) / (2 * eps) for e in np.eye(nu)],
+        axis=1,
+    )
+    return A, B
+
+
+def lqr_gain(
+    state_cost: Sequence[float] = LQR_COSTS[0], action_cost: float = LQR_COSTS[1]
+) -> np.ndarray:
+    r"""The discrete LQR gain :math:`K` of :func:`linearize` (InvertedPendulum-v5): :math:`a_t =
+    -K z_t` minimizes :math:`\sum_t z_t^\top Q z_t + R\,a_t^2` for the linear dynamics.
+
+    :math:`K = (R + B^\top P B)^{-1} B^\top P A` with :math:`P` the solution of the discrete
+    algebraic Riccati equation :math:`P = A^\top P A - A^\top P B (R + B^\top P B)^{-1}
+    B^\top P A + Q` (``scipy.linalg.solve_discrete_are``), :math:`Q =
+    \mathrm{diag}(\text{state\_cost})`, :math:`R = \text{action\_cost}`.
+
+    Returns
+    -------
+    ndarray, shape (1, 4)
+
+    Examples
+    --------
+    >>> A, B = linearize()
+    >>> K = lqr_gain()
+    >>> bool(np.abs(np.linalg.eigvals(A - B @ K)).max() < 1)  # the closed loop is stable
+    True
+    """
+    A, B = linearize()
+    Q = np.diag(np.asarray(state_cost, dtype=np.float64))
+    R = np.array([[float(action_cost)]])
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+# --------------------------------------------------------------------------------------------
+# behaviour policies
+# --------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class BoxPolicy:
+    r"""A policy on a Box action space: :math:`a = \mathrm{clip}(G s + \xi, \text{low},
+    \text{high})` with :math:`\xi \sim \mathcal N(0, \text{noise}^2 I)`, or (``uniform``)
+    :math:`a \sim U[\text{low}, \text{high}]`.
+
+    Calling it on one observation gives the action, float32 of shape (act_dim,); a stochastic
+    policy (``uniform`` or ``noise > 0``) needs the generator ``rng`` (:func:`rollouts` passes
+    its own).
+
+    Attributes
+    ----------
+    name : str
+        ``expert``, ``medium``, ``random`` or a user's label.
+    gain : tuple of tuples, shape (act_dim, obs_dim)
+        :math:`G`; ignored when ``uniform``.
+    low, high : tuple of floats, shape (act_dim,)
+        The action box.
+    noise : float
+        Standard deviation of the Gaussian action noise, >= 0.
+    uniform : bool
+        Uniform in the box instead of :math:`G s`.
+
+    Examples
+    --------
+    >>> policy = BoxPolicy("pd", gain=((0.0, 10.0, 0.0, 2.0),), low=(-3.0,), high=(3.0,))
+    >>> policy(np.array([0.0, 0.1, 0.0, 0.5])).tolist()  # 10 * 0.1 + 2 * 0.5
+    [2.0]
+    >>> policy(np.array([0.0, 0.2, 0.0, 1.0])).tolist()  # clipped at the bound
+    [3.0]
+    """
+
+    name: str
+    gain: tuple[tuple[float, ...], ...]
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    noise: float = 0.0
+    uniform: bool = False
+
+    def __post_init__(self) -> None:
+        gain = np.asarray(self.gain, dtype=np.float64)
+        low = np.asarray(self.low, dtype=np.float64).reshape(-1)
+        high = np.asarray(self.high, dtype=np.float64).reshape(-1)
+        if gain.ndim != 2 or gain.shape[0] != low.size or not np.all(np.isfinite(gain)):
+            raise InvalidInputError(
+                f"BoxPolicy.gain must be finite, of shape (act_dim, obs_dim) = ({low.size}, .); "
+                f"got shape {gain.shape}"
+            )
+        if low.shape != high.shape or not np.all(
+            np.isfinite(low) & np.isfinite(high) & (low < high)
+        ):
+            raise InvalidInputError(
+                f"BoxPolicy.low < high must be finite and of one shape; got low {low.tolist()}, "
+                f"high {high.tolist()}"
+            )
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise InvalidInputError(f"BoxPolicy.noise must be >= 0; got noise = {self.noise!r}")
+        object.__setattr__(self, "gain", tuple(tuple(row) for row in gain.tolist()))
+        object.__setattr__(self, "low", tuple(low.tolist()))
+        object.__setattr__(self, "high", tuple(high.tolist()))
+        object.__setattr__(self, "noise", float(self.noise))
+        object.__setattr__(self, "uniform", bool(self.uniform))
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether a call needs ``rng``."""
+        return self.uniform or self.noise > 0
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        if self.stochastic and not isinstance(rng, np.random.Generator):
+            raise InvalidInputError(
+                f"the stochastic policy {self.name!r} needs rng=np.random.default_rng(seed)"
+            )
+        low, high = np.asarray(self.low), np.asarray(self.high)
+        if self.uniform:
+            return rng.uniform(low, high).astype(np.float32)
+        action = np.asarray(self.gain) @ np.asarray(obs, dtype=np.float64)
+        if self.noise > 0:
+            action = action + self.noise * rng.standard_normal(action.shape)
+        return np.clip(action, low, high).astype(np.float32)
+
+    def params(self) -> dict:
+        """The parameters as a JSON-ready dict (for dataset metadata)."""
+        out = dataclasses.asdict(self)
+        out["gain"] = [list(row) for row in self.gain]
+        out["low"], out["high"] = list(self.low), list(self.high)
+        out["kind"] = "uniform" if self.uniform else "linear"
+        return out
+
+
+def behavior_policy(
+    name: str, spec: str = "mujoco:InvertedPendulum-v5", noise: float = 0.0
+) -> BoxPolicy:
+    """The behaviour policy ``name`` (``expert``, ``medium``, ``random``) of the task ``spec``.
+
+    ``expert``: :math:`G = -K` of :func:`lqr_gain`; ``medium``: :math:`G = (0, k_p, 0, k_d)`
+    with :data:`MEDIUM_GAINS`; ``random``: uniform. ``noise``: Gaussian action noise of that
+    standard deviation (not for ``random``).
+
+    >>> behavior_policy("medium").gain
+    ((0.0, 10.0, 0.0, 2.0),)
+    >>> behavior_policy("expret")
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: unknown MuJoCo behaviour policy 'expret'; did you mean \
+'expert'? valid: expert, medium, random
+    """
+    task = env_id(spec)
+    if name not in POLICY_NAMES:
+        raise _unknown("MuJoCo behaviour policy", name, POLICY_NAMES)
+    _require_policies(task)
+    space = make_env(spec).action_space
+    box = {"low": tuple(space.low.tolist()), "high": tuple(space.high.tolist())}
+    if name == "random":
+        if noise:
+            raise InvalidInputError(f"noise applies to expert and medium, not random; got {noise}")
+        return BoxPolicy(name, gain=((0.0,) * 4,), uniform=True, **box)
+    if name == "expert":
+        gain = tuple(tuple(row) for row in (-lqr_gain()).tolist())
+    else:
+        kp, kd = MEDIUM_GAINS
+        gain = ((0.0, kp, 0.0, kd),)
+    return BoxPolicy(name, gain=gain, noise=noise, **box)
+
+
+# --------------------------------------------------------------------------------------------
+# the dataset container
+# --------------------------------------------------------------------------------------------
+_OWNER = "MujocoDataset"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MujocoDataset(EpisodeSteps):
+    r"""``N`` transitions of a MuJoCo task in episodes, validated once (arrays read-only).
+
+    The Box-action counterpart of :class:`function_approx.gym_tasks.GymDataset` (the same rules
+    and episode bookkeeping: ``len``, ``num_episodes``, ``starts``, ``returns``,
+    ``episode_rewards``).
+
+    Attributes
+    ----------
+    obs, next_obs : ndarray of float32, shape (N, obs_dim)
+        :math:`s_n` and :math:`s'_n`; within an episode ``next_obs[n] == obs[n + 1]``.
+    action : ndarray of float32, shape (N, act_dim)
+    reward : ndarray of float64, shape (N,)
+    terminated : ndarray of bool, shape (N,)
+        A true terminal (discount :math:`\gamma (1 - \mathrm{terminated})`).
+    truncated : ndarray of bool, shape (N,)
+        The time limit ended the episode (bootstrap from ``next_obs``).
+    episode : ndarray of int64, shape (N,)
+        Nonnegative, non-decreasing.
+    metadata : dict
+        JSON-ready: ``env_id``, ``episodes``, ``env_seeds``, ``mean_return``, ``std_return``,
+        the versions; a dataset of :func:`make_dataset` adds ``quality``, ``policy``, ``seed``,
+        ... and, read by :func:`load_dataset`, ``dataset_id``, ``path``, ``ref_min_score``,
+        ``ref_max_score``.
+
+    Examples
+    --------
+    >>> data = rollouts("mujoco:InvertedPendulum-v5", behavior_policy("random"), 2, seed=0)
+    >>> data.obs.shape[1], data.action.shape[1], data.action.dtype, data.num_episodes
+    (4, 1, dtype('float32'), 2)
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    episode: np.ndarray
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        obs = np.asarray(self.obs)
+        act = np.asarray(self.action)
+        obs_dim = obs.shape[1] if obs.ndim == 2 else 0
+        act_dim = act.shape[1] if act.ndim == 2 else 0
+        if not obs_dim or not act_dim:
+            raise InvalidInputError(
+                f"{_OWNER}.obs and .action must have shape (N, dim) with dim >= 1; got "
+                f"{obs.shape} and {act.shape}"
+            )
+        arrays = {
+            "obs": _float_array("obs", obs, (obs_dim,), np.float32, _OWNER),
+            "action": _float_array("action", act, (act_dim,), np.float32, _OWNER),
+            "reward": _float_array("reward", self.reward, (), np.float64, _OWNER),
+            "next_obs": _float_array("next_obs", self.next_obs, (obs_dim,), np.float32, _OWNER),
+            "terminated": _flag_array("terminated", self.terminated, _OWNER),
+            "truncated": _flag_array("truncated", self.truncated, _OWNER),
+            "episode": _int_array("episode", self.episode, _OWNER),
+        }
+        metadata = _check_steps(_OWNER, arrays, self.metadata)
+        for name, value in arrays.items():
+            object.__setattr__(self, name, _readonly(value))
+        object.__setattr__(self, "metadata", metadata)
+
+
+def batch_arrays(data: MujocoDataset, gamma: float) -> dict[str, np.ndarray]:
+    r"""The arrays of the trainer's transition table: those of
+    :func:`function_approx.gym_tasks.batch_arrays` (the same keys and rules: ``discount``
+    :math:`= \gamma (1 - \mathrm{terminated})`, start states weighted :math:`1/E`), with
+    ``action`` float32 of shape (N, act_dim).
+
+    Examples
+    --------
+    >>> data = rollouts("mujoco:InvertedPendulum-v5", behavior_policy("random"), 1, seed=0)
+    >>> arrays = batch_arrays(data, 0.99)
+    >>> arrays["action"].shape[1], float(arrays["discount"][-1]), float(arrays["discount"][0])
+    (1, 0.0, 0.99)
+    """
+    if not isinstance(data, MujocoDataset):
+        raise InvalidInputError(
+            f"batch_arrays needs a MujocoDataset (load_dataset or rollouts); got "
+            f"{type(data).__name__}"
+        )
+    return gym_tasks.batch_arrays(data, gamma)
+
+
+# --------------------------------------------------------------------------------------------
+# roll-outs
+# --------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Episode:
+    seed: int
+    observations: list  # T + 1 observations, float64 as the env returns them
+    actions: list
+    rewards: list
+    terminations: list
+    truncations: list
+
+
+def _collect(name: str, act: Callable, episodes: int, rng: np.random.Generator) -> list[_Episode]:
+    """Run ``act`` for ``episodes`` whole episodes; the env's own float64 observations."""
+    env = make_env(name)
+    low, high = env.action_space.low, env.action_space.high
+    shape = env.action_space.shape
+    step = (lambda obs: act(obs, rng)) if isinstance(act, BoxPolicy) and act.stochastic else act
+    out = []
+    try:
+        for _ in range(episodes):
+            seed = int(rng.integers(2**31))
+            obs, _ = env.reset(seed=seed)
+            episode = _Episode(seed, [obs], [], [], [], [])
+            while True:
+                try:
+                    action = np.asarray(step(obs), dtype=np.float32).reshape(shape)
+                except (TypeError, ValueError):
+                    raise InvalidInputError(
+                        f"a policy must return {shape[0]} numbers for {name}; got {step(obs)!r:.80}"
+                    ) from None
+                if not np.all(np.isfinite(action)):
+                    raise InvalidInputError(f"a policy returned a non-finite action {action}")
+                # the action applied: MuJoCo clamps ctrl to ctrlrange likewise
+                action = np.clip(action, low, high)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                episode.observations.append(obs)
+                episode.actions.append(action)
+                episode.rewards.append(float(reward))
+                episode.terminations.append(bool(terminated))
+                episode.truncations.append(bool(truncated))
+                if terminated or truncated:
+                    break
+            out.append(episode)
+    finally:
+        env.close()
+    return out
+
+
+def _versions() -> dict:
+    import mujoco
+
+    return {
+        "exactrl_version": exactrl.__version__,
+        "gymnasium_version": gymnasium.__version__,
+        "mujoco_version": mujoco.__version__,
+    }
+
+
+def _to_dataset(name: str, episodes: list[_Episode], metadata: dict) -> MujocoDataset:
+    lengths = [len(e.rewards) for e in episodes]
+    arrays = {
+        "obs": np.concatenate([np.asarray(e.observations[:-1]) for e in episodes]),
+        "next_obs": np.concatenate([np.asarray(e.observations[1:]) for e in episodes]),
+        "action": np.concatenate([np.asarray(e.actions) for e in episodes]),
+        "reward": np.concatenate([e.rewards for e in episodes]),
+        "terminated": np.concatenate([e.terminations for e in episodes]).astype(bool),
+        "truncated": np.concatenate([e.truncations for e in episodes]).astype(bool),
+        "episode": np.repeat(np.arange(len(episodes)), lengths),
+    }
+    returns = np.array([sum(e.rewards) for e in episodes])
+    info = {
+        "env_id": name,
+        "episodes": len(episodes),
+        "env_seeds": [e.seed for e in episodes],
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        **_versions(),
+    }
+    return MujocoDataset(**arrays, metadata={**info, **metadata})
+
+
+def rollouts(
+    spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
+) -> MujocoDataset:
+    r"""``episodes`` whole episodes of the policy ``act`` on the task ``spec``.
+
+    Parameters
+    ----------
+    spec : str
+        ``mujoco:ID``.
+    act : callable
+        One observation (float64, shape (obs_dim,)) to an action of shape (act_dim,); the action
+        is clipped to the action box (MuJoCo clamps the control likewise) and recorded clipped.
+        A stochastic :class:`BoxPolicy` draws its noise from the roll-outs' generator.
+    episodes : int
+        At least 1.
+    seed : int
+        ``np.random.default_rng(seed)`` gives the reset seed of each episode (module docstring).
+
+    Returns
+    -------
+    MujocoDataset
+        ``metadata`` records ``env_id``, ``episodes``, ``env_seeds``, the mean/std return.
+
+    Examples
+    --------
+    >>> data = rollouts("mujoco:InvertedPendulum-v5", lambda obs: np.zeros(1), 1, seed=0)
+    >>> bool(data.terminated[-1]), data.returns.tolist() == [len(data) - 1.0]  # 0 at the end
+    (True, True)
+    """
+    name = env_id(spec)
+    episodes = _check_int("episodes", episodes, 1)
+    seed = _check_int("seed", seed, 0)
+    return _to_dataset(name, _collect(name, act, episodes, np.random.default_rng(seed)), {})
+
+
+def evaluate_policy(
+    spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
+) -> np.ndarray:
+    """Undiscounted returns of ``act`` over ``episodes`` seeded episodes: ``rollouts(spec, act,
+    episodes, seed).returns`` (float64, shape (episodes,)).
+
+    >>> evaluate_policy("mujoco:InvertedPendulum-v5", behavior_policy("expert"), 2, seed=0).tolist()
+    [1000.0, 1000.0]
+    """
+    return rollouts(spec, act, episodes, seed).returns
+
+
+def measure_reference_returns(
+    spec: str, episodes: dict[str, int] | None = None, seed: int = REFERENCE_SEED
+) -> tuple[float, float]:
+    """``(R_random, R_expert)``: the mean returns of ``random`` and ``expert`` over
+    ``episodes`` (default :data:`REFERENCE_EPISODES`: 1000 and 20), both with ``seed`` (what
+    :data:`REFERENCE_RETURNS` caches)."""
+    counts = {**REFERENCE_EPISODES, **(episodes or {})}
+    return tuple(
+        float(evaluate_policy(spec, behavior_policy(name, spec), counts[name], seed).mean())
+        for name in ("random", "expert")
+    )
+
+
+def reference_returns(spec: str) -> tuple[float, float]:
+    """``(R_random, R_expert)`` of the task, from :data:`REFERENCE_RETURNS`.
+
+    >>> reference_returns("mujoco:InvertedPendulum-v5")
+    (5.092, 1000.0)
+    """
+    name = env_id(spec)
+    if name not in REFERENCE_RETURNS:
+        _require_policies(name)
+    return REFERENCE_RETURNS[name]
+
+
+def normalized_score(spec: str, returns: float | np.ndarray) -> float | np.ndarray:
+    r"""D4RL's normalized score :math:`100 (R - R_{\rm random}) / (R_{\rm expert} -
+    R_{\rm random})` with :func:`reference_returns`.
+
+    >>> scores = normalized_score("mujoco:InvertedPendulum-v5", np.array([5.092, 1000.0]))
+    >>> bool(np.allclose(scores, [0.0, 100.0], rtol=0.0, atol=1e-12))
+    True
+    """
+    low, high = reference_returns(spec)
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
+
+
+# --------------------------------------------------------------------------------------------
+# datasets in Minari's format
+# --------------------------------------------------------------------------------------------
+def _id_re() -> re.Pattern:
+    from minari.dataset.minari_dataset import DATASET_ID_RE
+
+    return DATASET_ID_RE
+
+
+def dataset_id(name: str) -> str:
+    """The Minari id of a dataset name: the name itself if it ends in ``-vN``, else ``name-v0``.
+
+    >>> dataset_id("ip-medium"), dataset_id("exactrl/invertedpendulum/medium-v1")
+    ('ip-medium-v0', 'exactrl/invertedpendulum/medium-v1')
+    """
+    text = name.strip() if isinstance(name, str) else ""
+    match = _id_re().fullmatch(text) if text else None
+    if not match:
+        raise InvalidInputError(
+            f"dataset name {name!r} is not a Minari id: (namespace/)name(-vN) of letters, "
+            "digits, '-' and '_', e.g. exactrl/invertedpendulum/medium-v0 or ip-medium"
+        )
+    return text if match.group("version") is not None else f"{text}-v0"
+
+
+def _default_id(name: str, quality: str) -> str:
+    return f"{_NAMESPACE}/{name.split('-')[0].lower()}/{quality}-v0"
+
+
+@contextlib.contextmanager
+def _minari_root(path: str | os.PathLike) -> Iterator[None]:
+    """Minari's root set to ``path`` for the block (Minari reads ``MINARI_DATASETS_PATH`` at
+    each call; not thread-safe)."""
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = os.fspath(path)
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def datasets_root() -> str:
+    """Minari's root folder: ``MINARI_DATASETS_PATH``, default ``~/.minari/datasets`` (made if
+    missing)."""
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    return os.fspath(get_dataset_path())
+
+
+def _exists_error(did: str, path: str) -> InvalidInputError:
+    return InvalidInputError(
+        f"dataset {did!r} already exists at {path}; datasets are never overwritten: pass another "
+        f"--name, or remove it (minari delete {did}, or rm -r {path})"
+    )
+
+
+def _buffers(episodes: list[_Episode]) -> list:
+    from minari.data_collector import EpisodeBuffer
+
+    return [
+        EpisodeBuffer(
+            id=i,
+            seed=e.seed,
+            observations=np.asarray(e.observations),
+            actions=np.asarray(e.actions),
+            rewards=np.asarray(e.rewards),
+            terminations=np.asarray(e.terminations),
+            truncations=np.asarray(e.truncations),
+        )
+        for i, e in enumerate(episodes)
+    ]
+
+
+def _write(did: str, name: str, episodes: list[_Episode], metadata: dict) -> str:
+    """Write the Minari dataset ``did`` under a hidden folder of the root, then rename it into
+    place; returns its folder."""
+    import minari
+    from minari.namespace import create_namespace, list_local_namespaces
+
+    root = datasets_root()
+    target = os.path.join(root, did)
+    if os.path.exists(target):
+        raise _exists_error(did, target)
+    scratch = tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root)
+    try:
+        with _minari_root(scratch), warnings.catch_warnings():
+            # Minari warns about every optional field left out (code_permalink, author_email)
+            warnings.filterwarnings("ignore", message=".*is set to None", category=UserWarning)
+            dataset = minari.create_dataset_from_buffers(
+                dataset_id=did,
+                buffer=_buffers(episodes),
+                env=name,
+                eval_env=name,
+                algorithm_name=f"exactrl behaviour policy: {metadata['quality']}",
+                author="exactrl",
+                description=(
+                    f"{name}, {metadata['episodes']} episodes of the behaviour policy "
+                    f"{metadata['quality']!r} (exactrl.function_approx.mujoco_tasks); "
+                    f"mean return {metadata['mean_return']:.1f}"
+                ),
+                ref_min_score=metadata["reference_returns"][0],
+                ref_max_score=metadata["reference_returns"][1],
+                data_format="hdf5",
+            )
+            dataset.storage.update_metadata({_META_KEY: metadata})
+        namespace = os.path.dirname(did)
+        if namespace:
+            with contextlib.suppress(ValueError):  # made meanwhile by another process
+                if namespace not in list_local_namespaces():
+                    create_namespace(namespace)
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        if os.path.exists(target):
+            raise _exists_error(did, target)
+        os.rename(os.path.join(scratch, did), target)  # atomic on one file system
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return target
+
+
+def make_dataset(
+    spec: str,
+    quality: str,
+    episodes: int,
+    seed: int = 0,
+    name: str | None = None,
+    noise: float = 0.0,
+) -> str:
+    """Collect ``episodes`` episodes of the behaviour policy ``quality`` and write them as a
+    Minari dataset; returns its id.
+
+    Parameters
+    ----------
+    spec : str
+        ``mujoco:InvertedPendulum-v5``.
+    quality : str
+        ``expert``, ``medium``, ``random`` or ``medium-expert`` (the first ``ceil(episodes / 2)``
+        episodes from ``medium``, the rest from ``expert``, one generator in that order).
+    episodes : int
+        At least 1.
+    seed : int
+        ``np.random.default_rng(seed)`` draws each episode's reset seed and the policy's noise.
+    name : str, optional
+        The Minari id (:func:`dataset_id`); default ``exactrl/invertedpendulum/QUALITY-v0``.
+    noise : float
+        Gaussian action noise of ``expert`` and ``medium`` (0: deterministic).
+
+    Returns
+    -------
+    str
+        The dataset id, for :func:`load_dataset` and ``minari.load_dataset``.
+
+    Raises
+    ------
+    InvalidInputError
+        An unknown task or quality, a bad count or seed, a malformed name, or an id that exists.
+
+    Notes
+    -----
+    The metadata (Minari's key ``exactrl``): ``env_id``, ``quality``, ``policy`` (name ->
+    :meth:`BoxPolicy.params`), ``episodes_per_policy``, ``seed``, ``episodes``,
+    ``transitions``, ``env_seeds``, ``mean_return``, ``std_return``, ``reference_returns``,
+    ``format_version``, ``time_s`` (collection) and the versions of exactrl, gymnasium, mujoco and
+    minari. Minari's ``ref_min_score``/``ref_max_score`` are :func:`reference_returns`.
+    """
+    name_ = env_id(spec)
+    if quality not in QUALITIES:
+        raise _unknown("MuJoCo dataset quality", quality, QUALITIES)
+    _require_policies(name_)
+    episodes = _check_int("episodes", episodes, 1)
+    seed = _check_int("seed", seed, 0)
+    did = dataset_id(name) if name is not None else _default_id(name_, quality)
+    _import_mujoco()
+    import minari
+
+    target = os.path.join(datasets_root(), did)
+    if os.path.exists(target):  # before collecting, not only after
+        raise _exists_error(did, target)
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    names = [quality] if quality in POLICY_NAMES else ["medium", "expert"]
+    counts = [episodes] if quality in POLICY_NAMES else [(episodes + 1) // 2, episodes // 2]
+    policies = {n: behavior_policy(n, spec, noise=0.0 if n == "random" else noise) for n in names}
+    collected = [
+        e
+        for n, c in zip(names, counts, strict=True)
+        if c
+        for e in _collect(name_, policies[n], c, rng)
+    ]
+    returns = np.array([sum(e.rewards) for e in collected])
+    metadata = {
+        "format_version": _FORMAT_VERSION,
+        "env_id": name_,
+        "quality": quality,
+        "policy": {n: p.params() for n, p in policies.items()},
+        "episodes_per_policy": dict(zip(names, counts, strict=True)),
+        "seed": seed,
+        "episodes": episodes,
+        "transitions": int(sum(len(e.rewards) for e in collected)),
+        "env_seeds": [e.seed for e in collected],
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "reference_returns": list(reference_returns(name_)),
+        "time_s": round(time.perf_counter() - start, 3),
+        **_versions(),
+        "minari_version": minari.__version__,
+    }
+    _write(did, name_, collected, metadata)
+    return did
+
+
+def _resolve(name_or_id: str) -> str:
+    """The stored id of ``name_or_id``: itself, or (no ``-vN``) the highest local version."""
+    text = name_or_id.strip() if isinstance(name_or_id, str) else ""
+    match = _id_re().fullmatch(text) if text else None
+    if not match:
+        dataset_id(name_or_id)  # raises the malformed-name error
+    if match.group("version") is not None:
+        return text
+    root = datasets_root()
+    folder, base = os.path.split(os.path.join(root, text))
+    pattern = re.compile(re.escape(base) + r"-v(\d+)")
+    versions = [
+        int(m.group(1))
+        for entry in (os.listdir(folder) if os.path.isdir(folder) else [])
+        if (m := pattern.fullmatch(entry))
+    ]
+    return f"{text}-v{max(versions)}" if versions else f"{text}-v0"
+
+
+def load_dataset(name_or_id: str) -> MujocoDataset:
+    """The dataset ``name_or_id`` (an id, or a name without ``-vN``: its highest version), read
+    with ``minari.load_dataset``.
+
+    Observations and actions become float32; ``next_obs`` are Minari's observations shifted by
+    one within each episode (Minari stores T + 1 per episode). ``metadata`` is the ``exactrl``
+    metadata of :func:`make_dataset` plus ``dataset_id``, ``path``, ``ref_min_score`` and
+    ``ref_max_score``.
+
+    Raises
+    ------
+    InvalidInputError
+        No such dataset under the root (the message names the root and how to make one).
+    """
+    _import_mujoco()
+    import minari
+
+    did = _resolve(name_or_id)
+    root = datasets_root()
+    path = os.path.join(root, did)
+    if not os.path.isdir(os.path.join(path, "data")):
+        raise InvalidInputError(
+            f"no dataset {name_or_id!r} under {root} (MINARI_DATASETS_PATH); make one with "
+            "'exactrl dataset make mujoco:InvertedPendulum-v5 --quality medium --episodes N' "
+            "or see 'exactrl dataset list'"
+        )
+    dataset = minari.load_dataset(did)
+    raw = dataset.storage.metadata
+    metadata = copy.deepcopy(raw.get(_META_KEY, {}))
+    spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
+    metadata.setdefault("env_id", spec.get("id"))
+    metadata.update(
+        dataset_id=did,
+        path=path,
+        ref_min_score=raw.get("ref_min_score"),
+        ref_max_score=raw.get("ref_max_score"),
+    )
+    columns: dict[str, list] = {key: [] for key in _ARRAYS}
+    for e, episode in enumerate(dataset.iterate_episodes()):
+        observations = np.asarray(episode.observations)
+        columns["obs"].append(observations[:-1])
+        columns["next_obs"].append(observations[1:])
+        columns["action"].append(np.asarray(episode.actions).reshape(len(episode), -1))
+        columns["reward"].append(np.asarray(episode.rewards, dtype=np.float64))
+        columns["terminated"].append(np.asarray(episode.terminations, dtype=bool))
+        columns["truncated"].append(np.asarray(episode.truncations, dtype=bool))
+        columns["episode"].append(np.full(len(episode), e, dtype=np.int64))
+    arrays = {key: np.concatenate(values) for key, values in columns.items()}
+    try:
+        return MujocoDataset(**arrays, metadata=metadata)
+    except InvalidInputError as error:
+        raise InvalidInputError(f"{path}: {error}") from None
+
+
+def list_datasets() -> list[dict]:
+    """The datasets under Minari's root: one dict each with ``id``, ``env``, ``quality`` (None
+    for one not made here), ``episodes``, ``transitions``, ``mean_return`` (None likewise),
+    ``path``; sorted by id. Read from the metadata only (no episode is loaded)."""
+    _import_mujoco()
+    import minari
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # Minari: "Misconfigured dataset ..."
+        found = minari.list_local_datasets()
+    root = datasets_root()
+    out = []
+    for did, raw in sorted(found.items()):
+        ours = raw.get(_META_KEY, {})
+        spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
+        out.append(
+            {
+                "id": did,
+                "env": ours.get("env_id", spec.get("id")),
+                "quality": ours.get("quality"),
+                "episodes": int(raw.get("total_episodes", 0)),
+                "transitions": int(raw.get("total_steps", 0)),
+                "mean_return": ours.get("mean_return"),
+                "std_return": ours.get("std_return"),
+                "path": os.path.join(root, did),
+            }
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Measure every behaviour policy: ``python -m function_approx.mujoco_tasks --episodes 20``."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env", default="mujoco:InvertedPendulum-v5")
+    args = parser.parse_args(argv)
+    print(f"{'policy':8s} {'mean':>8s} {'std':>7s} {'min':>5s} {'max':>5s}  ({args.episodes} ep.)")
+    for name in POLICY_NAMES:
+        returns = evaluate_policy(
+            args.env, behavior_policy(name, args.env), args.episodes, args.seed
+        )
+        print(
+            f"{name:8s} {returns.mean():8.3f} {returns.std():7.3f} "
+            f"{returns.min():5.0f} {returns.max():5.0f}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
