@@ -24,13 +24,13 @@ So a return is the number of steps before the pole falls, 1000 at best.
 
 Behaviour policies (InvertedPendulum-v5)
 ----------------------------------------
-Each is a :class:`BoxPolicy`: :math:`a = \mathrm{clip}(G s + \xi, \text{low}, \text{high})`,
+Each is a :class:`BoxPolicy`: :math:`a = \mathrm{clip}(G s + b + \xi, \text{low}, \text{high})`,
 :math:`\xi \sim \mathcal N(0, \sigma^2 I)` (``noise``, 0 by default: deterministic), or uniform
 in the action box.
 
-- ``expert``: LQR, :math:`G = -K` from the discrete Riccati equation of the finite-difference
-  linearization of one env step about the upright rest state (:func:`linearize`,
-  :func:`lqr_gain`).
+- ``expert``: LQR, :math:`a = -K (s - z^*)` with :math:`K` from the discrete Riccati equation
+  of the finite-difference linearization of one env step about the upright rest state
+  :math:`z^*` (:func:`upright_state`, :func:`linearize`, :func:`lqr_gain`).
 - ``medium``: an angle-only PD controller, :math:`a = k_p \theta + k_d \dot\theta` with
   :math:`(k_p, k_d) =` :data:`MEDIUM_GAINS` = (10, 2): it keeps the pole up but ignores the cart,
   which drifts until it hits the end of the rail, where the pole falls (a biased policy: BC
@@ -107,6 +107,7 @@ from collections.abc import Callable, Iterator, Sequence
 import gymnasium
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 import exactrl
 from exactrl.datasets import _check_int
@@ -148,6 +149,7 @@ __all__ = [
     "normalized_score",
     "reference_returns",
     "rollouts",
+    "upright_state",
 ]
 
 #: The MuJoCo tasks, written ``mujoco:ID``.
@@ -241,15 +243,50 @@ def _require_policies(name: str) -> None:
 # --------------------------------------------------------------------------------------------
 # the expert: LQR on a finite-difference linearization
 # --------------------------------------------------------------------------------------------
+def _model(spec: str):
+    env = make_env(spec)
+    model, frame_skip = env.unwrapped.model, env.unwrapped.frame_skip
+    env.close()
+    return model, frame_skip
+
+
+def upright_state(spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
+    r"""The upright rest state :math:`z^* = (0, \theta^*, 0, 0)` of InvertedPendulum-v5: the
+    pole angle at which gravity exerts no torque, the root of the hinge's acceleration at rest
+    (``mj_forward``, ``scipy.optimize.brentq``).
+
+    It is not :math:`\theta = 0`: the pole capsule of ``inverted_pendulum.xml`` runs from
+    (0, 0, 0) to (0.001, 0, 0.6), so :math:`\theta^* = -\arctan(0.001/0.6) = -1.667 \cdot
+    10^{-3}` rad (at :math:`\theta = 0` the pole accelerates at 0.05 rad/s²).
+
+    >>> z = upright_state()
+    >>> bool(abs(z[1] + np.arctan(0.001 / 0.6)) < 1e-12), z[[0, 2, 3]].tolist()
+    (True, [0.0, 0.0, 0.0])
+    """
+    _require_policies(env_id(spec))
+    import mujoco
+
+    model, _ = _model(spec)
+
+    def hinge_acceleration(theta: float) -> float:
+        data = mujoco.MjData(model)
+        data.qpos[:] = (0.0, theta)
+        mujoco.mj_forward(model, data)
+        return float(data.qacc[1])
+
+    theta = scipy.optimize.brentq(hinge_acceleration, -0.05, 0.05, xtol=1e-15)
+    return np.array([0.0, theta, 0.0, 0.0])
+
+
 def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
     r"""The one-env-step map :math:`z_{t+1} = f(z_t, a_t)`, :math:`z = (q, \dot q)`, linearized at
-    the rest state :math:`z = 0, a = 0` by central finite differences.
+    the upright rest state :math:`z^*` (:func:`upright_state`), :math:`a = 0`, by central finite
+    differences: :math:`f(z^* + \delta, a) \approx z^* + A \delta + B a`.
 
     :math:`f` runs ``frame_skip`` ``mujoco.mj_step`` calls on a fresh ``MjData`` of the env's
     model with ``qpos``, ``qvel`` and ``ctrl`` set, as the env's ``step`` does;
-    :math:`A_{:,j} = (f(\epsilon e_j, 0) - f(-\epsilon e_j, 0)) / 2\epsilon`, and :math:`B`
-    likewise in :math:`a`. On InvertedPendulum-v5, :math:`z` is the observation, and the upright
-    rest state is an equilibrium (:math:`f(0, 0) = 0`).
+    :math:`A_{:,j} = (f(z^* + \epsilon e_j, 0) - f(z^* - \epsilon e_j, 0)) / 2\epsilon`, and
+    :math:`B` likewise in :math:`a`. On InvertedPendulum-v5, :math:`z` is the observation.
 
     Returns
     -------
@@ -262,13 +299,10 @@ def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
     >>> bool(np.abs(np.linalg.eigvals(A)).max() > 1)  # upright is unstable without control
     True
     """
-    name = env_id(spec)
-    _require_policies(name)
+    z_star = upright_state(spec)
     import mujoco
 
-    env = make_env(spec)
-    model, frame_skip = env.unwrapped.model, env.unwrapped.frame_skip
-    env.close()
+    model, frame_skip = _model(spec)
     nq, nv, nu = model.nq, model.nv, model.nu
 
     def step(z: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -278,7 +312,7 @@ def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
             mujoco.mj_step(model, data)
         return np.concatenate([data.qpos, data.qvel])
 
-    z0, a0 = np.zeros(nq + nv), np.zeros(nu)
+    z0, a0 = z_star, np.zeros(nu)
     A = np.stack(
         [(step(z0 + eps * e, a0) - step(z0 - eps * e, a0)) / (2 * eps) for e in np.eye(nq + nv)],
         axis=1,
@@ -294,7 +328,8 @@ def lqr_gain(
     state_cost: Sequence[float] = LQR_COSTS[0], action_cost: float = LQR_COSTS[1]
 ) -> np.ndarray:
     r"""The discrete LQR gain :math:`K` of :func:`linearize` (InvertedPendulum-v5): :math:`a_t =
-    -K z_t` minimizes :math:`\sum_t z_t^\top Q z_t + R\,a_t^2` for the linear dynamics.
+    -K \delta_t`, :math:`\delta_t = z_t - z^*`, minimizes :math:`\sum_t \delta_t^\top Q
+    \delta_t + R\,a_t^2` for the linear dynamics :math:`\delta_{t+1} = A\delta_t + B a_t`.
 
     :math:`K = (R + B^\top P B)^{-1} B^\top P A` with :math:`P` the solution of the discrete
     algebraic Riccati equation :math:`P = A^\top P A - A^\top P B (R + B^\top P B)^{-1}
@@ -324,7 +359,7 @@ def lqr_gain(
 # --------------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class BoxPolicy:
-    r"""A policy on a Box action space: :math:`a = \mathrm{clip}(G s + \xi, \text{low},
+    r"""A policy on a Box action space: :math:`a = \mathrm{clip}(G s + b + \xi, \text{low},
     \text{high})` with :math:`\xi \sim \mathcal N(0, \text{noise}^2 I)`, or (``uniform``)
     :math:`a \sim U[\text{low}, \text{high}]`.
 
@@ -338,6 +373,8 @@ class BoxPolicy:
         ``expert``, ``medium``, ``random`` or a user's label.
     gain : tuple of tuples, shape (act_dim, obs_dim)
         :math:`G`; ignored when ``uniform``.
+    bias : tuple of floats, shape (act_dim,)
+        :math:`b` (default zeros).
     low, high : tuple of floats, shape (act_dim,)
         The action box.
     noise : float
@@ -358,6 +395,7 @@ class BoxPolicy:
     gain: tuple[tuple[float, ...], ...]
     low: tuple[float, ...]
     high: tuple[float, ...]
+    bias: tuple[float, ...] | None = None
     noise: float = 0.0
     uniform: bool = False
 
@@ -365,6 +403,11 @@ class BoxPolicy:
         gain = np.asarray(self.gain, dtype=np.float64)
         low = np.asarray(self.low, dtype=np.float64).reshape(-1)
         high = np.asarray(self.high, dtype=np.float64).reshape(-1)
+        bias = np.zeros(low.size) if self.bias is None else np.asarray(self.bias, np.float64)
+        if bias.shape != low.shape or not np.all(np.isfinite(bias)):
+            raise InvalidInputError(
+                f"BoxPolicy.bias must be {low.size} finite numbers; got {self.bias!r}"
+            )
         if gain.ndim != 2 or gain.shape[0] != low.size or not np.all(np.isfinite(gain)):
             raise InvalidInputError(
                 f"BoxPolicy.gain must be finite, of shape (act_dim, obs_dim) = ({low.size}, .); "
@@ -380,6 +423,7 @@ class BoxPolicy:
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise InvalidInputError(f"BoxPolicy.noise must be >= 0; got noise = {self.noise!r}")
         object.__setattr__(self, "gain", tuple(tuple(row) for row in gain.tolist()))
+        object.__setattr__(self, "bias", tuple(bias.tolist()))
         object.__setattr__(self, "low", tuple(low.tolist()))
         object.__setattr__(self, "high", tuple(high.tolist()))
         object.__setattr__(self, "noise", float(self.noise))
@@ -398,7 +442,7 @@ class BoxPolicy:
         low, high = np.asarray(self.low), np.asarray(self.high)
         if self.uniform:
             return rng.uniform(low, high).astype(np.float32)
-        action = np.asarray(self.gain) @ np.asarray(obs, dtype=np.float64)
+        action = np.asarray(self.gain) @ np.asarray(obs, dtype=np.float64) + np.asarray(self.bias)
         if self.noise > 0:
             action = action + self.noise * rng.standard_normal(action.shape)
         return np.clip(action, low, high).astype(np.float32)
@@ -407,7 +451,7 @@ class BoxPolicy:
         """The parameters as a JSON-ready dict (for dataset metadata)."""
         out = dataclasses.asdict(self)
         out["gain"] = [list(row) for row in self.gain]
-        out["low"], out["high"] = list(self.low), list(self.high)
+        out["low"], out["high"], out["bias"] = list(self.low), list(self.high), list(self.bias)
         out["kind"] = "uniform" if self.uniform else "linear"
         return out
 
@@ -417,7 +461,8 @@ def behavior_policy(
 ) -> BoxPolicy:
     """The behaviour policy ``name`` (``expert``, ``medium``, ``random``) of the task ``spec``.
 
-    ``expert``: :math:`G = -K` of :func:`lqr_gain`; ``medium``: :math:`G = (0, k_p, 0, k_d)`
+    ``expert``: :math:`G = -K` of :func:`lqr_gain`, :math:`b = K z^*` (:func:`upright_state`);
+    ``medium``: :math:`G = (0, k_p, 0, k_d)`
     with :data:`MEDIUM_GAINS`; ``random``: uniform. ``noise``: Gaussian action noise of that
     standard deviation (not for ``random``).
 
@@ -440,11 +485,10 @@ def behavior_policy(
             raise InvalidInputError(f"noise applies to expert and medium, not random; got {noise}")
         return BoxPolicy(name, gain=((0.0,) * 4,), uniform=True, **box)
     if name == "expert":
-        gain = tuple(tuple(row) for row in (-lqr_gain()).tolist())
-    else:
-        kp, kd = MEDIUM_GAINS
-        gain = ((0.0, kp, 0.0, kd),)
-    return BoxPolicy(name, gain=gain, noise=noise, **box)
+        K = lqr_gain()
+        return BoxPolicy(name, gain=-K, bias=K @ upright_state(spec), noise=noise, **box)
+    kp, kd = MEDIUM_GAINS
+    return BoxPolicy(name, gain=((0.0, kp, 0.0, kd),), noise=noise, **box)
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,7 +5,17 @@ from __future__ import annotations
 import subprocess
 import sys
 
-HEAVY = ("cvxpy", "torch", "gymnasium", "lp_models", "function_approx", "matplotlib")
+HEAVY = (
+    "cvxpy",
+    "torch",
+    "gymnasium",
+    "lp_models",
+    "function_approx",
+    "matplotlib",
+    "mujoco",
+    "minari",
+    "h5py",
+)
 
 
 def _modules_after(statement: str) -> set[str]:
