@@ -64,8 +64,8 @@ is given (a name without Minari's ``-vN`` suffix gets ``-v0``: ``ip-medium`` is 
 ``ref_max_score`` are :data:`REFERENCE_RETURNS`; the metadata key ``exactrl`` records the
 behaviour policy (kind, parameters), the seed, the episode seeds, the measured mean/std return
 and the versions. Making a :math:`10^4`-transition ``medium`` dataset (38 episodes, seed 0:
-10071 transitions) takes 0.74 s on this machine (2 shared cores; 0.46 s collecting, the rest
-writing), and :func:`load_dataset` reads it back in 0.04 s.
+10071 transitions) takes 0.7 - 1.3 s on this machine (2 cores shared with other jobs; 0.5 -
+0.7 s of it collecting, the rest writing), and :func:`load_dataset` reads it back in < 0.1 s.
 
 A dataset is written into a hidden folder under the root (``.exactrl-tmp-*``, which Minari's
 listing skips) and renamed into place when complete, so an interrupted write leaves no dataset
