@@ -243,14 +243,14 @@ def _require_policies(name: str) -> None:
 # --------------------------------------------------------------------------------------------
 # the expert: LQR on a finite-difference linearization
 # --------------------------------------------------------------------------------------------
-def _model(spec: str):
-    env = make_env(spec)
+def _model(env_spec: str):
+    env = make_env(env_spec)
     model, frame_skip = env.unwrapped.model, env.unwrapped.frame_skip
     env.close()
     return model, frame_skip
 
 
-def upright_state(spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
+def upright_state(env_spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
     r"""The upright rest state :math:`z^* = (0, \theta^*, 0, 0)` of InvertedPendulum-v5: the
     pole angle at which gravity exerts no torque, the root of the hinge's acceleration at rest
     (``mj_forward``, ``scipy.optimize.brentq``).
@@ -263,10 +263,10 @@ def upright_state(spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
     >>> bool(abs(z[1] + np.arctan(0.001 / 0.6)) < 1e-12), z[[0, 2, 3]].tolist()
     (True, [0.0, 0.0, 0.0])
     """
-    _require_policies(env_id(spec))
+    _require_policies(env_id(env_spec))
     import mujoco
 
-    model, _ = _model(spec)
+    model, _ = _model(env_spec)
 
     def hinge_acceleration(theta: float) -> float:
         data = mujoco.MjData(model)
@@ -278,7 +278,7 @@ def upright_state(spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
     return np.array([0.0, theta, 0.0, 0.0])
 
 
-def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
+def linearize(env_spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
     r"""The one-env-step map :math:`z_{t+1} = f(z_t, a_t)`, :math:`z = (q, \dot q)`, linearized at
     the upright rest state :math:`z^*` (:func:`upright_state`), :math:`a = 0`, by central finite
     differences: :math:`f(z^* + \delta, a) \approx z^* + A \delta + B a`.
@@ -299,10 +299,10 @@ def linearize(spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
     >>> bool(np.abs(np.linalg.eigvals(A)).max() > 1)  # upright is unstable without control
     True
     """
-    z_star = upright_state(spec)
+    z_star = upright_state(env_spec)
     import mujoco
 
-    model, frame_skip = _model(spec)
+    model, frame_skip = _model(env_spec)
     nq, nv, nu = model.nq, model.nv, model.nu
 
     def step(z: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -452,19 +452,19 @@ class BoxPolicy:
         out = dataclasses.asdict(self)
         out["gain"] = [list(row) for row in self.gain]
         out["low"], out["high"], out["bias"] = list(self.low), list(self.high), list(self.bias)
-        out["kind"] = "uniform" if self.uniform else "linear"
+        out["kind"] = _KINDS.get(self.name, "uniform" if self.uniform else "linear")
         return out
 
 
 def behavior_policy(
-    name: str, spec: str = "mujoco:InvertedPendulum-v5", noise: float = 0.0
+    name: str, env_spec: str = "mujoco:InvertedPendulum-v5", noise: float = 0.0
 ) -> BoxPolicy:
-    """The behaviour policy ``name`` (``expert``, ``medium``, ``random``) of the task ``spec``.
+    """The behaviour policy ``name`` (``expert``, ``medium``, ``random``) of the task ``env_spec``.
 
     ``expert``: :math:`G = -K` of :func:`lqr_gain`, :math:`b = K z^*` (:func:`upright_state`);
-    ``medium``: :math:`G = (0, k_p, 0, k_d)`
-    with :data:`MEDIUM_GAINS`; ``random``: uniform. ``noise``: Gaussian action noise of that
-    standard deviation (not for ``random``).
+    ``medium``: :math:`G = (0, k_p, 0, k_d)` with :data:`MEDIUM_GAINS`; ``random``: uniform.
+    ``noise``: Gaussian action noise of that standard deviation (not for ``random``; a noisy
+    dataset needs its own ``name``, the default id names the quality only).
 
     >>> behavior_policy("medium").gain
     ((0.0, 10.0, 0.0, 2.0),)
@@ -474,11 +474,11 @@ def behavior_policy(
     exactrl.errors.InvalidInputError: unknown MuJoCo behaviour policy 'expret'; did you mean \
 'expert'? valid: expert, medium, random
     """
-    task = env_id(spec)
+    task = env_id(env_spec)
     if name not in POLICY_NAMES:
         raise _unknown("MuJoCo behaviour policy", name, POLICY_NAMES)
     _require_policies(task)
-    space = make_env(spec).action_space
+    space = make_env(env_spec).action_space
     box = {"low": tuple(space.low.tolist()), "high": tuple(space.high.tolist())}
     if name == "random":
         if noise:
@@ -486,7 +486,7 @@ def behavior_policy(
         return BoxPolicy(name, gain=((0.0,) * 4,), uniform=True, **box)
     if name == "expert":
         K = lqr_gain()
-        return BoxPolicy(name, gain=-K, bias=K @ upright_state(spec), noise=noise, **box)
+        return BoxPolicy(name, gain=-K, bias=K @ upright_state(env_spec), noise=noise, **box)
     kp, kd = MEDIUM_GAINS
     return BoxPolicy(name, gain=((0.0, kp, 0.0, kd),), noise=noise, **box)
 
@@ -495,6 +495,8 @@ def behavior_policy(
 # the dataset container
 # --------------------------------------------------------------------------------------------
 _OWNER = "MujocoDataset"
+#: ``params()["kind"]`` of the behaviour policies.
+_KINDS = {"expert": "lqr", "medium": "pd-angle-only", "random": "uniform"}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -611,11 +613,12 @@ def _collect(name: str, act: Callable, episodes: int, rng: np.random.Generator) 
             obs, _ = env.reset(seed=seed)
             episode = _Episode(seed, [obs], [], [], [], [])
             while True:
+                result = step(obs)
                 try:
-                    action = np.asarray(step(obs), dtype=np.float32).reshape(shape)
+                    action = np.asarray(result, dtype=np.float32).reshape(shape)
                 except (TypeError, ValueError):
                     raise InvalidInputError(
-                        f"a policy must return {shape[0]} numbers for {name}; got {step(obs)!r:.80}"
+                        f"a policy must return {shape[0]} numbers for {name}; got {result!r:.80}"
                     ) from None
                 if not np.all(np.isfinite(action)):
                     raise InvalidInputError(f"a policy returned a non-finite action {action}")
@@ -669,13 +672,13 @@ def _to_dataset(name: str, episodes: list[_Episode], metadata: dict) -> MujocoDa
 
 
 def rollouts(
-    spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
+    env_spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
 ) -> MujocoDataset:
-    r"""``episodes`` whole episodes of the policy ``act`` on the task ``spec``.
+    r"""``episodes`` whole episodes of the policy ``act`` on the task ``env_spec``.
 
     Parameters
     ----------
-    spec : str
+    env_spec : str
         ``mujoco:ID``.
     act : callable
         One observation (float64, shape (obs_dim,)) to an action of shape (act_dim,); the action
@@ -697,50 +700,50 @@ def rollouts(
     >>> bool(data.terminated[-1]), data.returns.tolist() == [len(data) - 1.0]  # 0 at the end
     (True, True)
     """
-    name = env_id(spec)
+    name = env_id(env_spec)
     episodes = _check_int("episodes", episodes, 1)
     seed = _check_int("seed", seed, 0)
     return _to_dataset(name, _collect(name, act, episodes, np.random.default_rng(seed)), {})
 
 
 def evaluate_policy(
-    spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
+    env_spec: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int
 ) -> np.ndarray:
-    """Undiscounted returns of ``act`` over ``episodes`` seeded episodes: ``rollouts(spec, act,
+    """Undiscounted returns of ``act`` over ``episodes`` seeded episodes: ``rollouts(env_spec, act,
     episodes, seed).returns`` (float64, shape (episodes,)).
 
     >>> evaluate_policy("mujoco:InvertedPendulum-v5", behavior_policy("expert"), 2, seed=0).tolist()
     [1000.0, 1000.0]
     """
-    return rollouts(spec, act, episodes, seed).returns
+    return rollouts(env_spec, act, episodes, seed).returns
 
 
 def measure_reference_returns(
-    spec: str, episodes: dict[str, int] | None = None, seed: int = REFERENCE_SEED
+    env_spec: str, episodes: dict[str, int] | None = None, seed: int = REFERENCE_SEED
 ) -> tuple[float, float]:
     """``(R_random, R_expert)``: the mean returns of ``random`` and ``expert`` over
     ``episodes`` (default :data:`REFERENCE_EPISODES`: 1000 and 20), both with ``seed`` (what
     :data:`REFERENCE_RETURNS` caches)."""
     counts = {**REFERENCE_EPISODES, **(episodes or {})}
     return tuple(
-        float(evaluate_policy(spec, behavior_policy(name, spec), counts[name], seed).mean())
+        float(evaluate_policy(env_spec, behavior_policy(name, env_spec), counts[name], seed).mean())
         for name in ("random", "expert")
     )
 
 
-def reference_returns(spec: str) -> tuple[float, float]:
+def reference_returns(env_spec: str) -> tuple[float, float]:
     """``(R_random, R_expert)`` of the task, from :data:`REFERENCE_RETURNS`.
 
     >>> reference_returns("mujoco:InvertedPendulum-v5")
     (5.092, 1000.0)
     """
-    name = env_id(spec)
+    name = env_id(env_spec)
     if name not in REFERENCE_RETURNS:
         _require_policies(name)
     return REFERENCE_RETURNS[name]
 
 
-def normalized_score(spec: str, returns: float | np.ndarray) -> float | np.ndarray:
+def normalized_score(env_spec: str, returns: float | np.ndarray) -> float | np.ndarray:
     r"""D4RL's normalized score :math:`100 (R - R_{\rm random}) / (R_{\rm expert} -
     R_{\rm random})` with :func:`reference_returns`.
 
@@ -748,7 +751,7 @@ def normalized_score(spec: str, returns: float | np.ndarray) -> float | np.ndarr
     >>> bool(np.allclose(scores, [0.0, 100.0], rtol=0.0, atol=1e-12))
     True
     """
-    low, high = reference_returns(spec)
+    low, high = reference_returns(env_spec)
     return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
 
 
@@ -875,7 +878,7 @@ def _write(did: str, name: str, episodes: list[_Episode], metadata: dict) -> str
 
 
 def make_dataset(
-    spec: str,
+    env_spec: str,
     quality: str,
     episodes: int,
     seed: int = 0,
@@ -887,7 +890,7 @@ def make_dataset(
 
     Parameters
     ----------
-    spec : str
+    env_spec : str
         ``mujoco:InvertedPendulum-v5``.
     quality : str
         ``expert``, ``medium``, ``random`` or ``medium-expert`` (the first ``ceil(episodes / 2)``
@@ -919,7 +922,7 @@ def make_dataset(
     ``format_version``, ``time_s`` (collection) and the versions of exactrl, gymnasium, mujoco and
     minari. Minari's ``ref_min_score``/``ref_max_score`` are :func:`reference_returns`.
     """
-    name_ = env_id(spec)
+    name_ = env_id(env_spec)
     if quality not in QUALITIES:
         raise _unknown("MuJoCo dataset quality", quality, QUALITIES)
     _require_policies(name_)
@@ -936,7 +939,9 @@ def make_dataset(
     rng = np.random.default_rng(seed)
     names = [quality] if quality in POLICY_NAMES else ["medium", "expert"]
     counts = [episodes] if quality in POLICY_NAMES else [(episodes + 1) // 2, episodes // 2]
-    policies = {n: behavior_policy(n, spec, noise=0.0 if n == "random" else noise) for n in names}
+    policies = {
+        n: behavior_policy(n, env_spec, noise=0.0 if n == "random" else noise) for n in names
+    }
     collected = [
         e
         for n, c in zip(names, counts, strict=True)
@@ -1013,8 +1018,8 @@ def load_dataset(name_or_id: str) -> MujocoDataset:
     dataset = minari.load_dataset(did)
     raw = dataset.storage.metadata
     metadata = copy.deepcopy(raw.get(_META_KEY, {}))
-    spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
-    metadata.setdefault("env_id", spec.get("id"))
+    gym_spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
+    metadata.setdefault("env_id", gym_spec.get("id"))
     metadata.update(
         dataset_id=did,
         path=path,
@@ -1052,11 +1057,11 @@ def list_datasets() -> list[dict]:
     out = []
     for did, raw in sorted(found.items()):
         ours = raw.get(_META_KEY, {})
-        spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
+        gym_spec = json.loads(raw["env_spec"]) if isinstance(raw.get("env_spec"), str) else {}
         out.append(
             {
                 "id": did,
-                "env": ours.get("env_id", spec.get("id")),
+                "env": ours.get("env_id", gym_spec.get("id")),
                 "quality": ours.get("quality"),
                 "episodes": int(raw.get("total_episodes", 0)),
                 "transitions": int(raw.get("total_steps", 0)),
