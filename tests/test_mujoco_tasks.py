@@ -232,7 +232,8 @@ def test_bad_input_is_one_line():
         assert "\n" not in str(error.value)
 
 
-def test_the_other_tasks_build():
+def test_the_other_tasks_build(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # mujoco writes MUJOCO_LOG.TXT (a deprecation note) to the cwd
     assert mt.make_env("mujoco:HalfCheetah-v5").observation_space.shape == (17,)
     assert mt.make_env("Hopper-v5").action_space.shape == (3,)
 
