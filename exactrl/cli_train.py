@@ -17,8 +17,9 @@ the dataclass's docstring line as help. Without torch that is one line naming th
 install, exit 2.
 
 ``train`` also runs on CartPole (``cartpole``: offline learners on ``--dataset
-cartpole:QUALITY[,...]``, REPS/Q-REPS online, :mod:`function_approx.runs`); ``crosscheck`` needs
-a tabular ENV.
+cartpole:QUALITY[,...]``, REPS/Q-REPS online, :mod:`function_approx.runs`) and on MuJoCo
+(``mujoco:ID``: IQL, EIQL, CQL and BC on ``--dataset NAME``, a dataset made by ``exactrl dataset
+make``; SAC online); ``crosscheck`` needs a tabular ENV.
 
 The run folder (``train``): ``--out DIR``, by default ``runs/ALG-ENV-seedS`` (ENV with every
 character other than letters, digits and ``._=+-`` made ``-``; an ``.npz`` ENV by its file stem),
@@ -220,7 +221,8 @@ def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | Non
     parser.add_argument(
         "env",
         metavar="ENV",
-        help="name[:key=value,...], gym:ID or a .npz path (train also: cartpole)",
+        help="name[:key=value,...], gym:ID or a .npz path (train also: cartpole, "
+        "mujoco:InvertedPendulum-v5, mujoco:HalfCheetah-v5, mujoco:Hopper-v5)",
     )
     parser.add_argument(
         "--dataset",
@@ -228,7 +230,8 @@ def _add_common(parser: argparse.ArgumentParser, fields: dict[str, _Field] | Non
         help="offline learners: the dataset, as for solve: umaze-iql, "
         "POLICY[,episodes=N][,horizon=H][,seed=S] or PATH.npz (default: 100 episodes of the "
         "default behaviour policy, always:0 on lineworld, else uniform); on cartpole "
-        "cartpole:QUALITY[,episodes=N][,seed=S] (default cartpole:medium)",
+        "cartpole:QUALITY[,episodes=N][,seed=S] (default cartpole:medium); on mujoco:ID the "
+        "name of a dataset made by 'exactrl dataset make' (exactrl dataset list)",
     )
     parser.add_argument(
         "--transitions",
@@ -342,6 +345,20 @@ def _data(args: argparse.Namespace, algorithm: str, kind: str) -> tuple[Any, str
     from function_approx import runs
 
     takers = {k: [n for n, (_, d) in LEARNERS.items() if d == k] for k in _DATA_KINDS}
+    if runs.is_mujoco(args.env):
+        if args.transitions is not None:
+            raise InvalidInputError(
+                f"--transitions does not apply on {args.env.strip()}: offline learners take "
+                f"--dataset NAME (exactrl dataset list), SAC trains online"
+            )
+        if kind == "replay":
+            if args.dataset is not None:
+                raise InvalidInputError(
+                    f"--dataset does not apply to {algorithm}: it trains online, from its own "
+                    f"replay buffer"
+                )
+            return None, "online"
+        return args.dataset, args.dataset or "none"
     if runs.is_gym(args.env):
         if kind == "transitions":
             for flag, value in (("--dataset", args.dataset), ("--transitions", args.transitions)):
@@ -418,9 +435,10 @@ def train(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     from exactrl.cli import EXIT_OK, _json_line
 
     fa, cls, values = _prepare(args)
-    from function_approx.config import config_from_dict
+    from function_approx import runs
 
-    config = config_from_dict(cls.config_class, values)
+    defaults = "mujoco" if runs.is_mujoco(args.env) else None
+    config = fa.make_config(cls.name, defaults=defaults, **values)
     data, described = _data(args, cls.name, cls.data)
     out = args.run_dir or default_out(cls.name, args.env, config.seed)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -494,9 +512,9 @@ def crosscheck(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     from exactrl.cli import EXIT_OK, EXIT_SOLVER_FAILED, _json_line
 
     _, cls, values = _prepare(args)
-    from function_approx.runs import is_gym
+    from function_approx.runs import is_gym, is_mujoco
 
-    if is_gym(args.env):
+    if is_gym(args.env) or is_mujoco(args.env):
         raise InvalidInputError(
             f"crosscheck needs a tabular ENV (an MDP with an exact answer); {args.env.strip()} "
             f"has none: train on it with 'exactrl train {cls.name} {args.env.strip()}'"

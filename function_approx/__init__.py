@@ -48,11 +48,23 @@ def learner_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def make_config(name: str, **values: Any):
-    """The config of learner ``name`` with ``values`` set (defaults elsewhere)."""
-    from function_approx.config import config_from_dict
+def make_config(name: str, *, defaults: str | None = None, **values: Any):
+    """The config of learner ``name`` with ``values`` set, the others at their defaults: the
+    dataclass's, or with ``defaults="mujoco"`` those of
+    :data:`function_approx.config.TASK_DEFAULTS` where it has one.
 
-    return config_from_dict(learner_class(name).config_class, values)
+    >>> make_config("iql", defaults="mujoco", steps=10).batch_size
+    256
+    """
+    from exactrl.errors import InvalidInputError
+    from function_approx.config import TASK_DEFAULTS, config_from_dict
+
+    if defaults is not None and defaults not in TASK_DEFAULTS:
+        raise InvalidInputError(
+            f"defaults must be None or one of {', '.join(TASK_DEFAULTS)}; got {defaults!r}"
+        )
+    base = {} if defaults is None else TASK_DEFAULTS[defaults]
+    return config_from_dict(learner_class(name).config_class, {**base, **values})
 
 
 def create(cfg, env, **kwargs: Any):

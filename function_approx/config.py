@@ -16,7 +16,14 @@ from exactrl.errors import InvalidInputError
 from function_approx.features import parse_features
 from function_approx.networks import ACTORS
 
-__all__ = ["LR_SCHEDULES", "OPTIMIZERS", "TrainConfig", "config_from_dict", "objective_params"]
+__all__ = [
+    "LR_SCHEDULES",
+    "OPTIMIZERS",
+    "TASK_DEFAULTS",
+    "TrainConfig",
+    "config_from_dict",
+    "objective_params",
+]
 
 LR_SCHEDULES = ("cosine", "constant")
 OPTIMIZERS = ("adam", "sgd")
@@ -162,6 +169,22 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise InvalidInputError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
 
+
+#: Settings of a kind of task that differ from the dataclasses' defaults (which suit the tabular
+#: cross-checks): ``make_config(name, defaults="mujoco", ...)``, and what ``exactrl train`` uses
+#: on ``mujoco:ID`` for the options not given. MuJoCo's are the IQL and CQL papers' (minibatch
+#: 256, Adam at 3e-4, target rate 0.005; ``features`` defaults to ``mlp:256,256`` in
+#: :func:`function_approx.runs.create`).
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mujoco": {
+        "batch_size": 256,
+        "lr": 3e-4,
+        "polyak": 0.005,
+        "log_every": 1000,
+        "eval_every": 5000,
+        "checkpoint_every": 5000,
+    },
+}
 
 _SHARED = frozenset(f.name for f in dataclasses.fields(TrainConfig))
 

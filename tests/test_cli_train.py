@@ -33,6 +33,7 @@ from exactrl.cli import main
 from exactrl.iql import iql
 from function_approx.learners.iql import IQL, IQLConfig
 from function_approx.trainer import CHECKPOINT, TIME_COLUMNS
+from tests.helpers_train import assert_identical as _assert_identical
 
 torch.set_num_threads(1)
 
@@ -337,22 +338,6 @@ def test_sigkill_then_resume_is_bit_identical(killed_run, capsys, tmp_path):
     assert {k: v for k, v in a.items() if k not in timing} == {
         k: v for k, v in b.items() if k not in timing
     }
-
-
-def _assert_identical(a, b, where: str) -> None:
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype, where
-        assert torch.equal(a, b), where
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), where
-        for key in a:
-            _assert_identical(a[key], b[key], f"{where}.{key}")
-    elif isinstance(a, list | tuple):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _assert_identical(x, y, f"{where}[{i}]")
-    else:
-        assert a == b, (where, a, b)
 
 
 # ------------------------------------------------------------------------------- crosscheck
