@@ -66,7 +66,7 @@ class Learner(nn.Module):
             from exactrl.errors import InvalidInputError
 
             raise InvalidInputError(
-                f"{self.name} needs a finite action set; on a box of actions use iql or bc"
+                f"{self.name} needs a finite action set; on a box of actions use iql, bc or cql"
             )
         self.head = make_head(task, config.actor)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}
@@ -123,16 +123,20 @@ class Learner(nn.Module):
         """``module`` on the config's device, in its float dtype (call before :meth:`optimize`)."""
         return module.to(device=self.device, dtype=self.dtype)
 
-    def optimize(self, name: str, parameters: Iterable[nn.Parameter]) -> torch.optim.Optimizer:
-        """Register an optimizer (and the config's learning-rate schedule) for ``parameters``."""
+    def optimize(
+        self, name: str, parameters: Iterable[nn.Parameter], lr: float | None = None
+    ) -> torch.optim.Optimizer:
+        """Register an optimizer (and the config's learning-rate schedule) for ``parameters``,
+        at learning rate ``lr`` (None: ``config.lr``)."""
         parameters = [p for p in parameters if p.requires_grad]
         config = self.config
+        lr = config.lr if lr is None else lr
         if config.optimizer == "adam":
             # fused: one kernel for all tensors instead of ~10 ops per tensor (CPU and CUDA; the
             # same update up to roundoff; bench/function_approx_results.md: 1.15x IQL steps/s).
-            optimizer = torch.optim.Adam(parameters, lr=config.lr, fused=True)
+            optimizer = torch.optim.Adam(parameters, lr=lr, fused=True)
         else:
-            optimizer = torch.optim.SGD(parameters, lr=config.lr)
+            optimizer = torch.optim.SGD(parameters, lr=lr)
         self._optimizers[name] = optimizer
         if config.lr_schedule == "cosine":
             self._schedulers[name] = torch.optim.lr_scheduler.CosineAnnealingLR(
