@@ -15,24 +15,31 @@ evaluated by ``torch.func.vmap`` (the "one module evaluated once" alternative to
 actions). Each round times ``--steps`` steps of each, interleaved, in process CPU time (the
 machine is shared: wall time also counts waiting for a core); the medians over ``--rounds``.
 
-Measured here (Intel Xeon with AMX, 2 cores shared with ~4 other jobs, load average ~4; process
-CPU time, median of 5 rounds of 20 steps):
+Measured here (Intel Xeon with AMX, 2 logical cores shared with other jobs, load average 6.3;
+process CPU time, median of 5 rounds of 20 steps; 14:30 UTC, main 9328d75 + this branch)::
 
-    IQL step                 22.2 ms
-    CQL step (TwinCritic)   164   ms   ratio 7.4x IQL
-    CQL step (vmap twin)    210   ms   (slower: vmap's batched matmuls)
-    CQL phases: actor loss + step 6 ms; critic loss forward 45 ms (of which the two critics on
-    the (3N+1)·B = 7936 rows 40 ms); critic backward 105 ms; critic Adam + Polyak 3 ms.
+    IQL step                   7.7 ms
+    CQL step (TwinCritic)     93.7 ms   12.2x IQL
+    CQL step (vmap twin)     109.4 ms   14.3x IQL (slower: so the library calls each critic once)
+    CQL phases (ms/step): actor loss + step 6.1; critic loss forward 41.5, of which the two
+    critics on the stacked (3N+1)·B = 7936 rows 38.6; critic backward 52.8; Adam + Polyak 1.1.
 
-Where the time goes: the penalty scores 3N + 1 = 31 actions per state with both critics, 2 × 7936
-rows through a 256-wide MLP, forward and backward — 3.2·10^9 multiply-adds a step, against IQL's
-~0.2·10^9 (about 12 passes of 256 rows); the matmuls run near the core's fp32 peak and ReLU and
-its backward over those rows (memory-bound) take another ~25 %. So the ratio is set by the
-arithmetic of the estimator (N = 10, the CQL paper's and CORL's), not by overhead: ≤ 5x is not
-reachable at N = 10 without changing the math (N = 5 gives 16 rows per state; fewer critics; or
-bf16 matmuls on AMX, not exact). The issue's "~15x" was a single-file CQL against a single-file
-IQL; this IQL step carries the library's per-step overhead (three optimizers, the head), which
-is most of its 22 ms.
+Where the time goes: about 90 % of the CQL step is the penalty's pass, both critics on 3N + 1 = 31
+actions per state, forward and backward: 2 × 7936 rows through the 256-wide MLP, ~3.3·10^9
+multiply-adds a step (forward 1.1·10^9; the backward twice that, the hidden layer's input and
+weight gradients), against ~0.21·10^9 for IQL's whole step (about 12 passes of 256 rows: V, Q, π
+forward and backward, the target and V(s')); the ratio of the arithmetic is ~16, the measured
+ratio 12 (IQL's step has relatively more per-op overhead). The fp32 matmuls run near the core's
+peak (one (7936 × 256) @ (256 × 256) product: 7.8 ms, 66·10^9 multiply-adds/s), so the ratio is the
+estimator's arithmetic at N = 10 (the CQL paper's and CORL's), not overhead, and ≤ 5x is not
+reachable without changing the numbers computed: fewer samples (``--samples 4``, 13 rows per
+state: 43.0 ms, 5.9x IQL at 7.3 ms, same session),
+or bf16 matmuls on this CPU's AMX (the same product in bfloat16: 0.83 ms, 9.4x faster; not done:
+bf16 keeps 8 bits of mantissa, too few for a TD regression to Q ~ 300). Computing the first
+layer's observation part once per state instead of once per action gains nothing measurable (the
+two critics' pass, forward and backward, in a micro-benchmark: 71 against 72 ms): the first layer
+is 5 % of the multiply-adds. The issue's "~15x" compared single-file
+implementations; this is the library's, both sides.
 """
 
 from __future__ import annotations
