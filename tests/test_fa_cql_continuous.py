@@ -15,6 +15,7 @@ from scipy import integrate
 
 from exactrl.errors import InvalidInputError
 from function_approx.data import TransitionTable, make_source
+from function_approx.diagnostics import critic_diagnostics
 from function_approx.learners.cql import (
     CQL,
     CQLIM,
@@ -221,11 +222,14 @@ def test_both_critics_score_every_action_in_one_pass():
 
 def test_critic_loss_without_a_generator_is_a_function_of_the_parameters():
     """The diagnostics' Hessian needs the same loss at every call: critic_loss(batch) redraws
-    the same actions, and leaves the training draws alone."""
+    the same actions, and leaves the training draws alone (so do the diagnostics)."""
     learner = _learner()
     batch = make_source(_table(), 16, 0, learner.dtype, learner.device).next()
     state = learner._draws.get_state()
     assert torch.equal(learner.critic_loss(batch), learner.critic_loss(batch))
+    assert torch.equal(state, learner._draws.get_state())
+    spectrum = critic_diagnostics(learner, batch, steps=10)
+    assert math.isfinite(spectrum["lambda_max"]) and spectrum["lambda_max"] > 0
     assert torch.equal(state, learner._draws.get_state())
 
 

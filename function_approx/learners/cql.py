@@ -255,7 +255,9 @@ def _no_parameter_grad(module: nn.Module) -> Iterator[None]:
 
 
 class CQL(Learner):
-    """CQL(H)'s update (module docstring): one step on :math:`\\ell_Q`."""
+    """CQL(H)'s update (module docstring): one step on :math:`\\ell_Q`; on a box of actions one
+    step on :math:`\\ell_\\pi`, then one on :math:`\\ell_Q` of both critics, every sample drawn
+    from the actor as it was before its step (as CORL)."""
 
     name = "cql"
     config_class = CQLConfig
@@ -287,7 +289,8 @@ class CQL(Learner):
 
     @property
     def critic(self):
-        """The network the critic diagnostics read (:mod:`function_approx.diagnostics`)."""
+        """The network the critic diagnostics read (:mod:`function_approx.diagnostics`); on a box
+        of actions the :class:`TwinCritic` (the Hessian over both critics' parameters)."""
         return self.q
 
     def fit_behavior(self, batch) -> dict[str, torch.Tensor]:
