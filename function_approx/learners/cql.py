@@ -184,7 +184,7 @@ def penalty_actions(
             (n, B, head.action_dim), generator=generator, dtype=out.dtype, device=out.device
         )
         uniform = low + (high - low) * u
-        log_volume = float(torch.log(high - low).sum())
+        log_volume = float(torch.log(head.high - head.low).sum())  # float64, on the CPU: no sync
         policy, log_pi = head.rsample(torch.cat([out, next_out]), generator, n=n)
         actions = torch.cat([uniform, policy[:, :B], policy[:, B:]])
         log_density = torch.cat(
