@@ -2,8 +2,8 @@ r"""Experiment: the Logistic-Q-learning authors' practical Q-REPS on CartPole-v1
 
 Usage::
 
-    python bench/cartpole_qreps_authors.py [--variant NAME ...] [--seeds 0-4] [--jobs 2]
-                                           [--json runs.jsonl]
+    python bench/cartpole_qreps_authors.py [--variant NAME ...] [--set FIELD=VALUE ...]
+                                           [--seeds 0-4] [--jobs 2] [--json runs.jsonl]
 
 A standalone re-implementation, from a reading of sebascuri/qreps (``exps/environments/
 cart_pole/cart_pole_run.py`` with ``QREPSAgent``, ``QREPS``, ``QREPSPolicy``,
@@ -35,9 +35,10 @@ The algorithm (``authors``; what the code does, read line by line)
   The shapes: ``ExperienceReplay.all_data`` stacks the stored 0-d actions and rewards into
   (N,) and the states into (N, 4); ``NNQFunction(state, action)`` gathers to (N,), so
   ``td`` is (N,), ``td.unsqueeze(-1)`` is (N, 1) and ``logsumexp(dim=-1)`` runs over one
-  element: the loss is per-sample, LINEAR in δ, and η drops out. With every reward 1 the
-  reward drops out of the gradient as well. Telescoping over an episode (:math:`s'_n =
-  s_{n+1}`, :math:`d = 1` on the last step, which old gym set at the 200-step limit too):
+  element: the loss is per-sample, LINEAR in δ, and η drops out; so does the reward, from the
+  gradient, whatever its values (δ is linear in r, which does not depend on θ). Telescoping
+  over an episode (:math:`s'_n = s_{n+1}`, :math:`d = 1` on the last step, which old gym set
+  at the 200-step limit too):
   :math:`N L = \sum_n [V(s_n) - Q(s_n, a_n)] - \gamma \sum_{\text{episodes}} V(s_0) + \text{const}
   = \tfrac1\alpha \sum_n -\log \mathrm{softmax}(\alpha Q(s_n))_{a_n} - \gamma \sum V(s_0)
   + \text{const}`: behaviour cloning of the batch's own actions, in which an episode weighs its
@@ -70,10 +71,29 @@ Each run: 50 training episodes; its final return is the mean of the last 5 (the 
 
 Results
 -------
-Filled in from the runs below (finals per seed; time per run, 2 processes on a shared 2-core
-machine); the full table and discussion are in ``bench/cartpole_qreps_authors_results.md``.
+The full tables, the commands and the discussion are in
+``bench/cartpole_qreps_authors_results.md``; times are per run with 2 processes on a shared
+2-core machine. Final returns (mean of the last 5 of 50 training episodes) per seed, seeds
+0-4 unless said; the bar needs >= 475 on 4 of 5 seeds. Nothing meets it.
 
-RESULTS_PLACEHOLDER
+- (a) ``authors``: 9, 10, 10, 10, 13 (0/5; seeds 0-19: 0/20, 20 ± 26), 2.7 s/run. With their
+  200-step cap (``authors-v0cap``) 0 of 50 seeds reach 200 within 25 episodes (their seed 0 did at
+  episode 13; the first iteration's logged loss, mean δ and mean V match theirs: 50, 47, 365 over
+  50 seeds against their 58, 54, 345).
+- (b) ``authors-elbe``: 21, 31, 43, 23, 18 (0/5; seeds 0-19: 0/20, 40 ± 29), 2.9 s/run.
+- the brief's reading (ReLU, average live) ``brief``: 13, 11, 10, 21, 15; ``brief-elbe``: 16, 74,
+  58, 52, 22.
+- (c) ``authors-scaled`` 10, 11, 9, 10, 39; ``authors-5ep`` 10, 9, 9, 10, 15;
+  ``authors-scaled-5ep`` 10, 9, 500, 12, 500 (2/5, 3.9 s/run); ``elbe-scaled`` 500, 33, 228, 35,
+  42; ``elbe-5ep`` 15, 34, 54, 20, 20; ``elbe-scaled-5ep`` 10, 56, 500, 28, 17. Best neighbour
+  found: ``--set obs_scale=true rollouts=5 loss=elbe eta=0.03`` 500, 47, 500, 36, 500 (3/5,
+  11 s/run).
+- (d) that one on the fresh seeds 5-9: 500, 34, 54, 35, 49 (1/5; seeds 0-19: 5/20, 228 ± 206).
+- one switch at a time on ``authors-scaled-5ep`` (seeds 0-19, hits / mean): base 3/20, 89; Q̄ live
+  2/20, 66; prior π_old 0/20, 11; ELBE 4/20, 135; no weight decay 1/20, 60; counter per iteration
+  1/20, 39; counter 1 0/20, 21; ReLU 0/20, 19. The per-episode sharpening, the tanh features and
+  the scaled observations matter; the average, the weight decay and the per-sample form do not
+  (the ELBE is at least as good).
 """
 
 from __future__ import annotations
@@ -295,15 +315,46 @@ def _seeds(text: str) -> list[int]:
     return [int(x) for x in text.split(",")]
 
 
+def _overrides(pairs: list[str]) -> dict:
+    fields = {f.name: f.type for f in dataclasses.fields(Variant)}
+    out: dict = {}
+    for pair in pairs:
+        key, _, text = pair.partition("=")
+        if key not in fields:
+            raise SystemExit(f"--set: unknown field {key!r}; fields: {', '.join(fields)}")
+        kind = fields[key]
+        if kind == "bool":
+            out[key] = text.lower() in ("1", "true", "yes")
+        elif kind == "int":
+            out[key] = int(text)
+        elif kind == "float":
+            out[key] = float(text)
+        else:
+            out[key] = text
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variant", nargs="+", default=["authors"], choices=sorted(VARIANTS))
     parser.add_argument("--seeds", default="0-4", help="'0-4' or '0,2,5'")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", type=Path, help="append one JSON line per run")
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override Variant fields of every variant run, e.g. --set obs_scale=true rollouts=5",
+    )
     args = parser.parse_args(argv)
     seeds = _seeds(args.seeds)
-    items = [(name, VARIANTS[name], s) for name in args.variant for s in seeds]
+    overrides = _overrides(args.set)
+    suffix = "".join(f" {k}={v}" for k, v in overrides.items())
+    variants = {
+        name + suffix: dataclasses.replace(VARIANTS[name], **overrides) for name in args.variant
+    }
+    items = [(name, variant, s) for name, variant in variants.items() for s in seeds]
     if args.jobs > 1:
         import multiprocessing
 
@@ -315,14 +366,14 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "a") as f:
             for record in records:
                 f.write(json.dumps(record) + "\n")
-    for name in args.variant:
+    for name in variants:
         runs = [r for r in records if r["variant"] == name]
         finals = [r["final"] for r in runs]
         hits = sum(f >= TARGET for f in finals)
         times = np.mean([r["time_s"] for r in runs])
         text = ", ".join(f"{f:.0f}" for f in finals)
         print(
-            f"{name:20s} seeds {args.seeds}: finals {text}; mean {np.mean(finals):.0f} ± "
+            f"{name:28s} seeds {args.seeds}: finals {text}; mean {np.mean(finals):.0f} ± "
             f"{np.std(finals):.0f}; >= {TARGET:.0f}: {hits}/{len(finals)}; {times:.1f} s/run"
         )
     return 0
