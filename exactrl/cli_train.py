@@ -63,11 +63,12 @@ LEARNERS: dict[str, tuple[str, str]] = {
     "bc": ("BC: maximum-likelihood behaviour cloning", "dataset"),
     "qreps": ("Q-REPS: the (empirical) logistic Bellman error, ELBE or MinMax", "transitions"),
     "reps": ("REPS: the sample-based dual and the weighted-NLL policy", "transitions"),
+    "sac": ("SAC: CQL's actor-critic without the penalty, online from a replay buffer", "replay"),
 }
 
 #: The extra that ``train``/``crosscheck`` need.
 NEURAL_EXTRA = "pip install -e '.[neural]'"
-_DATA_KINDS = ("dataset", "transitions")
+_DATA_KINDS = ("dataset", "transitions", "replay")
 #: Test hook: seconds slept after each step (module docstring).
 SLEEP_ENV = "EXACTRL_TRAIN_SLEEP_S"
 #: Options of the command line itself, never taken from a config field.

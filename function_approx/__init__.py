@@ -32,6 +32,7 @@ LEARNERS: dict[str, tuple[str, str]] = {
     "cql": ("function_approx.learners.cql", "CQL"),
     "cql-im": ("function_approx.learners.cql", "CQLIM"),
     "bc": ("function_approx.learners.bc", "BC"),
+    "sac": ("function_approx.learners.cql", "SAC"),
 }
 
 

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
 def assert_identical(a, b, where: str) -> None:
-    """``a`` and ``b`` (nested dicts, lists, tensors, numbers) equal bit for bit; ``where`` names
+    """``a`` and ``b`` (nested dicts, lists, tensors, arrays, numbers) equal bit for bit; ``where`` names
     the first difference."""
     if isinstance(a, torch.Tensor):
         assert isinstance(b, torch.Tensor) and a.dtype == b.dtype, where
         assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, where
+        assert np.array_equal(a, b), where
     elif isinstance(a, dict):
         assert a.keys() == b.keys(), where
         for key in a:

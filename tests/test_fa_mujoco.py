@@ -153,3 +153,40 @@ def test_sigkill_then_resume_is_bit_identical(root, tmp_path, capsys):
     assert_identical(untimed(resumed["rows"]), untimed(uninterrupted["rows"]), "rows")
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["env"] == ENV and summary["dataset"] == NAME
+
+
+# ------------------------------------------------------------------------------ SAC, online
+
+
+def _sac(steps: int, out=None):
+    cfg = fa.make_config(
+        "sac", defaults="mujoco", steps=steps, start_steps=100, features="mlp:16",
+        batch_size=32, eval_every=10**6, eval_episodes=1, checkpoint_every=10**6,
+    )  # fmt: skip
+    return fa.create(cfg, ENV, out=out)
+
+
+def test_sac_trains_online_and_resumes_bit_identically_mid_episode(tmp_path):
+    """A run saved at step 150 (inside an episode: the replay source rebuilds the simulator by
+    replaying the episode's actions) and continued in a new process-like trainer ends
+    bit-identical to one never stopped: networks, optimizers, buffer, generators, returns."""
+    reference = _sac(300)
+    reference.fit()
+    first = _sac(300)
+    first.fit(stop=lambda step: step >= 150)
+    assert first.step == 150 and first.source._obs is not None  # inside an episode
+    first.save(tmp_path / "sac.pt")
+    resumed = _sac(300)
+    resumed.load(tmp_path / "sac.pt")
+    resumed.fit()
+    assert resumed.source.env_steps == reference.source.env_steps == 300
+    assert_identical(resumed.learner.training_state(), reference.learner.training_state(), "sac")
+    assert_identical(resumed.source.state_dict(), reference.source.state_dict(), "replay")
+    assert reference.source.returns and all(r >= 1 for r in reference.source.returns)
+
+
+def test_sac_is_refused_where_it_cannot_run():
+    with pytest.raises(InvalidInputError, match="sac needs a box of actions"):
+        fa.create(fa.make_config("sac", steps=2), "cartpole")
+    with pytest.raises(InvalidInputError, match="takes no --dataset"):
+        fa.create(fa.make_config("sac", steps=2), ENV, data=NAME)

@@ -91,8 +91,10 @@ if TYPE_CHECKING:
 __all__ = [
     "CQL",
     "CQLIM",
+    "SAC",
     "CQLConfig",
     "CQLIMConfig",
+    "SACConfig",
     "TwinCritic",
     "penalty_actions",
     "sampled_logsumexp",
@@ -319,14 +321,24 @@ class CQL(Learner):
         penalty = torch.logsumexp(q, dim=-1) - taken
         return (batch.weight * (self.config.alpha * penalty + 0.5 * (taken - y).square())).sum()
 
+    @property
+    def penalty_weight(self) -> float:
+        """α, the weight of the penalty (SAC: 0, and the sampled actions are not drawn)."""
+        return self.config.alpha
+
     def _box_critic_loss(self, batch: Batch, generator: torch.Generator) -> torch.Tensor:
         """:math:`\\ell_Q` on a box of actions (module docstring): both critics, one pass."""
         config = self.config
+        alpha = self.penalty_weight
         with torch.no_grad():
             out, next_out = self.pi(torch.cat([batch.obs, batch.next_obs])).chunk(2)
             next_action, next_log_pi = self.head.rsample(next_out, generator)
             soft = self.q_target(batch.next_obs, next_action).min(dim=0).values
             y = batch.reward + batch.discount * (soft - config.ent * next_log_pi)
+        if alpha == 0:  # SAC's (and CQL's at alpha 0) critic loss: the regression alone
+            taken = self.q(batch.obs, batch.action)  # (2, B)
+            return (batch.weight * 0.5 * (taken - y).square()).sum()
+        with torch.no_grad():
             sampled, log_density = penalty_actions(
                 self.head, out, next_out, config.num_samples, generator
             )
@@ -334,7 +346,7 @@ class CQL(Learner):
         q = self.q(batch.obs.expand(len(actions), *batch.obs.shape), actions)  # (2, 3N + 1, B)
         taken = q[:, 0]
         penalty = sampled_logsumexp(q[:, 1:], log_density, dim=1) - taken
-        return (batch.weight * (config.alpha * penalty + 0.5 * (taken - y).square())).sum()
+        return (batch.weight * (alpha * penalty + 0.5 * (taken - y).square())).sum()
 
     def actor_loss(self, batch: Batch, generator: torch.Generator) -> torch.Tensor:
         """:math:`\\ell_\\pi` (module docstring): SAC's, the critics held fixed."""
@@ -421,3 +433,63 @@ class CQLIM(CQL):
         with torch.no_grad():
             log_pi = self.head.log_prob(self.bc(batch.obs), batch.action)
         return batch.reward + self.config.temp * log_pi
+
+
+@dataclasses.dataclass
+class SACConfig(TrainConfig):
+    """SAC's settings (Haarnoja et al. 2018, with a fixed temperature): the actor-critic of CQL on
+    a box of actions without its penalty, trained online from a replay buffer
+    (:class:`function_approx.data.ReplayBatches`).
+
+    Attributes
+    ----------
+    actor : str
+        ``"tanh-gaussian"``, the only head SAC takes (its log π enters the target).
+    ent : float
+        The fixed entropy weight ≥ 0 (SAC's 0.2).
+    actor_lr : float or None
+        The actor's learning rate; None: ``lr``.
+    start_steps : int
+        Environment steps with uniform actions before the policy acts (and learning reads
+        them from the first step: the buffer is never empty).
+    replay_capacity : int
+        Transitions the replay buffer holds (the newest); its contents become the
+        ``medium-replay`` dataset.
+    """
+
+    learner: ClassVar[str] = "sac"
+
+    actor: str = "tanh-gaussian"
+    ent: float = 0.2
+    actor_lr: float | None = None
+    start_steps: int = 5000
+    replay_capacity: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _nonnegative("ent", self.ent)
+        if self.actor_lr is not None:
+            _positive_real("actor_lr", self.actor_lr)
+        _positive_int("start_steps", self.start_steps)
+        _positive_int("replay_capacity", self.replay_capacity)
+
+
+class SAC(CQL):
+    """SAC: :class:`CQL`'s update on a box of actions with no penalty (``penalty_weight`` 0: the
+    critics regress on the soft target only), on online replay batches."""
+
+    name = "sac"
+    config_class = SACConfig
+    data = "replay"
+
+    def __init__(self, config: SACConfig, task: Task) -> None:
+        if not task.continuous:
+            raise InvalidInputError(
+                "sac needs a box of actions (a MuJoCo task, mujoco:ID); on finite action sets use "
+                "the offline learners or qreps/reps"
+            )
+        super().__init__(config, task)
+
+    @property
+    def penalty_weight(self) -> float:
+        return 0.0
