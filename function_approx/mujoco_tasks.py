@@ -883,7 +883,7 @@ def make_dataset(
     episodes: int,
     seed: int = 0,
     name: str | None = None,
-    noise: float = 0.0,
+    noise: float | dict[str, float] = 0.0,
 ) -> str:
     """Collect ``episodes`` episodes of the behaviour policy ``quality`` and write them as a
     Minari dataset; returns its id.
@@ -901,8 +901,9 @@ def make_dataset(
         ``np.random.default_rng(seed)`` draws each episode's reset seed and the policy's noise.
     name : str, optional
         The Minari id (:func:`dataset_id`); default ``exactrl/invertedpendulum/QUALITY-v0``.
-    noise : float
-        Gaussian action noise of ``expert`` and ``medium`` (0: deterministic).
+    noise : float or dict
+        Gaussian action noise of ``expert`` and ``medium`` (0: deterministic), or one per policy,
+        ``{"medium": 1.0, "expert": 0.5}`` (medium-expert; a policy not named gets 0).
 
     Returns
     -------
@@ -939,8 +940,17 @@ def make_dataset(
     rng = np.random.default_rng(seed)
     names = [quality] if quality in POLICY_NAMES else ["medium", "expert"]
     counts = [episodes] if quality in POLICY_NAMES else [(episodes + 1) // 2, episodes // 2]
+    if isinstance(noise, dict):
+        unknown = sorted(set(noise) - {"medium", "expert"})
+        if unknown:
+            raise InvalidInputError(
+                f"noise per policy takes the keys medium and expert; got {unknown[0]!r}"
+            )
+        stds = {n: float(noise.get(n, 0.0)) for n in names}
+    else:
+        stds = {n: noise for n in names}
     policies = {
-        n: behavior_policy(n, env_spec, noise=0.0 if n == "random" else noise) for n in names
+        n: behavior_policy(n, env_spec, noise=0.0 if n == "random" else stds[n]) for n in names
     }
     collected = [
         e
