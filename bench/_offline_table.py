@@ -86,6 +86,9 @@ class Bench:
     packages: tuple[str, ...]
     gamma: float = 0.99
     algos: tuple[str, ...] = ("iql", "eiql", "cql", "bc")
+    #: What else the datasets depend on (per-quality episodes, noise): part of the settings a
+    #: resumed table must share.
+    data_settings: dict = dataclasses.field(default_factory=dict)
 
 
 def settings(bench: Bench, args: argparse.Namespace) -> dict:
@@ -97,6 +100,7 @@ def settings(bench: Bench, args: argparse.Namespace) -> dict:
         "objective": bench.objective,
         "data_episodes": args.data_episodes,
         "data_seed": bench.data_seed,
+        **({"data": bench.data_settings} if bench.data_settings else {}),
     }
 
 
@@ -272,7 +276,7 @@ def write(bench: Bench, results: dict, out: str) -> None:
         + f", gamma {bench.gamma:g}; evaluation: the policy's mode on {s['eval_episodes']} "
         "seeded episodes",
         f"- Objectives: {objective}",
-        f"- Data: {s['data_episodes']} episodes per dataset, collection seed {s['data_seed']}",
+        "- Data: " + "; ".join(results["datasets"][d]["spec"] for d in results["datasets_order"]),
         "",
         *lines,
         "",

@@ -99,20 +99,15 @@ def _make_data(quality: str, scale: int, seed: int):
     """The dataset, written in Minari's format under a temporary root and read back."""
     from function_approx import mujoco_tasks
 
-    previous = os.environ.get("MINARI_DATASETS_PATH")
-    with tempfile.TemporaryDirectory(prefix="exactrl-bench-minari-") as root:
-        os.environ["MINARI_DATASETS_PATH"] = root
-        try:
-            name = mujoco_tasks.make_dataset(
-                ENV, quality, _episodes(quality, scale), seed, name=f"bench-{quality}",
-                noise=NOISE[quality],
-            )  # fmt: skip
-            return mujoco_tasks.load_dataset(name)
-        finally:
-            if previous is None:
-                os.environ.pop("MINARI_DATASETS_PATH", None)
-            else:
-                os.environ["MINARI_DATASETS_PATH"] = previous
+    with (
+        tempfile.TemporaryDirectory(prefix="exactrl-bench-minari-") as root,
+        mujoco_tasks.minari_root(root),
+    ):
+        name = mujoco_tasks.make_dataset(
+            ENV, quality, _episodes(quality, scale), seed, name=f"bench-{quality}",
+            noise=NOISE[quality],
+        )  # fmt: skip
+        return mujoco_tasks.load_dataset(name)
 
 
 def _spec(quality: str, scale: int, seed: int) -> str:
@@ -143,6 +138,7 @@ INVERTED_PENDULUM = _offline_table.Bench(
     spec=_spec,
     normalized=_normalized,
     packages=("torch", "gymnasium", "mujoco", "minari", "scipy"),
+    data_settings={"episodes": EPISODES, "noise": NOISE},
 )
 
 

@@ -24,10 +24,10 @@ import json
 import math
 from typing import Any, TextIO
 
-from exactrl.errors import InvalidInputError
-
 __all__ = ["add_parser", "dataset"]
 
+#: The extra, for the help text (function_approx.mujoco_tasks.MUJOCO_EXTRA: the parser must not
+#: import function_approx, ``tests/test_mujoco_tasks.py`` checks that).
 _EXTRA = "pip install -e '.[mujoco]'"
 
 
@@ -83,15 +83,10 @@ def add_parser(commands: Any) -> None:
 
 
 def _tasks() -> Any:
-    try:
-        import minari  # noqa: F401
-        import mujoco  # noqa: F401
-    except ImportError as error:
-        raise InvalidInputError(
-            f"exactrl dataset needs mujoco and minari ({error.name} is not installed): {_EXTRA}"
-        ) from None
+    """:mod:`function_approx.mujoco_tasks` (numpy/gymnasium), its mujoco and minari checked."""
     from function_approx import mujoco_tasks
 
+    mujoco_tasks.require_mujoco()
     return mujoco_tasks
 
 

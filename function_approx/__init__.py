@@ -19,7 +19,11 @@ This package imports torch; :mod:`exactrl` never imports it (the command line lo
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from function_approx.config import TrainConfig
+    from function_approx.trainer import Trainer
 
 __all__ = ["LEARNERS", "create", "learner_class", "make_config"]
 
@@ -49,7 +53,7 @@ def learner_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def make_config(name: str, *, defaults: str | None = None, **values: Any):
+def make_config(name: str, *, defaults: str | None = None, **values: Any) -> TrainConfig:
     """The config of learner ``name`` with ``values`` set, the others at their defaults: the
     dataclass's, or with ``defaults="mujoco"`` those of
     :data:`function_approx.config.TASK_DEFAULTS` where it has one.
@@ -68,7 +72,7 @@ def make_config(name: str, *, defaults: str | None = None, **values: Any):
     return config_from_dict(learner_class(name).config_class, {**base, **values})
 
 
-def create(cfg, env, **kwargs: Any):
+def create(cfg: TrainConfig, env: Any, **kwargs: Any) -> Trainer:
     """Build the trainer of ``cfg`` on ``env``: see :func:`function_approx.runs.create`."""
     from function_approx.runs import create as _create
 

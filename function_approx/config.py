@@ -14,9 +14,9 @@ from typing import Any, ClassVar
 
 from exactrl.errors import InvalidInputError
 from function_approx.features import parse_features
-from function_approx.networks import ACTORS
 
 __all__ = [
+    "ACTORS",
     "LR_SCHEDULES",
     "OPTIMIZERS",
     "TASK_DEFAULTS",
@@ -28,6 +28,8 @@ __all__ = [
 LR_SCHEDULES = ("cosine", "constant")
 OPTIMIZERS = ("adam", "sgd")
 DTYPES = ("float32", "float64")
+#: The policy heads on a box of actions (``actor``; :func:`function_approx.networks.make_head`).
+ACTORS = ("gaussian", "tanh-gaussian", "deterministic")
 
 
 @dataclasses.dataclass
@@ -51,7 +53,8 @@ class TrainConfig:
     features : str or None
         The ``--features`` spec (:mod:`function_approx.features`); None: the task's default,
         ``onehot`` on tabular tasks, on CartPole ``random-relu:200x2`` for REPS/Q-REPS (the Q-REPS
-        paper's) and ``mlp:64,64`` for the offline learners (the results table's).
+        paper's) and ``mlp:64,64`` for the offline learners (the results table's), on MuJoCo
+        ``mlp:256,256`` (the IQL and CQL papers').
     polyak : float
         Target-network rate: ``target <- target + polyak (net - target)`` after each step; 1
         copies the network.

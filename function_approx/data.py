@@ -22,12 +22,19 @@ the table (Q-REPS' MinMax samplers keep a distribution over those rows).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from exactrl.errors import InvalidInputError
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import gymnasium
+
+    from function_approx.learners.base import Learner
 
 __all__ = [
     "Batch",
@@ -382,8 +389,8 @@ class ReplayBatches:
 
     def __init__(
         self,
-        learner,
-        make_env,
+        learner: Learner,
+        make_env: Callable[[], gymnasium.Env],
         *,
         capacity: int,
         start_steps: int,
@@ -413,10 +420,10 @@ class ReplayBatches:
         }
         self.size = 0  # transitions held
         self.env_steps = 0  # transitions ever pushed
-        self.episodes = 0  # episodes started
+        self.started = 0  # episodes started (``returns`` holds the finished ones)
         self.returns: list[float] = []
         self.rng = np.random.default_rng(seed)
-        self._act = torch.Generator(device="cpu").manual_seed(seed + 1)
+        self._act = torch.Generator(device=device).manual_seed(seed + 1)  # the policy's draws
         self._draw = torch.Generator(device="cpu").manual_seed(seed + 2)
         self._obs: np.ndarray | None = None  # None: the next step resets
         self._episode_seed = 0
@@ -430,7 +437,7 @@ class ReplayBatches:
         self._obs, _ = self.env.reset(seed=self._episode_seed)
         self._episode_actions = []
         self._episode_return = 0.0
-        self.episodes += 1
+        self.started += 1
 
     def _action(self) -> np.ndarray:
         if self.env_steps < self.start_steps:
@@ -444,7 +451,7 @@ class ReplayBatches:
         action = self._action()
         next_obs, reward, terminated, truncated, _ = self.env.step(action)
         row = self.env_steps % self.capacity
-        values = (self._obs, action, reward, next_obs, terminated, truncated, self.episodes - 1)
+        values = (self._obs, action, reward, next_obs, terminated, truncated, self.started - 1)
         for name, value in zip(self._FIELDS, values, strict=True):
             self.buffer[name][row] = value
         self.env_steps += 1
@@ -497,7 +504,7 @@ class ReplayBatches:
             "buffer": {name: self.buffer[name][: self.size].copy() for name in self._FIELDS},
             "size": self.size,
             "env_steps": self.env_steps,
-            "episodes": self.episodes,
+            "started": self.started,
             "returns": list(self.returns),
             "rng": self.rng.bit_generator.state,
             "act": self._act.get_state(),
@@ -510,7 +517,7 @@ class ReplayBatches:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.size, self.env_steps = state["size"], state["env_steps"]
-        self.episodes, self.returns = state["episodes"], list(state["returns"])
+        self.started, self.returns = state["started"], list(state["returns"])
         for name in self._FIELDS:
             self.buffer[name][: self.size] = state["buffer"][name]
         self.rng.bit_generator.state = state["rng"]
@@ -521,9 +528,10 @@ class ReplayBatches:
             self._episode_seed = state["episode_seed"]
             obs, _ = self.env.reset(seed=self._episode_seed)
             actions = list(state["episode_actions"])
+            held = len(actions) - min(len(actions), self.size)  # older steps were overwritten
             for k, action in enumerate(actions):
                 row = (self.env_steps - len(actions) + k) % self.capacity
-                if not np.array_equal(np.float32(obs), self.buffer["obs"][row]):
+                if k >= held and not np.array_equal(np.float32(obs), self.buffer["obs"][row]):
                     raise InvalidInputError(
                         "resume: replaying the episode in progress does not reproduce its "
                         f"observations (step {k}); the environment is not deterministic here"

@@ -355,8 +355,12 @@ def effective_rank(features: torch.Tensor | np.ndarray, delta: float = SRANK_DEL
     return int(torch.searchsorted(share, torch.tensor([1.0 - delta], dtype=share.dtype))[0]) + 1
 
 
-def _features_fn(critic: Any) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    """``critic.features`` or that of the network it wraps (networks.ActionNet -> _Deep)."""
+def _features_fn(critic: Any) -> Callable[..., torch.Tensor] | None:
+    """``critic.features`` or that of the network it wraps (networks.ActionNet -> _Deep); of a
+    twin critic (``critics``, CQL on a box of actions), the first one's."""
+    twins = getattr(critic, "critics", None)
+    if twins is not None:
+        critic = twins[0]
     for module in (critic, getattr(critic, "net", None)):
         fn = getattr(module, "features", None)
         if callable(fn):
@@ -379,8 +383,10 @@ def critic_diagnostics(
     over) and ``critic_loss(batch) -> scalar tensor`` (the critic's objective at the current
     parameters, targets held fixed, exactly the loss its update minimizes). ``srank`` is reported
     when the critic (or the network it wraps) has ``features(obs)``: the input of its last layer,
-    :meth:`function_approx.networks._Deep.features`. Nothing of the learner changes (no ``.grad``
-    is written, no global RNG is drawn), so a run that logs these resumes bit-identically.
+    :meth:`function_approx.networks._Deep.features` (on a box of actions ``features(obs,
+    action)`` of the data's pairs, of the first critic of a twin). Nothing of the learner changes
+    (no ``.grad`` is written, no global RNG is drawn), so a run that logs these resumes
+    bit-identically.
 
     Returns
     -------
@@ -407,8 +413,10 @@ def critic_diagnostics(
     }
     features = _features_fn(critic)
     if features is not None:
+        # a box of actions: the critic's features of the data's (s, a) pairs
+        inputs = (batch.obs, batch.action) if learner.head.continuous else (batch.obs,)
         with torch.no_grad():
-            out["srank"] = float(effective_rank(features(batch.obs), delta))
+            out["srank"] = float(effective_rank(features(*inputs), delta))
     return out
 
 

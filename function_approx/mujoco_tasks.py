@@ -208,7 +208,8 @@ mujoco:Hopper-v5
     return name
 
 
-def _import_mujoco() -> None:
+def require_mujoco() -> None:
+    """Import mujoco and minari, or one line naming the extra that installs them."""
     try:
         import minari  # noqa: F401
         import mujoco  # noqa: F401
@@ -227,7 +228,7 @@ def make_env(spec: str, **kwargs) -> gymnasium.Env:
     ((4,), (1,), 0.04)
     """
     name = env_id(spec)
-    _import_mujoco()
+    require_mujoco()
     return gymnasium.make(name, **kwargs)
 
 
@@ -278,7 +279,9 @@ def upright_state(env_spec: str = "mujoco:InvertedPendulum-v5") -> np.ndarray:
     return np.array([0.0, theta, 0.0, 0.0])
 
 
-def linearize(env_spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6):
+def linearize(
+    env_spec: str = "mujoco:InvertedPendulum-v5", eps: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
     r"""The one-env-step map :math:`z_{t+1} = f(z_t, a_t)`, :math:`z = (q, \dot q)`, linearized at
     the upright rest state :math:`z^*` (:func:`upright_state`), :math:`a = 0`, by central finite
     differences: :math:`f(z^* + \delta, a) \approx z^* + A \delta + B a`.
@@ -421,7 +424,9 @@ class BoxPolicy:
                 f"high {high.tolist()}"
             )
         if not (np.isfinite(self.noise) and self.noise >= 0):
-            raise InvalidInputError(f"BoxPolicy.noise must be >= 0; got noise = {self.noise!r}")
+            raise InvalidInputError(
+                f"the action noise (--noise) must be a finite number >= 0; got {self.noise!r}"
+            )
         object.__setattr__(self, "gain", tuple(tuple(row) for row in gain.tolist()))
         object.__setattr__(self, "bias", tuple(bias.tolist()))
         object.__setattr__(self, "low", tuple(low.tolist()))
@@ -785,7 +790,7 @@ def _default_id(name: str, quality: str) -> str:
 
 
 @contextlib.contextmanager
-def _minari_root(path: str | os.PathLike) -> Iterator[None]:
+def minari_root(path: str | os.PathLike) -> Iterator[None]:
     """Minari's root set to ``path`` for the block (Minari reads ``MINARI_DATASETS_PATH`` at
     each call; not thread-safe)."""
     old = os.environ.get("MINARI_DATASETS_PATH")
@@ -804,7 +809,14 @@ def datasets_root() -> str:
     missing)."""
     from minari.storage.datasets_root_dir import get_dataset_path
 
-    return os.fspath(get_dataset_path())
+    try:
+        return os.fspath(get_dataset_path())
+    except OSError as error:
+        where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+        raise InvalidInputError(
+            f"cannot use the dataset folder {where} ({error.strerror}); set MINARI_DATASETS_PATH "
+            f"to a folder you can write"
+        ) from None
 
 
 def _exists_error(did: str, path: str) -> InvalidInputError:
@@ -843,7 +855,7 @@ def _write(did: str, name: str, episodes: list[_Episode], metadata: dict) -> str
         raise _exists_error(did, target)
     scratch = tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root)
     try:
-        with _minari_root(scratch), warnings.catch_warnings():
+        with minari_root(scratch), warnings.catch_warnings():
             # Minari warns about every optional field left out (code_permalink, author_email)
             warnings.filterwarnings("ignore", message=".*is set to None", category=UserWarning)
             dataset = minari.create_dataset_from_buffers(
@@ -930,7 +942,7 @@ def make_dataset(
     episodes = _check_int("episodes", episodes, 1)
     seed = _check_int("seed", seed, 0)
     did = dataset_id(name) if name is not None else _default_id(name_, quality)
-    _import_mujoco()
+    require_mujoco()
     import minari
 
     target = os.path.join(datasets_root(), did)
@@ -940,6 +952,8 @@ def make_dataset(
     rng = np.random.default_rng(seed)
     names = [quality] if quality in POLICY_NAMES else ["medium", "expert"]
     counts = [episodes] if quality in POLICY_NAMES else [(episodes + 1) // 2, episodes // 2]
+    if quality == "random" and (noise if not isinstance(noise, dict) else any(noise.values())):
+        raise InvalidInputError(f"noise applies to expert and medium, not random; got {noise}")
     if isinstance(noise, dict):
         unknown = sorted(set(noise) - {"medium", "expert"})
         if unknown:
@@ -1013,7 +1027,7 @@ def load_dataset(name_or_id: str) -> MujocoDataset:
     InvalidInputError
         No such dataset under the root (the message names the root and how to make one).
     """
-    _import_mujoco()
+    require_mujoco()
     import minari
 
     did = _resolve(name_or_id)
@@ -1055,15 +1069,15 @@ def load_dataset(name_or_id: str) -> MujocoDataset:
 
 def list_datasets() -> list[dict]:
     """The datasets under Minari's root: one dict each with ``id``, ``env``, ``quality`` (None
-    for one not made here), ``episodes``, ``transitions``, ``mean_return`` (None likewise),
-    ``path``; sorted by id. Read from the metadata only (no episode is loaded)."""
-    _import_mujoco()
+    for one not made here), ``episodes``, ``transitions``, ``mean_return`` and ``std_return``
+    (None likewise), ``path``; sorted by id. Read from the metadata only (no episode is loaded)."""
+    require_mujoco()
     import minari
 
+    root = datasets_root()  # first: a root that cannot be used is one clear line
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # Minari: "Misconfigured dataset ..."
         found = minari.list_local_datasets()
-    root = datasets_root()
     out = []
     for did, raw in sorted(found.items()):
         ours = raw.get(_META_KEY, {})

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -29,7 +30,6 @@ from torch import nn
 from function_approx.features import Features, FeatureSpec, parse_features
 
 __all__ = [
-    "ACTORS",
     "ActionNet",
     "DeterministicHead",
     "DiscreteHead",
@@ -41,9 +41,6 @@ __all__ = [
     "build_state_net",
     "make_head",
 ]
-
-#: The policy heads on a box of actions (``TrainConfig.actor``).
-ACTORS = ("gaussian", "tanh-gaussian", "deterministic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,8 +168,7 @@ class _Deep(nn.Module):
         self.squeeze = out is None
         encoder, width = _encoder(task)
         width += extra
-        self.encoder = encoder
-        layers: list[nn.Module] = []
+        layers: list[nn.Module] = [encoder]  # body[0]; an action joins its output
         for hidden in spec.widths:
             layers += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
@@ -187,10 +183,10 @@ class _Deep(nn.Module):
 
     def features(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """The input of the last layer (the CQL paper's effective-rank diagnostic reads it)."""
-        x = self.encoder(obs)
+        x = self.body[0](obs)
         if action is not None:
             x = torch.cat([x, action], dim=-1)
-        return self.body(x)
+        return self.body[1:](x)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         out = self.out(self.features(obs, action))
@@ -293,7 +289,9 @@ class DiscreteHead:
         return build_action_net(spec, task)
 
     @staticmethod
-    def q_at(critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def q_at(
+        critic: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor, action: torch.Tensor
+    ) -> torch.Tensor:
         """:math:`Q(s_n, a_n)`, (B,), of a critic (a network or any ``obs -> (B, A)``)."""
         return critic(obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)
 
@@ -338,7 +336,11 @@ class _BoxHead:
         return build_pair_net(spec, task)
 
     @staticmethod
-    def q_at(critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def q_at(
+        critic: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        obs: torch.Tensor,
+        action: torch.Tensor,
+    ) -> torch.Tensor:
         """:math:`Q(s_n, a_n)`, (B,)."""
         return critic(obs, action)
 
@@ -445,7 +447,9 @@ class DeterministicHead(_BoxHead):
         return self.clip(out)
 
 
-def make_head(task: Task, actor: str = "gaussian"):
+def make_head(
+    task: Task, actor: str = "gaussian"
+) -> DiscreteHead | GaussianHead | DeterministicHead:
     """The head of ``task``: :class:`DiscreteHead` on a finite action set, else the ``actor``
     (one of :data:`ACTORS`) on the box."""
     if not task.continuous:
@@ -455,5 +459,6 @@ def make_head(task: Task, actor: str = "gaussian"):
     if actor in ("gaussian", "tanh-gaussian"):
         return GaussianHead(task, tanh=actor == "tanh-gaussian")
     from exactrl.errors import InvalidInputError
+    from function_approx.config import ACTORS
 
     raise InvalidInputError(f"actor must be one of {', '.join(ACTORS)}; got {actor!r}")

@@ -108,11 +108,12 @@ class TabularRun(Trainer):
 
 
 class GymRun(Trainer):
-    """A :class:`~function_approx.trainer.Trainer` on CartPole (module docstring).
+    """A :class:`~function_approx.trainer.Trainer` on a vector task, CartPole or MuJoCo (module
+    docstring).
 
     Attributes
     ----------
-    data : GymDataset or None
+    data : GymDataset, MujocoDataset or None
         The offline dataset (None online: the episodes are in ``source.returns``).
     gamma : float
     """
@@ -128,12 +129,13 @@ def is_gym(env) -> bool:
     return isinstance(env, str) and env.strip().lower() in {e.lower() for e in GYM_ENVS}
 
 
-#: CartPole's discount unless a learner's config sets ``gamma`` (the Q-REPS paper's 0.99).
+#: The discount of the vector tasks (CartPole, MuJoCo) unless a learner's config sets ``gamma``
+#: (the Q-REPS paper's and the offline RL papers' 0.99).
 GYM_GAMMA = 0.99
 
 
 def cfg_gamma(cfg: TrainConfig) -> float:
-    """The discount of a CartPole run: the config's ``gamma`` if it has one, else
+    """The discount of a vector-task run: the config's ``gamma`` if it has one, else
     :data:`GYM_GAMMA`."""
     gamma = getattr(cfg, "gamma", None)
     return GYM_GAMMA if gamma is None else float(gamma)
@@ -189,6 +191,35 @@ def _gym_evaluator(run: GymRun):
     )
 
 
+def _check_obs_scale(cfg: TrainConfig, obs_dim: int, where: str) -> None:
+    if cfg.obs_scale is not None and len(cfg.obs_scale) != obs_dim:
+        raise InvalidInputError(
+            f"obs_scale needs one number per observation coordinate ({obs_dim} on {where}); got "
+            f"{len(cfg.obs_scale)}: {list(cfg.obs_scale)}"
+        )
+
+
+def _vector_run(cfg: TrainConfig, cls, task: Task, env: str, source_of, evaluator, *, out,
+                evaluate, meta) -> GymRun:  # fmt: skip
+    """What the CartPole and the MuJoCo runs share: the seeded learner, its batch source
+    (``source_of(learner, dtype, device, record) -> (data, source, table or None)``, None for
+    online sources), the run, its evaluation (``evaluate``, else ``evaluator(run)``) and the
+    critic diagnostics (which need the fixed table of an offline source)."""
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    learner = cls(cfg, task)
+    record = {"algorithm": cfg.learner, "env": env, **(meta or {})}
+    data, source, table = source_of(learner, dtype, device, record)
+    run = GymRun(learner, source, data=data, gamma=task.gamma, out=out, meta=record)
+    run.evaluate_fn = evaluate or evaluator(run)
+    if cfg.diagnostics:
+        if table is None:
+            raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
+        _with_diagnostics(run, table, dtype, device)
+    return run
+
+
 def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> GymRun:
     from function_approx import gym_tasks
     from function_approx.data import OnlineBatches
@@ -202,51 +233,41 @@ def _create_gym(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -> G
         online=online,
         obs_scale=cfg.obs_scale,
     )
-    if cfg.obs_scale is not None and len(cfg.obs_scale) != gym_tasks.OBS_DIM:
-        raise InvalidInputError(
-            f"obs_scale needs one number per observation coordinate ({gym_tasks.OBS_DIM} on "
-            f"CartPole); got {len(cfg.obs_scale)}: {list(cfg.obs_scale)}"
-        )
-    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
-    device = torch.device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    learner = cls(cfg, task)
-    record = {"algorithm": cfg.learner, "env": env, **(meta or {})}
-    if online:
-        if data is not None:
-            raise InvalidInputError(
-                f"{cfg.learner} trains online on CartPole; it takes no --dataset"
+    _check_obs_scale(cfg, gym_tasks.OBS_DIM, "CartPole")
+
+    def source_of(learner, dtype, device, record):
+        if online:
+            if data is not None:
+                raise InvalidInputError(
+                    f"{cfg.learner} trains online on CartPole; it takes no --dataset"
+                )
+            source = OnlineBatches(
+                learner,
+                gym_tasks.collect_episodes,
+                lambda episodes: gym_tasks.batch_arrays(episodes, gamma),
+                episodes=cfg.iteration_episodes,
+                iteration_steps=cfg.iteration_steps,
+                batch_size=cfg.batch_size,
+                seed=cfg.seed,
+                dtype=dtype,
+                device=device,
             )
-        source = OnlineBatches(
-            learner,
-            gym_tasks.collect_episodes,
-            lambda episodes: gym_tasks.batch_arrays(episodes, gamma),
-            episodes=cfg.iteration_episodes,
-            iteration_steps=cfg.iteration_steps,
-            batch_size=cfg.batch_size,
-            seed=cfg.seed,
-            dtype=dtype,
-            device=device,
-        )
-    else:
-        data = DEFAULT_GYM_DATASET if data is None else data
-        if isinstance(data, str):
-            record.setdefault("dataset", data)
-            data = gym_tasks.gym_dataset_from_spec(data)
-        if not isinstance(data, gym_tasks.GymDataset):
+            return None, source, None
+        given = DEFAULT_GYM_DATASET if data is None else data
+        if isinstance(given, str):
+            record.setdefault("dataset", given)
+            given = gym_tasks.gym_dataset_from_spec(given)
+        if not isinstance(given, gym_tasks.GymDataset):
             raise InvalidInputError(
                 f"offline learners on CartPole train on a GymDataset or a spec "
-                f"cartpole:QUALITY[,episodes=N][,seed=S]; got {type(data).__name__}"
+                f"cartpole:QUALITY[,episodes=N][,seed=S]; got {type(given).__name__}"
             )
-        table = TransitionTable(**gym_tasks.batch_arrays(data, gamma), tabular=False)
-        source = make_source(table, cfg.batch_size, cfg.seed, dtype, device)
-    run = GymRun(learner, source, data=data, gamma=gamma, out=out, meta=record)
-    run.evaluate_fn = evaluate or _gym_evaluator(run)
-    if cfg.diagnostics:
-        if online:
-            raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
-        _with_diagnostics(run, table, dtype, device)
-    return run
+        table = TransitionTable(**gym_tasks.batch_arrays(given, gamma), tabular=False)
+        return given, make_source(table, cfg.batch_size, cfg.seed, dtype, device), table
+
+    return _vector_run(
+        cfg, cls, task, env, source_of, _gym_evaluator, out=out, evaluate=evaluate, meta=meta
+    )
 
 
 def is_mujoco(env) -> bool:
@@ -266,11 +287,7 @@ def _create_mujoco(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -
     obs_dim = int(np.prod(probe.observation_space.shape))
     probe.close()
     gamma = cfg_gamma(cfg)
-    if cfg.obs_scale is not None and len(cfg.obs_scale) != obs_dim:
-        raise InvalidInputError(
-            f"obs_scale needs one number per observation coordinate ({obs_dim} on {spec}); got "
-            f"{len(cfg.obs_scale)}: {list(cfg.obs_scale)}"
-        )
+    _check_obs_scale(cfg, obs_dim, spec)
     task = Task(
         num_actions=None,
         gamma=gamma,
@@ -280,70 +297,69 @@ def _create_mujoco(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -
         action_low=tuple(float(x) for x in np.ravel(space.low)),
         action_high=tuple(float(x) for x in np.ravel(space.high)),
     )
-    if not cls.continuous:
+    if not cls.box_actions:
         raise InvalidInputError(
             f"{cfg.learner} needs a finite action set; on {spec} (a box of actions) use one of "
             f"{', '.join(_continuous_learners())}"
         )
-    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
-    device = torch.device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    learner = cls(cfg, task)
-    record = {"algorithm": cfg.learner, "env": spec, **(meta or {})}
-    table = None
-    if cls.data == "replay":
-        if data is not None:
-            raise InvalidInputError(f"{cfg.learner} trains online on {spec}; it takes no --dataset")
-        source = ReplayBatches(
-            learner,
-            lambda: mujoco_tasks.make_env(spec),
-            capacity=cfg.replay_capacity,
-            start_steps=cfg.start_steps,
-            batch_size=cfg.batch_size or DEFAULT_REPLAY_BATCH,
-            seed=cfg.seed,
-            gamma=gamma,
-            dtype=dtype,
-            device=device,
-        )
-    else:
+
+    def source_of(learner, dtype, device, record):
+        if cls.data == "replay":
+            if data is not None:
+                raise InvalidInputError(
+                    f"{cfg.learner} trains online on {spec}; it takes no --dataset"
+                )
+            source = ReplayBatches(
+                learner,
+                lambda: mujoco_tasks.make_env(spec),
+                capacity=cfg.replay_capacity,
+                start_steps=cfg.start_steps,
+                batch_size=cfg.batch_size or DEFAULT_REPLAY_BATCH,
+                seed=cfg.seed,
+                gamma=gamma,
+                dtype=dtype,
+                device=device,
+            )
+            return None, source, None
         if data is None:
             raise InvalidInputError(
                 f"{cfg.learner} on {spec} needs --dataset NAME (make one with: exactrl dataset "
                 f"make {spec} --quality medium --episodes 100; list them with exactrl dataset list)"
             )
-        if isinstance(data, str):
-            record.setdefault("dataset", data)
-            data = mujoco_tasks.load_dataset(data)
-        if not isinstance(data, mujoco_tasks.MujocoDataset):
+        given = data
+        if isinstance(given, str):
+            record.setdefault("dataset", given)
+            given = mujoco_tasks.load_dataset(given)
+        if not isinstance(given, mujoco_tasks.MujocoDataset):
             raise InvalidInputError(
                 f"offline learners on {spec} train on a MujocoDataset or a dataset name; got "
-                f"{type(data).__name__}"
+                f"{type(given).__name__}"
             )
-        made_on = data.metadata.get("env_id")
+        made_on = given.metadata.get("env_id")
         if made_on is not None and made_on != mujoco_tasks.env_id(spec):
             raise InvalidInputError(
                 f"the dataset was made on {made_on}, not {mujoco_tasks.env_id(spec)}; train on "
                 f"mujoco:{made_on} or make a dataset for {spec}"
             )
-        table = TransitionTable(**mujoco_tasks.batch_arrays(data, gamma), tabular=False)
-        source = make_source(table, cfg.batch_size, cfg.seed, dtype, device)
-    run = GymRun(learner, source, data=data, gamma=gamma, out=out, meta=record)
-    run.evaluate_fn = evaluate or _rollout_evaluator(
-        run,
-        lambda act, n, seed: mujoco_tasks.rollouts(spec, act, n, seed),
-        lambda mean: mujoco_tasks.normalized_score(spec, mean),
+        table = TransitionTable(**mujoco_tasks.batch_arrays(given, gamma), tabular=False)
+        return given, make_source(table, cfg.batch_size, cfg.seed, dtype, device), table
+
+    def evaluator(run: GymRun):
+        return _rollout_evaluator(
+            run,
+            lambda act, n, seed: mujoco_tasks.rollouts(spec, act, n, seed),
+            lambda mean: mujoco_tasks.normalized_score(spec, mean),
+        )
+
+    return _vector_run(
+        cfg, cls, task, spec, source_of, evaluator, out=out, evaluate=evaluate, meta=meta
     )
-    if cfg.diagnostics:
-        if table is None:
-            raise InvalidInputError("diagnostics: online learners have no fixed batch to read")
-        _with_diagnostics(run, table, dtype, device)
-    return run
 
 
 def _continuous_learners() -> list[str]:
     import function_approx
 
-    return [n for n in function_approx.LEARNERS if function_approx.learner_class(n).continuous]
+    return [n for n in function_approx.LEARNERS if function_approx.learner_class(n).box_actions]
 
 
 def _with_diagnostics(run: Trainer, table: TransitionTable, dtype, device) -> None:
@@ -482,16 +498,17 @@ def create(
     cfg : TrainConfig
         A learner's config (``function_approx.make_config("iql", ...)``).
     env : str or TabularMDP
-        An exactrl ``ENV`` string, an MDP, or ``cartpole``.
-    data : Dataset, str, Transitions or int, optional
-        Offline learners: a Dataset or a ``--dataset`` spec. REPS/Q-REPS: Transitions or their
-        number N.
+        An exactrl ``ENV`` string, an MDP, ``cartpole`` or ``mujoco:ID``.
+    data : Dataset, GymDataset, MujocoDataset, str, Transitions or int, optional
+        Offline learners: a dataset or a ``--dataset`` spec (on MuJoCo a dataset name).
+        REPS/Q-REPS on a tabular ENV: Transitions or their number N. Online learners: None.
     linear_features : Features, optional
         The user's ``phi``/``psi`` for the config's ``features="linear"``.
     out : path, optional
         The run folder (:mod:`function_approx.trainer`).
     evaluate : callable, optional
-        ``evaluate(learner) -> {name: float}``; default: the policy's exact value.
+        ``evaluate(learner) -> {name: float}``; default: the policy's exact value on a tabular
+        ENV, seeded roll-outs of its mode on a vector task (module docstring).
     meta : dict, optional
         Recorded in ``config.json`` and ``summary.json``.
     """

@@ -100,13 +100,18 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         f.write(text.getvalue())
 
 
-def _differences(saved: dict[str, Any], mine: dict[str, Any]) -> list[str]:
-    """``"key saved, not mine"`` for each setting of a run folder that differs from ours."""
+def _differences(
+    saved: dict[str, Any], mine: dict[str, Any], defaults: dict[str, Any] | None = None
+) -> list[str]:
+    """``"key saved, not mine"`` for each setting of a run folder that differs from ours. A field
+    the saved config lacks (a run made before the field existed) counts as its default there."""
     out = []
     for key in ("algorithm", "env", "dataset"):
         if saved.get(key) != mine.get(key):
             out.append(f"{key} {json.dumps(saved.get(key))}, not {json.dumps(mine.get(key))}")
-    old, new = saved.get("config", {}), mine.get("config", {})
+    old, new = dict(saved.get("config", {})), mine.get("config", {})
+    for key, value in (defaults or {}).items():
+        old.setdefault(key, value)
     for key in sorted(set(old) | set(new)):
         if old.get(key) != new.get(key):
             out.append(f"{key} {json.dumps(old.get(key))}, not {json.dumps(new.get(key))}")
@@ -195,7 +200,16 @@ class Trainer:
             saved = json.loads(config_path.read_text()) if config_path.exists() else None
             mine = json.loads(json.dumps(self.config_record(), allow_nan=True))
             if saved is not None:
-                differences = _differences(saved, mine)
+                defaults = json.loads(
+                    json.dumps(
+                        {
+                            f.name: f.default
+                            for f in dataclasses.fields(self.config)
+                            if f.default is not dataclasses.MISSING
+                        }
+                    )
+                )
+                differences = _differences(saved, mine, defaults)
                 if differences:
                     raise InvalidInputError(
                         f"--resume: the run in {self.out} was made with "

@@ -242,3 +242,27 @@ def test_default_features_follow_the_task():
         fa.make_config("bc", steps=1), "cartpole", data="cartpole:random,episodes=2"
     )
     assert offline.config.features == "mlp:64,64"
+
+
+def test_a_run_made_before_a_field_existed_resumes(tmp_path):
+    """config.json of an older version lacks the fields added since (here ``actor``): resuming
+    with that field at its default is the same run; another value is a difference, named."""
+    out = tmp_path / "run"
+    run = fa.create(fa.make_config("iql", steps=4, checkpoint_every=2), "nchain:gamma=0.9", out=out)
+    run.prepare()
+    run.fit()
+    record = json.loads((out / "config.json").read_text())
+    del record["config"]["actor"]
+    (out / "config.json").write_text(json.dumps(record))
+    again = fa.create(
+        fa.make_config("iql", steps=4, checkpoint_every=2), "nchain:gamma=0.9", out=out
+    )
+    again.prepare(resume=True)
+    assert again.step == 4
+    other = fa.create(
+        fa.make_config("iql", steps=4, checkpoint_every=2, actor="deterministic"),
+        "nchain:gamma=0.9",
+        out=out,
+    )
+    with pytest.raises(InvalidInputError, match='actor "gaussian", not "deterministic"'):
+        other.prepare(resume=True)

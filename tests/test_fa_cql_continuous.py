@@ -231,6 +231,12 @@ def test_critic_loss_without_a_generator_is_a_function_of_the_parameters():
     spectrum = critic_diagnostics(learner, batch, steps=10)
     assert math.isfinite(spectrum["lambda_max"]) and spectrum["lambda_max"] > 0
     assert torch.equal(state, learner._draws.get_state())
+    # the effective rank of the first critic's last-layer features of the data's (s, a):
+    # between 1 and the width (16) and the batch (16)
+    first = learner.q.critics[0].net
+    with torch.no_grad():
+        width = first.features(batch.obs, batch.action).shape[1]
+    assert 1 <= spectrum["srank"] <= min(width, len(batch))
 
 
 def test_resume_is_bit_identical():
@@ -264,7 +270,7 @@ def test_resume_is_bit_identical():
 
 def test_refusals_are_one_line():
     with pytest.raises(
-        InvalidInputError, match="cql on a box of actions needs actor='tanh-gaussian'"
+        InvalidInputError, match="cql on a box of actions needs --actor tanh-gaussian"
     ):
         _learner(actor="gaussian")
     with pytest.raises(InvalidInputError, match="cql-im needs a finite action set"):
@@ -284,3 +290,41 @@ def test_the_actor_default_reaches_the_command_line():
     assert field.defaults["cql"] == "tanh-gaussian" and field.defaults["iql"] == "gaussian"
     assert fa.make_config("cql").actor == "tanh-gaussian"
     assert fa.make_config("iql").actor == "gaussian"
+
+
+@pytest.mark.parametrize("backup_entropy", [False, True])
+def test_the_box_losses_against_a_hand_computed_target(backup_entropy):
+    """At alpha = 0 the critic loss is the twin regression on y = r + d (min_i Qbar_i(s', a') -
+    [ent log pi(a'|s')]), a' ~ pi(s'), and the actor loss sum w (ent log pi(a~|s) - min_i
+    Q_i(s, a~)): both recomputed here from the networks (the same seeded draws), with one
+    terminated row (d = 0: no bootstrap) and unequal weights. A max instead of the min, the
+    entropy term's sign or presence, or gamma in place of d fails it."""
+    torch.manual_seed(0)
+    cfg = CQLConfig(features="mlp:8", alpha=0.0, ent=0.3, backup_entropy=backup_entropy)
+    learner = CQL(cfg, _task())
+    with torch.no_grad():  # the target copy apart from the critics: reading one for the other fails
+        for p in learner.q_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    source = make_source(_table(n=6), None, 0, torch.float32, torch.device("cpu"))
+    batch = source.next()
+    batch.discount = torch.tensor([0.9, 0.9, 0.0, 0.9, 0.9, 0.9])
+    batch.weight = torch.tensor([0.1, 0.3, 0.2, 0.1, 0.2, 0.1])
+    got = learner.critic_loss(batch, torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        next_out = learner.pi(batch.next_obs)
+        a2, log_pi2 = learner.head.rsample(next_out, torch.Generator().manual_seed(7))
+        first, second = learner.q_target.critics
+        bootstrap = torch.minimum(first(batch.next_obs, a2), second(batch.next_obs, a2))
+        if backup_entropy:
+            bootstrap = bootstrap - 0.3 * log_pi2
+        y = batch.reward + batch.discount * bootstrap
+        q1, q2 = (c(batch.obs, batch.action) for c in learner.q.critics)
+        want = (batch.weight * 0.5 * ((q1 - y) ** 2 + (q2 - y) ** 2)).sum()
+    torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
+
+    got = learner.actor_loss(batch, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        a1, log_pi1 = learner.head.rsample(learner.pi(batch.obs), torch.Generator().manual_seed(3))
+        q_min = torch.minimum(*(c(batch.obs, a1) for c in learner.q.critics))
+        want = (batch.weight * (0.3 * log_pi1 - q_min)).sum()
+    torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)

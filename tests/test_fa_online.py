@@ -82,8 +82,8 @@ def test_obs_scale_divides_the_observations_before_the_features():
     torch.manual_seed(0)
     scaled = build_action_net("random-relu:16x2", scaled_task)
     with torch.no_grad():
-        first = raw.net.body[0]
-        assert torch.equal(first.weight, scaled.net.body[0].weight)
+        first = raw.net.body[1]
+        assert torch.equal(first.weight, scaled.net.body[1].weight)
         f_scaled = scaled.net.features(obs)
         f_raw = raw.net.features(obs)
         first.weight.div_(torch.tensor(gym_tasks.OBS_SCALE))

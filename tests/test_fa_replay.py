@@ -116,3 +116,45 @@ def test_a_state_from_another_environment_is_refused():
     state["episode_seed"] += 1  # the replayed episode starts elsewhere
     with pytest.raises(InvalidInputError, match="not deterministic"):
         _source().load_state_dict(state)
+
+
+def test_resume_when_the_episode_in_progress_outgrew_the_buffer():
+    """130 steps into a 200-step episode with a 50-transition buffer: the replay rebuilds the
+    simulator from all 130 actions but can only check the 50 observations still held."""
+    reference = _source(capacity=50)
+    expected = [reference.next() for _ in range(170)]
+    first = _source(capacity=50)
+    for _ in range(130):
+        first.next()
+    resumed = _source(capacity=50, seed=99)
+    resumed.load_state_dict(first.state_dict())
+    for want in expected[130:]:
+        got = resumed.next()
+        torch.testing.assert_close(got.obs, want.obs, rtol=0, atol=0)
+        torch.testing.assert_close(got.action, want.action, rtol=0, atol=0)
+
+
+def test_terminal_transitions_do_not_bootstrap():
+    """InvertedPendulum-v5 terminates when the pole falls: those rows get discount 0 in the
+    batches, the others gamma (a truncation at 1000 steps would bootstrap)."""
+    pytest.importorskip("mujoco")
+    env = gymnasium.make("InvertedPendulum-v5")
+    space = env.action_space
+    task = Task(
+        num_actions=None, gamma=0.99, obs_dim=4, action_dim=1,
+        action_low=tuple(space.low.tolist()), action_high=tuple(space.high.tolist()),
+    )  # fmt: skip
+    torch.manual_seed(0)
+    source = ReplayBatches(
+        BC(make_config("bc", features="mlp:8"), task),
+        lambda: gymnasium.make("InvertedPendulum-v5"),
+        capacity=500, start_steps=500, batch_size=500, seed=0, gamma=0.99,
+        dtype=torch.float64, device=torch.device("cpu"),
+    )  # fmt: skip
+    for _ in range(200):
+        batch = source.next()
+    table = source.table()
+    assert table["terminated"].sum() == len(source.returns) > 5  # random actions: short episodes
+    done = torch.as_tensor(table["terminated"][batch.index.numpy()])
+    assert torch.equal(batch.discount == 0, done)
+    assert torch.all(batch.discount[~done] == 0.99)

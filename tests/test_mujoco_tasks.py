@@ -291,3 +291,9 @@ def test_the_command_line_parser_stays_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     loaded = set(out.stdout.split())
     assert not loaded & {"mujoco", "minari", "h5py", "torch", "function_approx"}, loaded
+
+
+def test_the_light_parser_names_the_same_extra():
+    from exactrl import cli_dataset
+
+    assert cli_dataset._EXTRA == mujoco_tasks.MUJOCO_EXTRA

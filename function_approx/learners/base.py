@@ -56,17 +56,21 @@ class Learner(nn.Module):
     #: What it trains on: "dataset" (offline) or "transitions" (i.i.d. from an occupancy measure).
     data: ClassVar[str] = "dataset"
     #: Whether the learner is written for a box of actions too (through ``head`` only).
-    continuous: ClassVar[bool] = False
+    box_actions: ClassVar[bool] = False
 
     def __init__(self, config: TrainConfig, task: Task) -> None:
         super().__init__()
         self.config = config
         self.task = task
-        if task.continuous and not self.continuous:
+        if task.continuous and not self.box_actions:
+            import function_approx
             from exactrl.errors import InvalidInputError
 
+            fa = function_approx
+            box = [n for n in fa.LEARNERS if fa.learner_class(n).box_actions]
             raise InvalidInputError(
-                f"{self.name} needs a finite action set; on a box of actions use iql, bc or cql"
+                f"{self.name} needs a finite action set; on a box of actions use one of "
+                f"{', '.join(box)}"
             )
         self.head = make_head(task, config.actor)
         self._optimizers: dict[str, torch.optim.Optimizer] = {}

@@ -26,7 +26,7 @@ import torch
 
 from function_approx.config import TrainConfig
 from function_approx.learners.base import Learner
-from function_approx.networks import Task
+from function_approx.networks import DeterministicHead, DiscreteHead, GaussianHead, Task
 
 if TYPE_CHECKING:
     from function_approx.data import Batch
@@ -34,7 +34,9 @@ if TYPE_CHECKING:
 __all__ = ["BC", "BCConfig", "nll_loss"]
 
 
-def nll_loss(head, logits: torch.Tensor, batch: Batch) -> torch.Tensor:
+def nll_loss(
+    head: DiscreteHead | GaussianHead | DeterministicHead, logits: torch.Tensor, batch: Batch
+) -> torch.Tensor:
     r""":math:`-\sum_n w_n \log\pi(a_n\mid s_n)` for the policy ``head`` on its network's
     outputs ``logits``."""
     return -(batch.weight * head.log_prob(logits, batch.action)).sum()
@@ -53,7 +55,7 @@ class BC(Learner):
 
     name = "bc"
     config_class = BCConfig
-    continuous = True
+    box_actions = True
 
     def __init__(self, config: BCConfig, task: Task) -> None:
         super().__init__(config, task)

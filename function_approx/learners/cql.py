@@ -45,10 +45,13 @@ critics :math:`Q_1, Q_2` (clipped double Q), with ``ent`` the fixed entropy weig
              - Q_i(s_n, a_n)\big) + \tfrac12\big(Q_i(s_n, a_n) - y_n\big)^2\Big],\quad
     y_n = r_n + d_n\big(\min_i \bar Q_i(s'_n, a'_n) - \mathrm{ent}\,\log\pi(a'_n\mid s'_n)\big),
 
-with :math:`a'_n \sim \pi(\cdot\mid s'_n)`. The integral :math:`\log\int e^{Q(s,a)}\,da` that
-replaces the log-sum-exp has no closed form; :math:`\widehat{\mathrm{LSE}}` is the paper's
-importance-sampled estimate (:func:`penalty_actions`, :func:`sampled_logsumexp`): N actions
-uniform in the box (density :math:`1/\mathrm{vol}`), N from :math:`\pi(\cdot\mid s)`, N from
+with :math:`a'_n \sim \pi(\cdot\mid s'_n)` and the entropy term of the target only with
+``backup_entropy`` (SAC's soft value; off by default, as CORL's CQL, so that Q estimates the plain
+discounted return that the value check compares with a Monte-Carlo return). The integral
+:math:`\log\int e^{Q(s,a)}\,da` that replaces the log-sum-exp has no closed form;
+:math:`\widehat{\mathrm{LSE}}` is the paper's importance-sampled estimate
+(:func:`penalty_actions`, :func:`sampled_logsumexp`): N actions uniform in the box (density
+:math:`1/\mathrm{vol}`), N from :math:`\pi(\cdot\mid s)`, N from
 :math:`\pi(\cdot\mid s')`, each with the density :math:`p_m` of its own proposal,
 
 .. math::
@@ -131,6 +134,10 @@ class CQLConfig(TrainConfig):
     actor_lr : float or None
         Box of actions: the actor's learning rate; None: ``lr`` (the CQL paper's code: 1e-4 for
         the actor, 3e-4 for the critics).
+    backup_entropy : bool
+        Box of actions: subtract ``ent · log π(a'|s')`` in the target (SAC's soft value). False
+        (CORL's CQL default): Q estimates the plain discounted return, what the value check
+        compares with a Monte-Carlo return.
     """
 
     learner: ClassVar[str] = "cql"
@@ -140,6 +147,7 @@ class CQLConfig(TrainConfig):
     num_samples: int = 10
     ent: float = 0.2
     actor_lr: float | None = None
+    backup_entropy: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -148,6 +156,12 @@ class CQLConfig(TrainConfig):
         _nonnegative("ent", self.ent)
         if self.actor_lr is not None:
             _positive_real("actor_lr", self.actor_lr)
+        _flag("backup_entropy", self.backup_entropy)
+
+
+def _flag(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise InvalidInputError(f"{name} must be True or False; got {value!r}")
 
 
 def penalty_actions(
@@ -257,13 +271,13 @@ def _no_parameter_grad(module: nn.Module) -> Iterator[None]:
 
 
 class CQL(Learner):
-    """CQL(H)'s update (module docstring): one step on :math:`\\ell_Q`; on a box of actions one
-    step on :math:`\\ell_\\pi`, then one on :math:`\\ell_Q` of both critics, every sample drawn
-    from the actor as it was before its step (as CORL)."""
+    """CQL(H)'s update (module docstring): one step on :math:`\\ell_Q`; on a box of actions both
+    losses first, every action drawn from the actor as it was, then one step on
+    :math:`\\ell_\\pi` and one on :math:`\\ell_Q` of both critics (as CORL)."""
 
     name = "cql"
     config_class = CQLConfig
-    continuous = True
+    box_actions = True
 
     def __init__(self, config: CQLConfig, task: Task) -> None:
         super().__init__(config, task)
@@ -274,8 +288,8 @@ class CQL(Learner):
             return
         if config.actor != "tanh-gaussian":
             raise InvalidInputError(
-                f"cql on a box of actions needs actor='tanh-gaussian' (its log-sum-exp integrates "
-                f"over the box, so the policy's draws must lie in it); got {config.actor!r}"
+                f"{self.name} on a box of actions needs --actor tanh-gaussian (the actor's draws "
+                f"must lie in the box, where the critics are trained); got {config.actor!r}"
             )
         critic = self.head.critic
         self.q = self.place(
@@ -333,8 +347,10 @@ class CQL(Learner):
         with torch.no_grad():
             out, next_out = self.pi(torch.cat([batch.obs, batch.next_obs])).chunk(2)
             next_action, next_log_pi = self.head.rsample(next_out, generator)
-            soft = self.q_target(batch.next_obs, next_action).min(dim=0).values
-            y = batch.reward + batch.discount * (soft - config.ent * next_log_pi)
+            value = self.q_target(batch.next_obs, next_action).min(dim=0).values
+            if config.backup_entropy:  # the soft value of the stochastic actor
+                value = value - config.ent * next_log_pi
+            y = batch.reward + batch.discount * value
         if alpha == 0:  # SAC's (and CQL's at alpha 0) critic loss: the regression alone
             taken = self.q(batch.obs, batch.action)  # (2, B)
             return (batch.weight * 0.5 * (taken - y).square()).sum()
@@ -357,9 +373,11 @@ class CQL(Learner):
 
     def update(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         if self.head.continuous:
+            # both losses before either step: every action is drawn from the actor as it was
+            # (the critics' parameters do not move in the actor's step, so q_loss stays valid)
             policy_loss = self.actor_loss(batch, self._draws)
-            self.minimize("pi", policy_loss)
             q_loss = self.critic_loss(batch, self._draws)
+            self.minimize("pi", policy_loss)
             self.minimize("q", q_loss)
             return {"policy_loss": policy_loss.detach(), "q_loss": q_loss.detach()}
         logged = self.fit_behavior(batch)
@@ -416,7 +434,7 @@ class CQLIM(CQL):
 
     name = "cql-im"
     config_class = CQLIMConfig
-    continuous = False  # its BC bonus on a box of actions is not written
+    box_actions = False  # its BC bonus on a box of actions is not written
 
     def __init__(self, config: CQLIMConfig, task: Task) -> None:
         super().__init__(config, task)
@@ -455,6 +473,13 @@ class SACConfig(TrainConfig):
     replay_capacity : int
         Transitions the replay buffer holds (the newest); its contents become the
         ``medium-replay`` dataset.
+    backup_entropy : bool
+        The soft target of SAC (True): its Q is the soft value of the stochastic actor, below
+        the plain return of its mode by about ``ent`` times the discounted sum of its
+        log-densities (so its ``q_s0`` is not the Monte-Carlo return of the evaluated mode).
+
+    The learning-rate schedule (``lr_schedule``, cosine by default) runs over ``steps``, online
+    as offline.
     """
 
     learner: ClassVar[str] = "sac"
@@ -464,12 +489,14 @@ class SACConfig(TrainConfig):
     actor_lr: float | None = None
     start_steps: int = 5000
     replay_capacity: int = 1_000_000
+    backup_entropy: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _nonnegative("ent", self.ent)
         if self.actor_lr is not None:
             _positive_real("actor_lr", self.actor_lr)
+        _flag("backup_entropy", self.backup_entropy)
         _positive_int("start_steps", self.start_steps)
         _positive_int("replay_capacity", self.replay_capacity)
 

@@ -116,7 +116,7 @@ class EIQL(IQL):
 
     name = "eiql"
     config_class = EIQLConfig
-    continuous = True
+    box_actions = True
     awr = False  # its policy is greedy (or softmax) in Q: no AWR network (but on a box)
 
     def __init__(self, config: EIQLConfig, task: Task) -> None:
@@ -124,7 +124,7 @@ class EIQL(IQL):
         # The coins' stream: seeded from `seed` but independent of the batch draws (which use a
         # generator seeded with `seed` itself).
         seed = int(np.random.SeedSequence([config.seed, 1]).generate_state(1, np.uint64)[0])
-        self._coins = torch.Generator(device="cpu").manual_seed(seed)
+        self._coins = torch.Generator(device=self.device).manual_seed(seed)
 
     def out_policy(self, q: torch.Tensor) -> torch.Tensor:
         """``(B, A)``: π over all actions, greedy in ``q`` (ties to the lowest action, as
@@ -151,7 +151,7 @@ class EIQL(IQL):
             pi = self.out_policy(q_target)
             outside = (pi * expectile_loss(q_target - v[:, None], tau_out)).sum(dim=-1)
         if config.batch_size is not None and config.bernoulli:
-            coins = torch.rand(len(batch), generator=self._coins) < config.p
+            coins = torch.rand(len(batch), generator=self._coins, device=self.device) < config.p
             mixed = torch.where(coins.to(v.device), outside, inside)
         else:
             mixed = (1.0 - config.p) * inside + config.p * outside

@@ -71,7 +71,7 @@ class IQL(Learner):
 
     name = "iql"
     config_class = IQLConfig
-    continuous = True
+    box_actions = True
     #: Train the AWR policy network (EIQL extracts its policy from Q instead).
     awr: ClassVar[bool] = True
 
