@@ -1040,12 +1040,16 @@ def _list(args: argparse.Namespace, stdout: TextIO) -> int:
                 f"             {parameter}={meta['default']} ({meta['type']}): {meta['help']}"
             )
     lines.append("  gym:ID     a gymnasium toy-text env exposing P (e.g. gym:FrozenLake-v1)")
+    lines.append("  cartpole   CartPole-v1, for exactrl train (vector observations)")
+    lines.append("  mujoco:ID  a MuJoCo task for exactrl train (mujoco:InvertedPendulum-v5, ...)")
     lines.append(
         "  PATH.npz   an MDP file (r, P or P_data/P_indices/P_indptr, nu0, gamma, action_mask)"
     )
     lines += ["", "Learners (exactrl train|crosscheck ALG ENV; torch: pip install -e '.[neural]'):"]
     for name, entry in listing["learners"].items():
-        data = "--dataset SPEC" if entry["data"] == "dataset" else "--transitions N"
+        data = {"dataset": "--dataset SPEC", "transitions": "--transitions N"}.get(
+            entry["data"], "online, mujoco:ID"
+        )
         lines.append(f"  {name:<10} {entry['summary']}  [{data}]")
     stdout.write("\n".join(lines) + "\n")
     return EXIT_OK
