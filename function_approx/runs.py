@@ -33,7 +33,8 @@ box (the learners' continuous heads, default features ``mlp:256,256``) and
 Every evaluation runs the extracted policy's mode for ``eval_episodes`` seeded episodes (the same
 start states every time: :data:`EVAL_SEED`) and reports the mean ``return``, its D4RL-style
 ``normalized_return`` (100 (R - R_random)/(R_expert - R_random), with the reference returns
-measured here and stored with the task), and the value check that needs
+measured here and stored with the task; left out on a task that has none yet, HalfCheetah-v5
+before its first dataset from a SAC run), and the value check that needs
 no exact solver: ``q_s0``, the learned :math:`Q(s_0, \pi(s_0))` averaged over the start states,
 beside ``mc_return_s0``, the Monte-Carlo discounted return of the same episodes. Online runs also
 log ``episodes`` and ``train_return_last5``, the mean return of the last 5 training episodes.
@@ -141,7 +142,8 @@ def cfg_gamma(cfg: TrainConfig) -> float:
 
 def _rollout_evaluator(run: GymRun, rollouts, normalized):
     """The evaluation of a vector task (module docstring): ``rollouts(act, episodes, seed)``
-    gives the episodes of a policy, ``normalized(mean return)`` the D4RL-style score in percent.
+    gives the episodes of a policy, ``normalized(mean return)`` the D4RL-style score in percent
+    (None where the task has no reference returns yet: no ``normalized_return`` column).
     """
     from function_approx import gym_tasks
 
@@ -163,10 +165,11 @@ def _rollout_evaluator(run: GymRun, rollouts, normalized):
             a0 = a0.to(learner.dtype)
         q0 = learner.q_at(s0, a0)
         mc = gym_tasks.discounted_returns(episodes.episode_rewards(), run.gamma)
+        score = normalized(returns.mean())
         out = {
             "return": float(returns.mean()),
             "return_std": float(returns.std()),
-            "normalized_return": float(normalized(returns.mean())),
+            **({} if score is None else {"normalized_return": float(score)}),
             "q_s0": float(q0.double().mean()),
             "mc_return_s0": float(mc.mean()),
         }
@@ -331,7 +334,11 @@ def _create_mujoco(cfg: TrainConfig, cls, env: str, data, out, evaluate, meta) -
     run.evaluate_fn = evaluate or _rollout_evaluator(
         run,
         lambda act, n, seed: mujoco_tasks.rollouts(spec, act, n, seed),
-        lambda mean: mujoco_tasks.normalized_score(spec, mean),
+        lambda mean: (
+            mujoco_tasks.normalized_score(spec, mean)
+            if mujoco_tasks.has_reference_returns(spec)
+            else None
+        ),
     )
     if cfg.diagnostics:
         if table is None:

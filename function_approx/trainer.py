@@ -20,6 +20,10 @@ A run folder
     torch RNG and the rows logged so far: with it a run killed at any moment (even by SIGKILL:
     every file is written atomically, :mod:`exactrl._atomic`) and resumed ends bit-identical to an
     uninterrupted one on CPU, timing columns apart.
+``checkpoints/step-K.pt``
+    With ``keep_checkpoints``: a copy of the checkpoint at every evaluation step K, so that a
+    policy (and, online, the replay buffer) of any evaluated step can be read afterwards
+    (``bench/make_halfcheetah.py`` picks the one third of the final return from them).
 """
 
 from __future__ import annotations
@@ -42,10 +46,21 @@ import torch
 from exactrl._atomic import atomic_open
 from exactrl.errors import InvalidInputError
 
-__all__ = ["CHECKPOINT", "Trainer", "versions"]
+__all__ = ["CHECKPOINT", "Trainer", "kept_checkpoint", "versions"]
 
 #: The checkpoint inside a run folder.
 CHECKPOINT = os.path.join("checkpoints", "last.pt")
+
+
+def kept_checkpoint(step: int) -> str:
+    """The copy of the checkpoint at evaluation step ``step`` inside a run folder
+    (``keep_checkpoints``): ``checkpoints/step-K.pt``.
+
+    >>> kept_checkpoint(10000)
+    'checkpoints/step-10000.pt'
+    """
+    return os.path.join("checkpoints", f"step-{int(step)}.pt")
+
 
 #: Timing columns: the only ones that differ between a resumed and an uninterrupted run.
 TIME_COLUMNS = ("time_s", "sample_s", "update_s", "eval_s")
@@ -154,6 +169,10 @@ class Trainer:
         The run folder; nothing is written without one.
     meta : dict, optional
         What ``config.json`` records beside the config (algorithm, env, dataset, ...).
+    keep_checkpoints : bool
+        Also keep a copy of the checkpoint at every evaluation, ``checkpoints/step-K.pt``
+        (:func:`kept_checkpoint`; a run folder is needed). An attribute, not a config field:
+        it changes what is kept, never the training.
     """
 
     def __init__(
@@ -164,6 +183,7 @@ class Trainer:
         evaluate: Evaluator | None = None,
         out: str | os.PathLike | None = None,
         meta: dict[str, Any] | None = None,
+        keep_checkpoints: bool = False,
     ) -> None:
         self.learner = learner
         self.source = source
@@ -171,6 +191,7 @@ class Trainer:
         self.evaluate_fn = evaluate
         self.out = None if out is None else Path(out)
         self.meta = dict(meta or {})
+        self.keep_checkpoints = keep_checkpoints
         self.step = 0
         self.rows: list[dict[str, Any]] = []
         self.timers = {"sample_s": 0.0, "update_s": 0.0, "eval_s": 0.0}
@@ -295,11 +316,13 @@ class Trainer:
             self.timers["update_s"] += t2 - t1
             self.step += 1
             last = self.step == total
+            evaluated = False
             if self.step % config.log_every == 0 or last:
                 row: dict[str, Any] = {"step": self.step}
                 row.update({k: float(v) for k, v in losses.items()})
                 if self.step % config.eval_every == 0 or last:
                     row.update(self.evaluate())
+                    evaluated = True
                 row["time_s"] = time.perf_counter() - start
                 row.update(self.timers)
                 self.rows.append(row)
@@ -311,6 +334,8 @@ class Trainer:
                 bar.show(self.step)
             if self.out is not None and (self.step % config.checkpoint_every == 0 or last):
                 self.save()
+            if self.out is not None and self.keep_checkpoints and evaluated:
+                self.save(self.out / kept_checkpoint(self.step))
             if stop is not None and stop(self.step):
                 break
         bar.close()
