@@ -4,13 +4,17 @@ r"""``exactrl dataset``: offline datasets of the MuJoCo tasks in Minari's format
 
     exactrl dataset make mujoco:InvertedPendulum-v5 --quality medium --episodes N [--seed S]
                          [--name ID] [--noise STD] [--json]
+    exactrl dataset make mujoco:HalfCheetah-v5 --quality medium|medium-replay|expert
+                         --from-run DIR [--step K] [--episodes N] [--seed S] [--name ID] [--json]
     exactrl dataset list [--json]
 
 ``make`` collects the episodes of a behaviour policy and writes them under Minari's root
 (``MINARI_DATASETS_PATH``, default ``~/.minari/datasets``), where ``minari.load_dataset(ID)``
 reads them (:func:`function_approx.mujoco_tasks.make_dataset`); it prints the id, the folder, the
-transitions and the mean ± std return. An existing id is never overwritten. ``list`` shows the
-datasets on disk.
+transitions and the mean ± std return. An existing id is never overwritten. With ``--from-run
+DIR`` the episodes come from a SAC run instead
+(:func:`function_approx.mujoco_tasks.make_dataset_from_run`: the policy of a checkpoint, or its
+replay buffer for ``medium-replay``; needs torch). ``list`` shows the datasets on disk.
 
 This module imports neither mujoco nor minari (nor torch) at import time: ``exactrl --help``,
 ``solve`` and ``list`` stay light; the handlers import :mod:`function_approx.mujoco_tasks`, and a
@@ -57,13 +61,34 @@ def add_parser(commands: Any) -> None:
             "mean +- std return."
         ),
     )
-    make.add_argument("env", metavar="ENV", help="mujoco:InvertedPendulum-v5")
+    make.add_argument(
+        "env", metavar="ENV", help="mujoco:InvertedPendulum-v5 (with --from-run: any mujoco:ID)"
+    )
     make.add_argument(
         "--quality",
         required=True,
-        help="expert (LQR), medium (angle-only PD), random (uniform) or medium-expert",
+        help="expert (LQR), medium (angle-only PD), random (uniform) or medium-expert; with "
+        "--from-run: medium, medium-replay or expert",
     )
-    make.add_argument("--episodes", type=int, required=True, help="number of episodes, >= 1")
+    make.add_argument(
+        "--episodes",
+        type=int,
+        help="number of episodes, >= 1 (required, except for medium-replay, which takes none)",
+    )
+    make.add_argument(
+        "--from-run",
+        metavar="DIR",
+        help="a SAC run folder (exactrl train sac ENV --out DIR, bench/make_halfcheetah.py): "
+        "medium/expert roll out its policy's stochastic actions, medium-replay is its replay "
+        "buffer",
+    )
+    make.add_argument(
+        "--step",
+        type=int,
+        metavar="K",
+        help="with --from-run: the checkpoint DIR/checkpoints/step-K.pt (default: the one "
+        "nearest a third of the final return for medium and medium-replay, the last for expert)",
+    )
     make.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
     make.add_argument(
         "--name",
@@ -117,9 +142,37 @@ def dataset(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
                 f"episodes, {row['transitions']} transitions{shown}\n"
             )
         return 0
-    did = tasks.make_dataset(
-        args.env, args.quality, args.episodes, seed=args.seed, name=args.name, noise=args.noise
-    )
+    if args.from_run is not None:
+        if args.noise:
+            raise InvalidInputError(
+                f"--noise applies to the hand-made policies, not --from-run; got {args.noise}"
+            )
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            raise InvalidInputError(
+                "--from-run reads a torch checkpoint; torch is not installed: "
+                "pip install -e '.[neural]'"
+            ) from None
+        did = tasks.make_dataset_from_run(
+            args.env,
+            args.from_run,
+            args.quality,
+            args.episodes,
+            seed=args.seed,
+            name=args.name,
+            step=args.step,
+        )
+    else:
+        if args.step is not None:
+            raise InvalidInputError("--step applies with --from-run DIR only")
+        if args.episodes is None:
+            raise InvalidInputError(
+                "dataset make needs --episodes N (or --from-run DIR --quality medium-replay)"
+            )
+        did = tasks.make_dataset(
+            args.env, args.quality, args.episodes, seed=args.seed, name=args.name, noise=args.noise
+        )
     data = tasks.load_dataset(did)
     meta = data.metadata
     record = {
@@ -138,6 +191,7 @@ def dataset(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         "ref_min_score": meta["ref_min_score"],
         "ref_max_score": meta["ref_max_score"],
         "policy": meta["policy"],
+        **({"run": meta["run"]} if "run" in meta else {}),
         "time_s": meta["time_s"],
     }
     if args.json:

@@ -10,8 +10,9 @@ them. numpy/gymnasium/mujoco/minari only (no torch); the trainer turns the array
 Environments
 ------------
 ``mujoco:ID`` with ``ID`` one of :data:`ENV_IDS` (``InvertedPendulum-v5``, ``HalfCheetah-v5``,
-``Hopper-v5``); :func:`make_env` builds it. Behaviour policies and datasets exist for
-InvertedPendulum-v5 only (HalfCheetah's SAC datasets are not built here).
+``Hopper-v5``); :func:`make_env` builds it. Hand-made behaviour policies exist for
+InvertedPendulum-v5 only (``random``, uniform actions, for every task); the other tasks' datasets
+come from a SAC run (below).
 
 **InvertedPendulum-v5.** A cart on a rail (slide joint, :math:`|x| \le 1`) carries a hinged pole.
 Observation :math:`s = (x, \theta, \dot x, \dot\theta)` (qpos then qvel; float64, shape (4,)),
@@ -74,6 +75,20 @@ visible (at most a hidden folder to delete); an existing id is never overwritten
 Discount convention: :math:`d_n = \gamma (1 - \mathrm{terminated}_n)`; truncation bootstraps
 (as :mod:`function_approx.gym_tasks`).
 
+Datasets from a SAC run (HalfCheetah-v5)
+----------------------------------------
+D4RL's way: :func:`make_dataset_from_run` reads a SAC run folder (``exactrl train sac
+mujoco:HalfCheetah-v5 --out DIR``; ``bench/make_halfcheetah.py`` trains one keeping a checkpoint
+at every evaluation) and writes ``medium`` (the policy of the checkpoint whose evaluated return
+is nearest a third of the final one, :func:`medium_step`), ``medium-replay`` (that checkpoint's
+replay buffer) or ``expert`` (the final policy); the policies' datasets are their stochastic
+actions, as D4RL's. The reference returns of such a task are not constants: R_random
+(:data:`RANDOM_RETURNS`) is, R_expert is the final policy's return, measured from the first
+finished run a dataset is made from (:func:`record_reference_returns`) and kept beside the
+datasets in :data:`REFERENCE_FILE` under Minari's root, where :func:`reference_returns` reads it;
+until then the task has none (:func:`has_reference_returns`: a SAC run's evaluations leave
+``normalized_return`` out).
+
 Randomness
 ----------
 :func:`rollouts` draws everything from ``np.random.default_rng(seed)``: per episode the reset
@@ -129,8 +144,11 @@ __all__ = [
     "MUJOCO_EXTRA",
     "POLICY_NAMES",
     "QUALITIES",
+    "RANDOM_RETURNS",
     "REFERENCE_EPISODES",
+    "REFERENCE_FILE",
     "REFERENCE_RETURNS",
+    "RUN_QUALITIES",
     "BoxPolicy",
     "MujocoDataset",
     "batch_arrays",
@@ -139,14 +157,19 @@ __all__ = [
     "datasets_root",
     "env_id",
     "evaluate_policy",
+    "has_reference_returns",
     "linearize",
     "list_datasets",
     "load_dataset",
     "lqr_gain",
     "make_dataset",
+    "make_dataset_from_run",
     "make_env",
     "measure_reference_returns",
+    "medium_step",
     "normalized_score",
+    "random_return",
+    "record_reference_returns",
     "reference_returns",
     "rollouts",
     "upright_state",
@@ -178,6 +201,18 @@ REFERENCE_SEED = 0
 #: mujoco_tasks as m; print(m.measure_reference_returns('InvertedPendulum-v5'))"`` (random:
 #: std 3.556, min 2, max 27; expert: every episode 1000). ~2 s.
 REFERENCE_RETURNS: dict[str, tuple[float, float]] = {"InvertedPendulum-v5": (5.092, 1000.0)}
+
+#: R_random of the tasks without hand-made policies (their R_expert comes from a SAC run,
+#: :func:`record_reference_returns`): the mean return of uniform actions over
+#: ``REFERENCE_EPISODES["random"]`` = 1000 episodes, seed 0 (what :func:`random_return`
+#: measures for a task not listed): ``evaluate_policy("mujoco:HalfCheetah-v5",
+#: behavior_policy("random", "mujoco:HalfCheetah-v5"), 1000, 0)`` gives -283.373 (std 79.42,
+#: min -559.3, max -65.6; ~100 s of CPU). D4RL's halfcheetah random score is -280.18 (v2).
+RANDOM_RETURNS: dict[str, float] = {"HalfCheetah-v5": -283.373}
+#: The file under Minari's root where :func:`record_reference_returns` keeps the reference
+#: returns measured from SAC runs, ``{ID: {"random", "expert", "random_source",
+#: "expert_source"}}`` (Minari's listing reads folders only).
+REFERENCE_FILE = "exactrl-reference-returns.json"
 
 _NAMESPACE = "exactrl"
 _META_KEY = "exactrl"
@@ -235,8 +270,9 @@ def _require_policies(name: str) -> None:
     if name not in _POLICY_ENVS:
         valid = ", ".join(_PREFIX + e for e in _POLICY_ENVS)
         raise InvalidInputError(
-            f"behaviour policies and datasets exist for {valid} only; got {_PREFIX + name} "
-            "(its SAC datasets are not built yet)"
+            f"hand-made behaviour policies exist for {valid} only; got {_PREFIX + name}: make "
+            f"its datasets from a SAC run (exactrl dataset make {_PREFIX + name} --quality "
+            "medium --from-run DIR ...; bench/make_halfcheetah.py)"
         )
 
 
@@ -462,7 +498,8 @@ def behavior_policy(
     """The behaviour policy ``name`` (``expert``, ``medium``, ``random``) of the task ``env_spec``.
 
     ``expert``: :math:`G = -K` of :func:`lqr_gain`, :math:`b = K z^*` (:func:`upright_state`);
-    ``medium``: :math:`G = (0, k_p, 0, k_d)` with :data:`MEDIUM_GAINS`; ``random``: uniform.
+    ``medium``: :math:`G = (0, k_p, 0, k_d)` with :data:`MEDIUM_GAINS`; ``random``: uniform
+    (on every task; ``expert`` and ``medium`` on InvertedPendulum-v5 only).
     ``noise``: Gaussian action noise of that standard deviation (not for ``random``; a noisy
     dataset needs its own ``name``, the default id names the quality only).
 
@@ -477,13 +514,17 @@ def behavior_policy(
     task = env_id(env_spec)
     if name not in POLICY_NAMES:
         raise _unknown("MuJoCo behaviour policy", name, POLICY_NAMES)
-    _require_policies(task)
-    space = make_env(env_spec).action_space
+    if name != "random":
+        _require_policies(task)
+    env = make_env(env_spec)
+    space, obs_dim = env.action_space, int(np.prod(env.observation_space.shape))
+    env.close()
     box = {"low": tuple(space.low.tolist()), "high": tuple(space.high.tolist())}
     if name == "random":
         if noise:
             raise InvalidInputError(f"noise applies to expert and medium, not random; got {noise}")
-        return BoxPolicy(name, gain=((0.0,) * 4,), uniform=True, **box)
+        gain = ((0.0,) * obs_dim,) * space.shape[0]
+        return BoxPolicy(name, gain=gain, uniform=True, **box)
     if name == "expert":
         K = lqr_gain()
         return BoxPolicy(name, gain=-K, bias=K @ upright_state(env_spec), noise=noise, **box)
@@ -731,16 +772,54 @@ def measure_reference_returns(
     )
 
 
+def _reference_path() -> str:
+    return os.path.join(datasets_root(), REFERENCE_FILE)
+
+
+def _recorded_references() -> dict:
+    path = _reference_path()
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as error:
+        raise InvalidInputError(
+            f"{path} is not a readable JSON file of reference returns ({error}); remove it and "
+            "make a dataset from a finished SAC run again"
+        ) from None
+
+
+def has_reference_returns(env_spec: str) -> bool:
+    """Whether :func:`reference_returns` knows the task's (without raising).
+
+    >>> has_reference_returns("mujoco:InvertedPendulum-v5")
+    True
+    """
+    name = env_id(env_spec)
+    return name in REFERENCE_RETURNS or name in _recorded_references()
+
+
 def reference_returns(env_spec: str) -> tuple[float, float]:
-    """``(R_random, R_expert)`` of the task, from :data:`REFERENCE_RETURNS`.
+    """``(R_random, R_expert)`` of the task: :data:`REFERENCE_RETURNS` (InvertedPendulum-v5),
+    else the ones recorded from a SAC run in :data:`REFERENCE_FILE` under Minari's root
+    (:func:`record_reference_returns`).
 
     >>> reference_returns("mujoco:InvertedPendulum-v5")
     (5.092, 1000.0)
     """
     name = env_id(env_spec)
-    if name not in REFERENCE_RETURNS:
-        _require_policies(name)
-    return REFERENCE_RETURNS[name]
+    if name in REFERENCE_RETURNS:
+        return REFERENCE_RETURNS[name]
+    recorded = _recorded_references().get(name)
+    if recorded is None:
+        raise InvalidInputError(
+            f"no reference returns for {name} under {datasets_root()} (MINARI_DATASETS_PATH): "
+            f"its R_expert is a finished SAC run's final return, recorded when a dataset is "
+            f"first made from the run: exactrl dataset make {_PREFIX + name} --quality expert "
+            "--from-run DIR --episodes N"
+        )
+    return float(recorded["random"]), float(recorded["expert"])
 
 
 def normalized_score(env_spec: str, returns: float | np.ndarray) -> float | np.ndarray:
@@ -831,9 +910,17 @@ def _buffers(episodes: list[_Episode]) -> list:
     ]
 
 
-def _write(did: str, name: str, episodes: list[_Episode], metadata: dict) -> str:
+def _write(
+    did: str, name: str, episodes: list[_Episode], metadata: dict, source: str | None = None
+) -> str:
     """Write the Minari dataset ``did`` under a hidden folder of the root, then rename it into
-    place; returns its folder."""
+    place; returns its folder. ``source`` says where the episodes come from (default: the
+    behaviour policy ``metadata["quality"]``)."""
+    algorithm = f"exactrl behaviour policy: {metadata['quality']}"
+    if source is None:
+        source = f"the behaviour policy {metadata['quality']!r}"
+    else:
+        algorithm = f"exactrl {metadata['quality']}: {source}"
     import minari
     from minari.namespace import create_namespace, list_local_namespaces
 
@@ -851,12 +938,12 @@ def _write(did: str, name: str, episodes: list[_Episode], metadata: dict) -> str
                 buffer=_buffers(episodes),
                 env=name,
                 eval_env=name,
-                algorithm_name=f"exactrl behaviour policy: {metadata['quality']}",
+                algorithm_name=algorithm,
                 author="exactrl",
                 description=(
-                    f"{name}, {metadata['episodes']} episodes of the behaviour policy "
-                    f"{metadata['quality']!r} (exactrl.function_approx.mujoco_tasks); "
-                    f"mean return {metadata['mean_return']:.1f}"
+                    f"{name}, {metadata['episodes']} episodes of {source} "
+                    f"(exactrl.function_approx.mujoco_tasks); mean return "
+                    f"{metadata['mean_return']:.1f}"
                 ),
                 ref_min_score=metadata["reference_returns"][0],
                 ref_max_score=metadata["reference_returns"][1],
@@ -967,6 +1054,370 @@ def make_dataset(
         "minari_version": minari.__version__,
     }
     _write(did, name_, collected, metadata)
+    return did
+
+
+# --------------------------------------------------------------------------------------------
+# datasets from a SAC run (the tasks without hand-made policies: HalfCheetah-v5, Hopper-v5)
+# --------------------------------------------------------------------------------------------
+#: The qualities of :func:`make_dataset_from_run`.
+RUN_QUALITIES = ("medium", "medium-replay", "expert")
+
+
+def _run_record(env_spec: str | None, run_dir: str | os.PathLike) -> dict:
+    """The ``config.json`` of the SAC run in ``run_dir`` on ``env_spec`` (None: any task),
+    refused otherwise."""
+    path = os.path.join(os.fspath(run_dir), "config.json")
+    if not os.path.isfile(path):
+        task = "mujoco:HalfCheetah-v5" if env_spec is None else _PREFIX + env_id(env_spec)
+        raise InvalidInputError(
+            f"no run in {os.fspath(run_dir)!r} (no config.json): train one with 'exactrl train "
+            f"sac {task} --out DIR' or bench/make_halfcheetah.py"
+        )
+    with open(path) as f:
+        record = json.load(f)
+    if record.get("algorithm") != "sac":
+        raise InvalidInputError(
+            f"datasets come from a SAC run; {os.fspath(run_dir)!r} holds a "
+            f"{record.get('algorithm')!r} run"
+        )
+    if env_spec is not None and record.get("env") != _PREFIX + env_id(env_spec):
+        raise InvalidInputError(
+            f"the run in {os.fspath(run_dir)!r} trained on {record.get('env')}, not "
+            f"{_PREFIX + env_id(env_spec)}"
+        )
+    return record
+
+
+def _evaluations(run_dir: str | os.PathLike) -> list[dict]:
+    """The evaluated rows of the run's ``metrics.csv``: ``{"step", "return", ...}`` floats."""
+    import csv
+
+    path = os.path.join(os.fspath(run_dir), "metrics.csv")
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [
+        {k: float(v) for k, v in row.items() if v not in ("", None)}
+        for row in rows
+        if row.get("return") not in ("", None)
+    ]
+
+
+def _finished(run_dir: str | os.PathLike, record: dict) -> dict:
+    """The run's ``summary.json``, which :class:`~function_approx.trainer.Trainer` writes once the
+    run reaches its steps (refused before)."""
+    path = os.path.join(os.fspath(run_dir), "summary.json")
+    if not os.path.isfile(path):
+        evaluated = _evaluations(run_dir)
+        at = int(evaluated[-1]["step"]) if evaluated else 0
+        raise InvalidInputError(
+            f"the run in {os.fspath(run_dir)!r} is not finished (last evaluation at step {at} "
+            f"of {record['config']['steps']}); resume it first (exactrl train sac "
+            f"{record['env']} --resume --out {os.fspath(run_dir)} with its settings, or rerun "
+            "bench/make_halfcheetah.py)"
+        )
+    with open(path) as f:
+        return json.load(f)
+
+
+def medium_step(run_dir: str | os.PathLike) -> int:
+    r"""The medium checkpoint of a finished SAC run: among the evaluated steps with a kept
+    checkpoint (``checkpoints/step-K.pt``, ``Trainer.keep_checkpoints``), the one whose
+    evaluated return is closest to a third of the final evaluated return (D4RL's "trained to
+    approximately 1/3 the performance of the expert"; ties to the earlier step)."""
+    from function_approx.trainer import kept_checkpoint
+
+    folder = os.fspath(run_dir)
+    record = _run_record(None, folder)
+    _finished(folder, record)
+    rows = _evaluations(folder)
+    kept = [r for r in rows if os.path.exists(os.path.join(folder, kept_checkpoint(r["step"])))]
+    if not rows or not kept:
+        raise InvalidInputError(
+            f"the run in {folder!r} kept no checkpoint at its evaluations (checkpoints/step-K.pt); "
+            "train it with keep_checkpoints (bench/make_halfcheetah.py) or pass the step"
+        )
+    target = rows[-1]["return"] / 3.0
+    return int(min(kept, key=lambda r: (abs(r["return"] - target), r["step"]))["step"])
+
+
+def _load_run(env_spec: str, run_dir: str | os.PathLike, step: int | None):
+    """``(trainer, record, checkpoint path)``: the run's learner and replay source restored from
+    ``checkpoints/last.pt`` (``step`` None) or ``checkpoints/step-K.pt`` with
+    ``Trainer.load``; the caller's global torch RNG left as it was."""
+    import torch
+
+    import function_approx as fa
+    from function_approx.config import config_from_dict
+    from function_approx.trainer import CHECKPOINT, kept_checkpoint
+
+    folder = os.fspath(run_dir)
+    record = _run_record(env_spec, folder)
+    path = os.path.join(folder, CHECKPOINT if step is None else kept_checkpoint(step))
+    if not os.path.exists(path):
+        kept = (
+            sorted(
+                int(m.group(1))
+                for entry in os.listdir(os.path.join(folder, "checkpoints"))
+                if (m := re.fullmatch(r"step-(\d+)\.pt", entry))
+            )
+            if os.path.isdir(os.path.join(folder, "checkpoints"))
+            else []
+        )
+        raise InvalidInputError(
+            f"the run in {folder!r} has no checkpoint {path}; kept steps: "
+            f"{', '.join(map(str, kept)) or 'none'}"
+        )
+    cfg = config_from_dict(fa.learner_class("sac").config_class, record["config"])
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise InvalidInputError(
+            f"the run in {folder!r} trained on {cfg.device}; torch sees no CUDA device here: "
+            "make its datasets on a machine with one"
+        )
+    run = fa.create(cfg, record["env"], evaluate=lambda learner: {})
+    with torch.random.fork_rng(devices=[]):
+        run.load(path)
+    return run, record, path
+
+
+def _draws(learner, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The policy's stochastic actions (a tanh-Gaussian draw per step, D4RL's), from a torch
+    generator of its own seeded by ``(seed, 1)``."""
+    import torch
+
+    stream = int(np.random.SeedSequence([seed, 1]).generate_state(1, np.uint64)[0] >> 1)
+    generator = torch.Generator(device=learner.device).manual_seed(stream)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=learner.dtype, device=learner.device)[None]
+        return learner.act(x, generator)[0].double().cpu().numpy()
+
+    return act
+
+
+def random_return(env_spec: str) -> float:
+    """R_random: :data:`RANDOM_RETURNS`, else measured now (uniform actions,
+    ``REFERENCE_EPISODES["random"]`` episodes, seed :data:`REFERENCE_SEED`)."""
+    name = env_id(env_spec)
+    if name in RANDOM_RETURNS:
+        return RANDOM_RETURNS[name]
+    episodes = REFERENCE_EPISODES["random"]
+    policy = behavior_policy("random", name)
+    return float(evaluate_policy(name, policy, episodes, REFERENCE_SEED).mean())
+
+
+def record_reference_returns(env_spec: str, run_dir: str | os.PathLike) -> tuple[float, float]:
+    r"""Record the task's reference returns from a finished SAC run, unless recorded already;
+    returns those in force (:func:`reference_returns`).
+
+    :math:`R_{\rm expert}` is the run's final policy's mean return (D4RL's convention: its expert
+    is its best SAC policy) over ``REFERENCE_EPISODES["expert"]`` = 20 episodes of its
+    stochastic actions, seed :data:`REFERENCE_SEED`; :math:`R_{\rm random}` is
+    :func:`random_return`. Kept in :data:`REFERENCE_FILE` under Minari's root (written
+    atomically, never overwritten: another run's datasets are scored against the first run's
+    expert; delete the file's entry to record another), with where each number comes from.
+    """
+    from exactrl._atomic import atomic_open
+
+    name = env_id(env_spec)
+    if has_reference_returns(name):
+        return reference_returns(name)
+    record = _run_record(name, run_dir)
+    _finished(run_dir, record)
+    run, _, path = _load_run(name, run_dir, None)
+    episodes = REFERENCE_EPISODES["expert"]
+    expert = rollouts(name, _draws(run.learner, REFERENCE_SEED), episodes, REFERENCE_SEED)
+    entry = {
+        "random": random_return(name),
+        "expert": float(expert.returns.mean()),
+        "random_source": {
+            "policy": "uniform",
+            "episodes": REFERENCE_EPISODES["random"],
+            "seed": REFERENCE_SEED,
+        },
+        "expert_source": {
+            "run": os.path.abspath(os.fspath(run_dir)),
+            "checkpoint": os.path.abspath(path),
+            "step": run.step,
+            "actions": "draws",
+            "episodes": episodes,
+            "seed": REFERENCE_SEED,
+            "std_return": float(expert.returns.std()),
+        },
+    }
+    recorded = _recorded_references()
+    recorded.setdefault(name, entry)  # another process may have recorded it meanwhile
+    with atomic_open(_reference_path(), "w") as f:
+        json.dump(recorded, f, indent=2, sort_keys=True)
+        f.write("\n")
+    return reference_returns(name)
+
+
+def _replay_episodes(table: dict[str, np.ndarray]) -> tuple[list[_Episode], bool]:
+    """The buffer's transitions (push order) as episodes; an episode the checkpoint cut is kept,
+    its last step marked truncated. Returns ``(episodes, cut)``."""
+    index = table["episode"]
+    starts = np.flatnonzero(np.r_[True, index[1:] != index[:-1]])
+    out, cut = [], False
+    for rows in np.split(np.arange(len(index)), starts[1:]):
+        terminations = table["terminated"][rows].copy()
+        truncations = table["truncated"][rows].copy()
+        if not (terminations[-1] or truncations[-1]):
+            truncations[-1], cut = True, True
+        observations = np.concatenate([table["obs"][rows], table["next_obs"][rows[-1:]]])
+        out.append(
+            _Episode(
+                seed=None,  # the replay source does not keep its episodes' reset seeds
+                observations=observations.astype(np.float64),
+                actions=table["action"][rows],
+                rewards=table["reward"][rows],
+                terminations=terminations,
+                truncations=truncations,
+            )
+        )
+    return out, cut
+
+
+def make_dataset_from_run(
+    env_spec: str,
+    run_dir: str | os.PathLike,
+    quality: str,
+    episodes: int | None = None,
+    seed: int = 0,
+    name: str | None = None,
+    step: int | None = None,
+) -> str:
+    r"""A Minari dataset of a task from a SAC run (D4RL's way); returns its id.
+
+    Parameters
+    ----------
+    env_spec : str
+        ``mujoco:ID`` (HalfCheetah-v5; any task a SAC run trained on).
+    run_dir : path
+        The run folder of ``exactrl train sac`` or ``bench/make_halfcheetah.py``; its
+        ``config.json`` gives the config, the policy comes from a checkpoint through
+        ``Trainer.load``.
+    quality : str
+        ``medium`` or ``expert``: ``episodes`` whole episodes of the checkpoint's policy, its
+        **stochastic** actions (a draw of the tanh-Gaussian at every step, as D4RL's datasets;
+        not the mode the evaluations run). ``medium-replay``: the checkpoint's replay buffer,
+        every transition SAC saw up to it (all of them unless the buffer's capacity was
+        reached: then the newest), the episodes as pushed; an episode the checkpoint cut is
+        kept, its last step marked truncated (``metadata["cut_episode"]``).
+    episodes : int, optional
+        ``medium``/``expert``: at least 1 (HalfCheetah's episodes are all 1000 steps).
+        ``medium-replay``: not given (the buffer decides).
+    seed : int
+        ``np.random.default_rng(seed)`` draws each episode's reset seed, a torch generator
+        seeded by ``(seed, 1)`` the actions.
+    name : str, optional
+        The Minari id (:func:`dataset_id`); default ``exactrl/TASK/QUALITY-v0``.
+    step : int, optional
+        The checkpoint: ``checkpoints/step-K.pt``. Default: :func:`medium_step` for ``medium``
+        and ``medium-replay`` (a third of the final return), ``checkpoints/last.pt`` (the final
+        policy) for ``expert``.
+
+    Returns
+    -------
+    str
+        The dataset id.
+
+    Raises
+    ------
+    InvalidInputError
+        No run (or not a SAC run, or another task's) in ``run_dir``; an unknown quality; a
+        missing checkpoint; a run not finished when the task has no reference returns yet (the
+        first dataset records them, :func:`record_reference_returns`); bad counts; an id that
+        exists.
+
+    Notes
+    -----
+    The metadata (key ``exactrl``) holds what :func:`make_dataset`'s does (``quality``,
+    ``seed``, ``episodes``, ``transitions``, ``env_seeds`` — None for the replay buffer's —,
+    ``mean_return``, ``std_return``, ``reference_returns``, ``time_s``, the versions) and
+    ``run``: the folder, the checkpoint, its ``step``, the ``config`` and ``versions`` of its
+    ``config.json``, the run's evaluated return at that step (``eval_return``, the mode's) and
+    ``policy_return`` (the mean return of these episodes: the measured return of the policy's
+    draws); ``medium-replay`` adds ``buffer`` (``env_steps``, ``first_env_step``,
+    ``capacity``) and ``cut_episode``.
+    """
+    name_ = env_id(env_spec)
+    if quality not in RUN_QUALITIES:
+        raise _unknown(f"quality of a dataset from a run (on {name_})", quality, RUN_QUALITIES)
+    replay = quality == "medium-replay"
+    if replay:
+        if episodes is not None:
+            raise InvalidInputError(
+                f"medium-replay is the run's replay buffer: it takes no episode count; got "
+                f"episodes = {episodes!r}"
+            )
+    else:
+        episodes = _check_int("episodes", episodes, 1)
+    seed = _check_int("seed", seed, 0)
+    if step is not None:
+        step = _check_int("step", step, 1)
+    did = dataset_id(name) if name is not None else _default_id(name_, quality)
+    _import_mujoco()
+    import minari
+
+    record = _run_record(name_, run_dir)
+    target = os.path.join(datasets_root(), did)
+    if os.path.exists(target):  # before any work
+        raise _exists_error(did, target)
+    start = time.perf_counter()
+    references = record_reference_returns(name_, run_dir)
+    if step is None and quality != "expert":
+        step = medium_step(run_dir)
+    run, _, path = _load_run(name_, run_dir, step)
+    extra: dict = {}
+    if replay:
+        table = run.source.table()
+        collected, cut = _replay_episodes(table)
+        source = f"the replay buffer of a SAC run at step {run.step}"
+        extra = {
+            "buffer": {
+                "env_steps": run.source.env_steps,
+                "first_env_step": run.source.env_steps - len(table["reward"]),
+                "capacity": run.source.capacity,
+            },
+            "cut_episode": cut,
+        }
+    else:
+        collected = _collect(
+            name_, _draws(run.learner, seed), episodes, np.random.default_rng(seed)
+        )
+        source = f"a SAC policy at step {run.step} (stochastic actions)"
+    returns = np.array([float(np.sum(e.rewards)) for e in collected])
+    evaluated = {int(r["step"]): r["return"] for r in _evaluations(run_dir)}
+    metadata = {
+        "format_version": _FORMAT_VERSION,
+        "env_id": name_,
+        "quality": quality,
+        "policy": {"kind": "sac", "actions": "replay buffer" if replay else "draws"},
+        "seed": seed,
+        "episodes": len(collected),
+        "transitions": int(sum(len(e.rewards) for e in collected)),
+        "env_seeds": [e.seed for e in collected],
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "reference_returns": list(references),
+        "run": {
+            "dir": os.path.abspath(os.fspath(run_dir)),
+            "checkpoint": os.path.abspath(path),
+            "step": run.step,
+            "config": record["config"],
+            "versions": record.get("versions", {}),
+            "eval_return": evaluated.get(run.step),
+            "policy_return": float(returns.mean()),
+        },
+        **extra,
+        "time_s": round(time.perf_counter() - start, 3),
+        **_versions(),
+        "minari_version": minari.__version__,
+    }
+    _write(did, name_, collected, metadata, source=source)
     return did
 
 

@@ -224,7 +224,7 @@ def test_bad_input_is_one_line():
         (lambda: mt.make_dataset(IP, "medium", 2, name="a b"), "not a Minari id"),
         (lambda: mt.load_dataset("nothing-here"), "no dataset 'nothing-here' under"),
         (lambda: mt.behavior_policy("random", noise=0.1), "noise applies to expert and medium"),
-        (lambda: mt.reference_returns("mujoco:HalfCheetah-v5"), "InvertedPendulum-v5 only"),
+        (lambda: mt.reference_returns("mujoco:HalfCheetah-v5"), "no reference returns for Half"),
     ]
     for call, match in cases:
         with pytest.raises(InvalidInputError, match=match) as error:
