@@ -110,13 +110,6 @@ def learning_curve(run) -> list[dict]:
     return [row for row in run.rows if "return" in row]
 
 
-def medium_step(curve: list[dict]) -> tuple[int, float]:
-    """(b): the evaluated step whose return is closest to a third of the final one."""
-    target = curve[-1]["return"] / 3.0
-    best = min(curve, key=lambda row: (abs(row["return"] - target), row["step"]))
-    return int(best["step"]), target
-
-
 def make_datasets(args: argparse.Namespace, step: int) -> dict[str, str]:
     """(c): the three datasets (existing ones kept); ``quality -> id``."""
     episodes = math.ceil(args.transitions / EPISODE_STEPS)
@@ -210,9 +203,10 @@ def write_results(args, run, curve, step, target, ids, times) -> None:
         )
     lines += [
         "",
-        f"Datasets made in {times['datasets_s'] / 60:.1f} min. D4RL's HalfCheetah numbers "
-        "(medium ~4770, expert ~10656 on -v0/v2, 10^6 transitions each) are not comparable: "
-        "another environment version, another SAC, other sizes.",
+        f"Datasets made in {times['datasets_s'] / 60:.1f} min (the reference returns' 20 "
+        "episodes included). D4RL's HalfCheetah (v2 environment, 10^6 transitions a dataset, "
+        "reference returns -280.2 and 12135) is not comparable: another environment version, "
+        "another SAC run and length, other sizes.",
         "",
     ]
     Path(args.results).write_text("\n".join(lines))
@@ -244,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         run.fit()
     times = {"train_s": sum(run.timers.values())}
     curve = learning_curve(run)
-    step, target = medium_step(curve)
+    step, target = mujoco_tasks.medium_step(args.out), curve[-1]["return"] / 3.0
     print(
         json.dumps({"final_return": curve[-1]["return"], "third": target, "medium_step": step}),
         flush=True,
