@@ -30,7 +30,7 @@ What it does, in order (every part resumable: rerun the same command to continue
     records the reference returns (R_random: uniform actions, 1000 episodes, seed 0; R_expert: the
     final policy's, 20 episodes, seed 0). An existing dataset is kept, never remade.
     ``--transitions`` 10^5 (100 episodes: HalfCheetah never terminates, every episode is 1000
-    steps) instead of D4RL's 10^6: one tenth of the collection and disk (~12 MB a dataset), and the
+    steps) instead of D4RL's 10^6: one tenth of the collection and disk (~20 MB a dataset), and the
     offline learners' budget here (a few 10^4 steps of batch 256) reads each transition a few
     dozen times at most anyway.
 (d) **The results file** ``--results``: the learning curve, the chosen checkpoint, each dataset's
@@ -38,10 +38,12 @@ What it does, in order (every part resumable: rerun the same command to continue
 
 Compute budget. Measured on this machine (2 cores shared with other jobs, one torch thread): SAC
 with 2x256 networks at ~100 gradient steps/s on a free core (9.5 ms per update of actor and both
-critics, 0.6 ms per environment step), ~50-70/s under load; 2·10^5 steps take ~35-70 min, the
-evaluations (10 x 1000 steps) ~5 s each, the three datasets ~3 min. SAC reaches ~5-6k return on
-HalfCheetah by 2·10^5 steps (SAC paper, Fig. 1, v1 environment), so the medium checkpoint is an
-early one. With ``--device cuda`` the updates run on the GPU (the environment stays on the CPU).
+critics, 0.6 ms per environment step), 45-80/s under load. The default run (2·10^5 steps) took
+53.7 min of sampling, updating and evaluating (63 steps/s on average; ~59 min of wall clock with
+the checkpoints, 637 MB of them with the 20 kept copies), the evaluations 1.2 min of it, the
+three datasets and the reference returns 1.2 min; it ends at an evaluated return of 6908
+(``bench/halfcheetah_results.md``), the medium checkpoint at step 8·10^4. With ``--device cuda``
+the updates run on the GPU (the environment stays on the CPU; not measured: no GPU here).
 """
 
 from __future__ import annotations
