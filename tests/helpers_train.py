@@ -7,8 +7,8 @@ import torch
 
 
 def assert_identical(a, b, where: str) -> None:
-    """``a`` and ``b`` (nested dicts, lists, tensors, arrays, numbers) equal bit for bit; ``where`` names
-    the first difference."""
+    """``a`` and ``b`` (nested dicts, lists, tensors, arrays, numbers) equal bit for bit;
+    ``where`` names the first difference."""
     if isinstance(a, torch.Tensor):
         assert isinstance(b, torch.Tensor) and a.dtype == b.dtype, where
         assert torch.equal(a, b), where
