@@ -250,8 +250,8 @@ def behavior_policy(mdp: TabularMDP, spec: str) -> np.ndarray:
     >>> mdp = envs.make("nchain")
     >>> behavior_policy(mdp, "optimal")[:, 0].tolist()
     [1.0, 1.0, 1.0, 1.0, 1.0]
-    >>> np.round(behavior_policy(mdp, "epsilon:0.1")[0], 12).tolist()
-    [0.95, 0.05]
+    >>> bool(np.allclose(behavior_policy(mdp, "epsilon:0.1")[0], [0.95, 0.05], rtol=0, atol=1e-12))
+    True
     >>> behavior_policy(mdp, "always:1")[:2].tolist()
     [[0.0, 1.0], [0.0, 1.0]]
     >>> behavior_policy(mdp, "greedy")  # doctest: +ELLIPSIS

@@ -199,8 +199,11 @@ def iql(
     >>> iql(mdp, pi_b, tau=0.5).V, iql(mdp, pi_b, tau=0.9).V
     (array([1.]), array([1.8]))
     >>> solution = iql(mdp, pi_b, tau=0.9, beta=1.0)
-    >>> solution.policy.round(4), solution.extras["omega"]
-    (array([[0.2689, 0.7311]]), array([[0.1, 0.9]]))
+    >>> expected = np.exp([0.0, 1.0]) / np.exp([0.0, 1.0]).sum()  # softmax of the advantages
+    >>> bool(np.allclose(solution.policy, [expected], rtol=0, atol=1e-9))
+    True
+    >>> bool(np.allclose(solution.extras["omega"], [[0.1, 0.9]], rtol=0, atol=1e-12))
+    True
     """
     start = time.perf_counter()
     require_discounted(mdp.gamma, "iql")
@@ -330,8 +333,9 @@ def awr_policy(
     Advantages (0, 1, 2), uniform behaviour, β = 1: weights (1, e, e²); clipped at 2: (1, 2, 2).
 
     >>> pi_b, Q, V = np.full((1, 3), 1 / 3), np.array([[0.0, 1.0, 2.0]]), np.zeros(1)
-    >>> awr_policy(pi_b, Q, V, beta=1.0).round(4)
-    array([[0.09  , 0.2447, 0.6652]])
+    >>> weights = np.exp([0.0, 1.0, 2.0])
+    >>> bool(np.allclose(awr_policy(pi_b, Q, V, beta=1.0), [weights / weights.sum()], atol=1e-12))
+    True
     >>> awr_policy(pi_b, Q, V, beta=1.0, weight_clip=2.0)
     array([[0.2, 0.4, 0.4]])
     """
