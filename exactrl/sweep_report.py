@@ -1,0 +1,753 @@
+r"""The report of a sweep: its results table grouped over seeds, the figures, the p-values.
+
+``exactrl sweep report DIR`` reads ``DIR/results.csv`` (:mod:`exactrl.sweep_table`, one row per
+finished cell) and the ``[report]`` table of ``DIR/sweep.toml`` (the sweep file, saved there by
+``exactrl sweep``).
+
+Groups
+------
+A row's group key is its ``command, algorithm, env`` and its parameter columns (every column
+that is neither reserved, :data:`RESERVED`, nor a ``result.`` column), without the seed: the
+rows of one group differ only in their seed. Per group and metric :math:`m` the report gives,
+over the group's ``ok`` rows :math:`i = 1..n` that hold a number :math:`x_i` in the metric's
+column,
+
+.. math::
+
+    \bar x = \frac{1}{n} \sum_i x_i, \qquad
+    s = \Big(\frac{1}{n} \sum_i (x_i - \bar x)^2\Big)^{1/2}
+
+(the population standard deviation, ``ddof = 0``, as the bench tables), the count :math:`n` and
+the number of ``failed`` rows of the group (counted, never averaged). A NaN or infinite value is
+kept: it shows in the mean. Where the table has a column ``result.exact.M`` for a metric
+``result.M`` (``exactrl sample`` writes the exact answer there), the group's mean of it is its
+``exact`` value.
+
+Metrics
+-------
+``--metric COL`` (repeatable; ``objective`` is read as ``result.objective`` where only that is a
+column), else ``[report] metrics``, else the headline of each command in the table:
+:data:`HEADLINE` (for ``train`` the first of its list that the table holds).
+
+Figures
+-------
+One per swept parameter, a parameter column with at least two distinct numeric values:
+``FIGURES/PARAM.png``, one panel per metric, :math:`x` the parameter, one line per combination
+of the other group keys (:func:`figure_lines`), the mean with a ± std band, and the exact answer
+dashed where a cell has one: its ``result.exact.M`` column, else (for a line that is not an exact
+solve) the ``solve`` rows of the same algorithm and env at that :math:`x` (and equal in every
+other parameter both give); those solve rows are then drawn only as that dashed line. A
+parameter named in ``[report] log_x`` gets a log axis. Drawn with matplotlib's Agg renderer
+(imported only here, only when there is a figure to draw).
+
+Mann-Whitney U
+--------------
+Between every pair of values :math:`a < b` of the ``compare`` key (``[report] compare``, default
+``algorithm``) within groups equal in every other key, per metric, over the seeds: the two-sided
+:func:`scipy.stats.mannwhitneyu` test of the two samples (exact distribution for small samples
+without ties, as scipy's ``method="auto"``), with :math:`U` the statistic of the :math:`a`
+sample. A pair is tested only where both samples hold at least two values (a single value, e.g.
+an exact solve, has no distribution over seeds). With 5 against 5 seeds the smallest possible
+:math:`p` is :math:`2 / \binom{10}{5} = 2/252 \approx 0.0079`.
+
+Examples
+--------
+>>> import os, tempfile
+>>> from exactrl.sweep_table import Table
+>>> with tempfile.TemporaryDirectory() as d:
+...     table = Table(os.path.join(d, "results.csv"))
+...     for seed, value in enumerate([1.0, 3.0]):
+...         table.append({"cell_id": f"c{seed}", "command": "sample", "algorithm": "qreps",
+...                       "env": "nchain", "seed": seed, "status": "ok",
+...                       "result.distance_to_exact": value})
+...     summary = report(d).groups[0].metrics["result.distance_to_exact"]
+>>> (summary.mean, summary.std, summary.count, summary.failed)
+(2.0, 1.0, 2, 0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import math
+import os
+import tomllib
+from collections.abc import Mapping, Sequence
+from typing import Any, TextIO
+
+import numpy as np
+
+from exactrl.errors import InvalidInputError
+from exactrl.sweep_table import Value, is_number, read_table
+
+__all__ = [
+    "HEADLINE",
+    "RESERVED",
+    "Comparison",
+    "Group",
+    "Line",
+    "Report",
+    "Summary",
+    "draw_figure",
+    "figure_lines",
+    "format_report",
+    "main_report",
+    "report",
+    "report_json",
+]
+
+#: The columns a sweep writes for every row besides its parameters and ``result.`` columns.
+RESERVED = frozenset(
+    {
+        "cell_id",
+        "command",
+        "algorithm",
+        "env",
+        "seed",
+        "status",
+        "exit_code",
+        "error",
+        "attempts",
+        "time_s",
+        "host",
+        "finished_at",
+    }
+)
+#: The columns of a group key that every row has, before its parameters.
+BASE_KEYS = ("command", "algorithm", "env")
+#: Each command's headline metrics (the keys of its ``--json`` record); for ``train`` only the
+#: first that the table holds: the normalized return on a task that has one (CartPole, MuJoCo),
+#: else the raw return, else the exact value of the learned policy (tabular tasks).
+HEADLINE = {
+    "solve": ("result.objective", "result.policy_value"),
+    "sample": ("result.distance_to_exact",),
+    "crosscheck": ("result.max_abs_error",),
+    "train": ("result.normalized_return", "result.return", "result.policy_value"),
+}
+#: The keys of a sweep file's ``[report]`` table.
+REPORT_KEYS = ("metrics", "compare", "log_x")
+#: Non-result columns that may be reported as a metric.
+EXTRA_METRICS = ("time_s",)
+RESULT = "result."
+EXACT = "result.exact."
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """One metric of one group: ``mean ± std`` (ddof 0) over its ``count`` ok rows that hold a
+    number, the group's ``failed`` rows, and ``exact``, the mean of the ``result.exact.M``
+    column for ``result.M`` (None where there is none). ``mean``/``std`` are None if count is 0."""
+
+    mean: float | None
+    std: float | None
+    count: int
+    failed: int
+    exact: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """The rows of one combination of ``command, algorithm, env`` and parameters, over seeds.
+
+    ``key`` holds the group keys in :attr:`Report.group_keys` order; ``seeds`` the seeds of every
+    row (None for a solve); ``values`` per metric the numbers of the ok rows, in seed order."""
+
+    key: tuple[tuple[str, Value], ...]
+    seeds: tuple[int | None, ...]
+    ok: int
+    failed: int
+    metrics: dict[str, Summary]
+    values: dict[str, tuple[float, ...]]
+
+    def get(self, name: str) -> Value:
+        """The value of the group key ``name``."""
+        return dict(self.key)[name]
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """A two-sided Mann-Whitney U test of ``metric`` between the groups whose ``compare`` key is
+    ``a`` and ``b``, equal in the other keys (``context``); ``u`` is the statistic of ``a``."""
+
+    context: tuple[tuple[str, Value], ...]
+    compare: str
+    a: Value
+    b: Value
+    metric: str
+    n_a: int
+    n_b: int
+    u: float
+    p: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Report:
+    """The report of the sweep in ``out_dir`` (module docstring); ``figures`` maps each swept
+    parameter to the path of its figure."""
+
+    out_dir: str
+    rows: int
+    ok: int
+    failed: int
+    metrics: tuple[str, ...]
+    group_keys: tuple[str, ...]
+    parameters: tuple[str, ...]
+    groups: tuple[Group, ...]
+    compare: str
+    comparisons: tuple[Comparison, ...]
+    log_x: tuple[str, ...]
+    figures: dict[str, str]
+
+
+@dataclasses.dataclass(frozen=True)
+class Line:
+    """One line of a figure (:func:`figure_lines`): the groups equal in every key but ``param``,
+    ``mean ± std`` of ``metric`` at each ``x`` (where a row holds it) and the exact answer at
+    ``exact_x`` (empty where there is none)."""
+
+    param: str
+    metric: str
+    label: str
+    key: tuple[tuple[str, Value], ...]
+    x: tuple[float, ...]
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+    exact_x: tuple[float, ...]
+    exact: tuple[float, ...]
+
+
+def _order(value: Value) -> tuple:
+    """A sort key for mixed table values: None, then numbers, then bools, then strings."""
+    if value is None:
+        return (0, 0)
+    if is_number(value):
+        return (1, value)
+    if isinstance(value, bool):
+        return (2, value)
+    return (3, str(value))
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    with np.errstate(all="ignore"):  # an infinite value: mean inf, std nan, and no warning
+        array = np.asarray(values, dtype=float)
+        return float(np.mean(array)), float(np.std(array))
+
+
+def _read_config(out_dir: str) -> dict[str, Any]:
+    """The ``[report]`` table of ``DIR/sweep.toml`` (empty where there is none), checked."""
+    path = os.path.join(out_dir, "sweep.toml")
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path, "rb") as f:
+            config = tomllib.load(f).get("report", {})
+    except tomllib.TOMLDecodeError as error:
+        raise InvalidInputError(f"{path}: not a TOML file: {error}") from None
+    if not isinstance(config, dict):
+        raise InvalidInputError(f"{path}: report: must be a table such as [report]")
+    for key, value in config.items():
+        if key not in REPORT_KEYS:
+            raise InvalidInputError(
+                f"{path}: report.{key}: unknown key; allowed: {', '.join(REPORT_KEYS)}"
+            )
+        if key == "compare":
+            if not isinstance(value, str):
+                raise InvalidInputError(f"{path}: report.compare: must be a string; got {value!r}")
+        else:
+            names = [value] if isinstance(value, str) else value
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise InvalidInputError(
+                    f"{path}: report.{key}: must be a list of column names; got {value!r}"
+                )
+            config[key] = names
+    return config
+
+
+def _metric_columns(columns: Sequence[str], rows: Sequence[Mapping[str, Value]]) -> list[str]:
+    """The columns that can be reported: result and :data:`EXTRA_METRICS` columns with a number."""
+    return [
+        c
+        for c in columns
+        if (c.startswith(RESULT) or c in EXTRA_METRICS) and any(is_number(r.get(c)) for r in rows)
+    ]
+
+
+def _choose_metrics(
+    asked: Sequence[str] | None,
+    where: str,
+    columns: Sequence[str],
+    rows: Sequence[Mapping[str, Value]],
+) -> tuple[str, ...]:
+    valid = _metric_columns(columns, rows)
+    if asked is None:
+        commands = {row.get("command") for row in rows}
+        chosen: list[str] = []
+        for command, headline in HEADLINE.items():
+            if command not in commands:
+                continue
+            has = [c for c in headline if c in valid]
+            chosen += has[:1] if command == "train" else has
+        return tuple(dict.fromkeys(chosen))
+    chosen = []
+    for name in asked:
+        column = name if name in columns or RESULT + name not in columns else RESULT + name
+        if column not in valid:
+            what = "holds no numbers" if column in columns else "is not a column of the table"
+            raise InvalidInputError(
+                f"{where}: {name!r} {what}; valid: {', '.join(valid) or '(none: no ok rows)'}"
+            )
+        chosen.append(column)
+    if not chosen:
+        raise InvalidInputError(f"{where}: no metric given; valid: {', '.join(valid)}")
+    return tuple(dict.fromkeys(chosen))
+
+
+def _groups(
+    rows: Sequence[Mapping[str, Value]], group_keys: Sequence[str], metrics: Sequence[str]
+) -> tuple[Group, ...]:
+    members: dict[tuple, list[Mapping[str, Value]]] = {}
+    for row in rows:
+        members.setdefault(tuple(row.get(k) for k in group_keys), []).append(row)
+    groups = []
+    for key in sorted(members, key=lambda values: tuple(_order(v) for v in values)):
+        mine = sorted(members[key], key=lambda row: _order(row.get("seed")))
+        ok = [row for row in mine if row.get("status") == "ok"]
+        failed = sum(row.get("status") == "failed" for row in mine)
+        summaries, values = {}, {}
+        for metric in metrics:
+            numbers = tuple(float(r[metric]) for r in ok if is_number(r.get(metric)))
+            exacts = [float(r[e]) for r in ok if is_number(r.get(e := _exact_column(metric)))]
+            mean, std = _mean_std(numbers) if numbers else (None, None)
+            exact = _mean_std(exacts)[0] if exacts else None
+            summaries[metric] = Summary(mean, std, len(numbers), failed, exact)
+            values[metric] = numbers
+        groups.append(
+            Group(
+                key=tuple(zip(group_keys, key, strict=True)),
+                seeds=tuple(row.get("seed") for row in mine),  # type: ignore[misc]
+                ok=len(ok),
+                failed=failed,
+                metrics=summaries,
+                values=values,
+            )
+        )
+    return tuple(groups)
+
+
+def _exact_column(metric: str) -> str:
+    """``result.exact.M`` for ``result.M`` (no column for any other name)."""
+    return EXACT + metric[len(RESULT) :] if metric.startswith(RESULT) else ""
+
+
+def _comparisons(
+    groups: Sequence[Group], compare: str, metrics: Sequence[str]
+) -> tuple[Comparison, ...]:
+    from scipy.stats import mannwhitneyu
+
+    contexts: dict[tuple, list[Group]] = {}
+    for group in groups:
+        context = tuple((k, v) for k, v in group.key if k != compare)
+        contexts.setdefault(context, []).append(group)
+    found = []
+    for context, members in contexts.items():
+        for first, second in itertools.combinations(members, 2):  # groups are sorted: a < b
+            for metric in metrics:
+                x, y = first.values[metric], second.values[metric]
+                if len(x) < 2 or len(y) < 2:
+                    continue
+                if any(math.isnan(v) for v in x + y):
+                    u, p = math.nan, math.nan
+                else:
+                    test = mannwhitneyu(x, y, alternative="two-sided")
+                    u, p = float(test.statistic), float(test.pvalue)
+                found.append(
+                    Comparison(
+                        context=context,
+                        compare=compare,
+                        a=first.get(compare),
+                        b=second.get(compare),
+                        metric=metric,
+                        n_a=len(x),
+                        n_b=len(y),
+                        u=u,
+                        p=p,
+                    )
+                )
+    return tuple(found)
+
+
+def _swept(groups: Sequence[Group], parameters: Sequence[str]) -> list[str]:
+    """The parameters with at least two distinct numeric values."""
+    return [
+        name
+        for name in parameters
+        if len({float(v) for g in groups if is_number(v := g.get(name))}) >= 2
+    ]
+
+
+def _compatible(solve: Group, group: Group, param: str) -> bool:
+    """Whether the solve group ``solve`` gives the exact answer of ``group``'s cell: same
+    algorithm and env and ``param``, equal in every other parameter both give."""
+    for (name, mine), (_, theirs) in zip(solve.key, group.key, strict=True):
+        if name == "command":
+            continue
+        if name in ("algorithm", "env", param):
+            if mine != theirs:
+                return False
+        elif mine is not None and theirs is not None and mine != theirs:
+            return False
+    return True
+
+
+def _label(key: tuple[tuple[str, Value], ...], varying: Sequence[str]) -> str:
+    parts = [
+        str(value) if name in BASE_KEYS else f"{name}={value}"
+        for name, value in key
+        if name in varying
+    ]
+    return ", ".join(parts) or str(dict(key)["algorithm"])
+
+
+def figure_lines(report: Report, param: str) -> list[Line]:
+    """The lines of the figure of ``param`` (module docstring), per metric in
+    :attr:`Report.metrics` order; a line without a point for a metric is left out.
+
+    The exact answer at ``x``: the line's own ``exact`` summary there, else, for a line whose
+    command is not ``solve``, the mean of the one value the matching ``solve`` groups give
+    (:func:`_compatible`; none if they disagree). A solve line used so is not a line itself.
+    """
+    if param not in report.parameters:
+        raise InvalidInputError(
+            f"{param!r} is not a parameter of the sweep; parameters: "
+            f"{', '.join(report.parameters) or '(none)'}"
+        )
+    on_axis = [g for g in report.groups if is_number(g.get(param))]
+    by_line: dict[tuple, list[Group]] = {}
+    for group in on_axis:
+        by_line.setdefault(tuple((k, v) for k, v in group.key if k != param), []).append(group)
+    varying = [
+        name
+        for name in report.group_keys
+        if name != param and len({dict(key)[name] for key in by_line}) > 1
+    ]
+    solves = [g for g in on_axis if g.get("command") == "solve"]
+    lines = []
+    for metric in report.metrics:
+        used: set[tuple] = set()
+        drafts = []
+        for key, members in by_line.items():
+            points = sorted(members, key=lambda g: float(g.get(param)))  # type: ignore[arg-type]
+            have = [g for g in points if g.metrics[metric].count > 0]
+            exact_x, exact = [], []
+            for group in points:
+                value = group.metrics[metric].exact
+                if value is None and group.get("command") != "solve":
+                    matches = [
+                        s
+                        for s in solves
+                        if _compatible(s, group, param) and s.metrics[metric].count > 0
+                    ]
+                    found = {s.metrics[metric].mean for s in matches}
+                    if len(found) == 1:
+                        value = found.pop()
+                        used.update(s.key for s in matches)
+                if value is not None:
+                    exact_x.append(float(group.get(param)))  # type: ignore[arg-type]
+                    exact.append(value)
+            drafts.append((key, members, have, exact_x, exact))
+        for key, members, have, exact_x, exact in drafts:
+            if any(g.key in used for g in members):
+                continue  # an exact solve drawn as another line's exact answer
+            if not have and not exact:
+                continue
+            lines.append(
+                Line(
+                    param=param,
+                    metric=metric,
+                    label=_label(key, varying),
+                    key=key,
+                    x=tuple(float(g.get(param)) for g in have),  # type: ignore[arg-type]
+                    mean=tuple(g.metrics[metric].mean for g in have),  # type: ignore[misc]
+                    std=tuple(g.metrics[metric].std for g in have),  # type: ignore[misc]
+                    exact_x=tuple(exact_x),
+                    exact=tuple(exact),
+                )
+            )
+    return lines
+
+
+def _matplotlib_figure():
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise InvalidInputError(
+            "the sweep's figures need matplotlib: pip install -e '.[examples]'"
+        ) from None
+    return Figure
+
+
+def draw_figure(report: Report, param: str):
+    """The :class:`matplotlib.figure.Figure` of ``param``: a panel per metric with a line
+    (:func:`figure_lines`), a ± std band per line and the exact answer dashed; None where no
+    metric has a point. It is not saved (:func:`report` saves them)."""
+    lines = figure_lines(report, param)
+    metrics = [m for m in report.metrics if any(line.metric == m for line in lines)]
+    if not metrics:
+        return None
+    Figure = _matplotlib_figure()
+    figure = Figure(figsize=(5.0 * len(metrics), 3.8), layout="constrained")
+    axes = figure.subplots(1, len(metrics), squeeze=False)[0]
+    for ax, metric in zip(axes, metrics, strict=True):
+        mine = [line for line in lines if line.metric == metric]
+        for number, line in enumerate(mine):
+            color = f"C{number % 10}"
+            if line.x:
+                mean, std = np.array(line.mean), np.array(line.std)
+                ax.plot(line.x, mean, "o-", color=color, label=line.label)
+                ax.fill_between(line.x, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+            if line.exact:
+                label = "exact" if len(mine) == 1 else f"exact ({line.label})"
+                ax.plot(line.exact_x, line.exact, "--", color=color, label=label)
+        if param in report.log_x:
+            ax.set_xscale("log")
+        ax.set_xlabel(param)
+        ax.set_ylabel(metric.removeprefix(RESULT))
+        ax.set_title(f"{metric.removeprefix(RESULT)} against {param} (mean ± std over seeds)")
+        ax.title.set_fontsize("medium")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    return figure
+
+
+def report(
+    out_dir: str | os.PathLike,
+    metrics: Sequence[str] | None = None,
+    figures: str | os.PathLike | None = None,
+) -> Report:
+    """The report of the sweep in ``out_dir`` (module docstring), its figures written.
+
+    Parameters
+    ----------
+    out_dir : str or PathLike
+        The sweep's folder: ``results.csv`` and (optional) ``sweep.toml``.
+    metrics : sequence of str, optional
+        The columns to report; None: ``[report] metrics``, else each command's headline.
+    figures : str or PathLike, optional
+        Where the figures go (made if missing); None: ``out_dir/figures``.
+
+    Returns
+    -------
+    Report
+        The groups, the Mann-Whitney U tests and the figures' paths.
+
+    Raises
+    ------
+    InvalidInputError
+        No table in ``out_dir``; an unknown or non-numeric metric; a bad ``[report]`` table;
+        no matplotlib where there is a figure to draw.
+    """
+    out_dir = os.fspath(out_dir)
+    path = os.path.join(out_dir, "results.csv")
+    rows = read_table(path)
+    if not rows:
+        what = "has no rows yet" if os.path.exists(path) else "does not exist"
+        raise InvalidInputError(
+            f"no results table in {out_dir}: {path} {what}; run 'exactrl sweep FILE --out "
+            f"{out_dir}' first"
+        )
+    columns = list(rows[0])
+    config = _read_config(out_dir)
+    toml = os.path.join(out_dir, "sweep.toml")
+    if metrics is not None:
+        chosen = _choose_metrics(list(metrics), "--metric", columns, rows)
+    elif "metrics" in config:
+        chosen = _choose_metrics(config["metrics"], f"{toml}: report.metrics", columns, rows)
+    else:
+        chosen = _choose_metrics(None, "", columns, rows)
+    parameters = tuple(c for c in columns if c not in RESERVED and not c.startswith(RESULT))
+    group_keys = BASE_KEYS + parameters
+    compare = config.get("compare", "algorithm")
+    if compare not in group_keys:
+        raise InvalidInputError(
+            f"{toml}: report.compare: {compare!r} is not a key of the table; allowed: "
+            f"{', '.join(group_keys)}"
+        )
+    log_x = tuple(config.get("log_x", ()))
+    for name in log_x:
+        if name not in parameters:
+            raise InvalidInputError(
+                f"{toml}: report.log_x: {name!r} is not a parameter of the sweep; parameters: "
+                f"{', '.join(parameters) or '(none)'}"
+            )
+        bad = [v for r in rows if is_number(v := r.get(name)) and not v > 0]
+        if bad:
+            raise InvalidInputError(
+                f"{toml}: report.log_x: {name} takes the value {bad[0]!r}, which a log axis "
+                "cannot show; drop it from log_x or sweep positive values only"
+            )
+    groups = _groups(rows, group_keys, chosen)
+    result = Report(
+        out_dir=out_dir,
+        rows=len(rows),
+        ok=sum(r.get("status") == "ok" for r in rows),
+        failed=sum(r.get("status") == "failed" for r in rows),
+        metrics=chosen,
+        group_keys=group_keys,
+        parameters=parameters,
+        groups=groups,
+        compare=compare,
+        comparisons=_comparisons(groups, compare, chosen),
+        log_x=log_x,
+        figures={},
+    )
+    folder = os.path.join(out_dir, "figures") if figures is None else os.fspath(figures)
+    for param in _swept(groups, parameters):
+        figure = draw_figure(result, param)
+        if figure is None:
+            continue
+        from exactrl._atomic import atomic_open
+
+        os.makedirs(folder, exist_ok=True)
+        target = os.path.join(folder, f"{param}.png")
+        with atomic_open(target, "wb") as f:
+            figure.savefig(f, format="png", dpi=120)
+        result.figures[param] = target
+    return result
+
+
+def _number(value: float | None, digits: int = 6) -> str:
+    return "—" if value is None else f"{value:.{digits}g}"
+
+
+def _cell(value: Value) -> str:
+    return "—" if value is None else str(value)
+
+
+def format_report(report: Report) -> str:
+    """The readable report: a Markdown table of the groups (keys that vary, seeds, failed, each
+    metric's ``mean ± std`` and its exact value where there is one), then the p-values."""
+    varying = [
+        name
+        for name in report.group_keys
+        if len({g.get(name) for g in report.groups}) > 1 or name in BASE_KEYS[1:2]
+    ]
+    fixed = [
+        f"{name} = {_cell(report.groups[0].get(name))}"
+        for name in report.group_keys
+        if name not in varying
+    ]
+    with_exact = [
+        m for m in report.metrics if any(g.metrics[m].exact is not None for g in report.groups)
+    ]
+    lines = [
+        f"sweep report: {report.out_dir}: {report.rows} rows ({report.ok} ok, {report.failed} "
+        f"failed) in {len(report.groups)} groups over seeds; mean ± std (ddof 0) over the ok rows",
+    ]
+    if fixed:
+        lines.append("fixed: " + ", ".join(fixed))
+    header = [*varying, "n", "failed"]
+    for metric in report.metrics:
+        header.append(metric.removeprefix(RESULT))
+        if metric in with_exact:
+            header.append(f"exact {metric.removeprefix(RESULT)}")
+    lines += ["", "| " + " | ".join(header) + " |"]
+    lines.append("|" + "---|" * len(varying) + "---:|" * (len(header) - len(varying)))
+    for group in report.groups:
+        cells = [_cell(group.get(name)) for name in varying] + [str(group.ok), str(group.failed)]
+        for metric in report.metrics:
+            s = group.metrics[metric]
+            text = "—" if s.mean is None else f"{_number(s.mean)} ± {_number(s.std, 3)}"
+            if s.count and s.count < group.ok:
+                text += f" (n = {s.count})"
+            cells.append(text)
+            if metric in with_exact:
+                cells.append(_number(s.exact))
+        lines.append("| " + " | ".join(cells) + " |")
+    if report.comparisons:
+        context_keys = [
+            name
+            for name in varying
+            if name != report.compare and name in dict(report.comparisons[0].context)
+        ]
+        lines += [
+            "",
+            f"Mann-Whitney U (two-sided, over seeds) between values of {report.compare}:",
+            "",
+            "| " + " | ".join([*context_keys, "a", "b", "metric", "n", "U", "p"]) + " |",
+            "|" + "---|" * (len(context_keys) + 3) + "---:|" * 3,
+        ]
+        for c in report.comparisons:
+            context = dict(c.context)
+            cells = [_cell(context[name]) for name in context_keys]
+            cells += [_cell(c.a), _cell(c.b), c.metric.removeprefix(RESULT)]
+            cells += [f"{c.n_a} vs {c.n_b}", _number(c.u, 4), _number(c.p, 3)]
+            lines.append("| " + " | ".join(cells) + " |")
+    elif report.metrics:
+        lines += [
+            "",
+            f"no Mann-Whitney U test: no two values of {report.compare} with >= 2 seeds each",
+        ]
+    if report.figures:
+        lines += ["", "figures: " + ", ".join(report.figures.values())]
+    return "\n".join(lines)
+
+
+def report_json(report: Report) -> dict[str, Any]:
+    """The report as one JSON-ready object (``--json``; non-finite numbers become null)."""
+
+    def summary(s: Summary) -> dict[str, Any]:
+        return dataclasses.asdict(s)
+
+    return {
+        "dir": report.out_dir,
+        "rows": report.rows,
+        "ok": report.ok,
+        "failed": report.failed,
+        "metrics": list(report.metrics),
+        "group_keys": list(report.group_keys),
+        "parameters": list(report.parameters),
+        "compare": report.compare,
+        "groups": [
+            {
+                "key": dict(g.key),
+                "seeds": list(g.seeds),
+                "ok": g.ok,
+                "failed": g.failed,
+                "metrics": {m: summary(s) for m, s in g.metrics.items()},
+            }
+            for g in report.groups
+        ],
+        "comparisons": [
+            {
+                "context": dict(c.context),
+                "compare": c.compare,
+                "a": c.a,
+                "b": c.b,
+                "metric": c.metric,
+                "n_a": c.n_a,
+                "n_b": c.n_b,
+                "U": c.u,
+                "p": c.p,
+            }
+            for c in report.comparisons
+        ],
+        "figures": dict(report.figures),
+    }
+
+
+def main_report(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
+    """``exactrl sweep report DIR [--metric COL ...] [--figures DIR] [--json]``: print the report
+    (:func:`format_report`, or :func:`report_json` as one line), write the figures; 0.
+
+    ``args`` holds ``dir``, ``metric`` (a list or None), ``figures`` (None: ``DIR/figures``) and
+    ``json``. Bad input raises :class:`InvalidInputError` (the CLI prints its one line)."""
+    from exactrl.cli import _json_line
+
+    if not os.path.isdir(args.dir):
+        raise InvalidInputError(
+            f"no sweep folder {args.dir!r}: give the --out folder of an 'exactrl sweep' run"
+        )
+    result = report(args.dir, metrics=args.metric, figures=args.figures)
+    stdout.write((_json_line(report_json(result)) if args.json else format_report(result)) + "\n")
+    return 0

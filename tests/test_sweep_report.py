@@ -1,0 +1,456 @@
+"""The sweep report (exactrl/sweep_report.py) on tables built by hand: every expected number is
+computed here from the same values by numpy / scipy, or known in closed form (the exact
+Mann-Whitney U p-value of two separated samples of 5, 2/C(10, 5) = 2/252)."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.stats import mannwhitneyu
+
+from exactrl.errors import InvalidInputError
+from exactrl.sweep_report import (
+    HEADLINE,
+    draw_figure,
+    figure_lines,
+    format_report,
+    main_report,
+    report,
+    report_json,
+)
+from exactrl.sweep_table import Table
+
+#: The smallest two-sided exact p of 5 against 5 values: both orders of complete separation.
+P_SEPARATED_5_5 = 2 / math.comb(10, 5)
+
+
+def _row(cell_id, command, algorithm, env, params, seed, results=None, status="ok"):
+    """A row as a sweep writes it (SWEEP_SPEC.md: columns in this order)."""
+    row = {"cell_id": cell_id, "command": command, "algorithm": algorithm, "env": env}
+    row.update(params)
+    row.update(
+        {
+            "seed": seed,
+            "status": status,
+            "exit_code": 0 if status == "ok" else 1,
+            "error": None if status == "ok" else "exactrl: error: something went wrong",
+            "attempts": 1,
+            "time_s": 0.25,
+            "host": "node0",
+            "finished_at": "2026-12-17T12:00:00+00:00",
+        }
+    )
+    if status == "ok":
+        row.update({f"result.{k}": v for k, v in (results or {}).items()})
+    return row
+
+
+def _write(directory, rows, toml=None):
+    table = Table(os.path.join(directory, "results.csv"))
+    for row in rows:
+        table.append(row)
+    if toml is not None:
+        with open(os.path.join(directory, "sweep.toml"), "w") as f:
+            f.write(toml)
+    return str(directory)
+
+
+@pytest.fixture
+def sampled(tmp_path):
+    """Sampled Q-REPS on nchain over transitions (2 values) x eta (1 value) x 5 seeds; one failed
+    cell at N = 100; the exact objective in result.exact.objective as `exactrl sample` writes it."""
+    rng = np.random.default_rng(7)
+    values, rows = {}, []
+    for n in (100, 1000):
+        for seed in range(5):
+            if n == 100 and seed == 3:
+                rows.append(
+                    _row(
+                        f"f{seed}",
+                        "sample",
+                        "qreps",
+                        "nchain",
+                        {"transitions": n, "eta": 10.0},
+                        seed,
+                        status="failed",
+                    )
+                )
+                continue
+            objective = float(rng.normal(3.0 + 10.0 / n, 1.0 / math.sqrt(n)))
+            distance = float(rng.uniform(0, 10.0 / math.sqrt(n)))
+            values.setdefault(n, []).append((objective, distance))
+            rows.append(
+                _row(
+                    f"c{n}-{seed}",
+                    "sample",
+                    "qreps",
+                    "nchain",
+                    {"transitions": n, "eta": 10.0},
+                    seed,
+                    {
+                        "objective": objective,
+                        "distance_to_exact": distance,
+                        "exact.objective": 3.354519583635523,
+                        "solver": "minmax-q-reps/eg",
+                        "certificate.num_transitions": float(n),
+                    },
+                )
+            )
+    toml = '[report]\nmetrics = ["result.objective", "result.distance_to_exact"]\n'
+    return _write(tmp_path, rows, toml), values
+
+
+def test_groups_are_mean_and_population_std_over_seeds_failed_rows_counted(sampled):
+    directory, values = sampled
+    result = report(directory, figures=os.path.join(directory, "figs"))
+    assert result.metrics == ("result.objective", "result.distance_to_exact")
+    assert [g.get("transitions") for g in result.groups] == [100, 1000]
+    assert result.parameters == ("transitions", "eta")
+    assert (result.rows, result.ok, result.failed) == (10, 9, 1)
+    for group in result.groups:
+        n = group.get("transitions")
+        objective, distance = np.array(values[n]).T
+        assert group.seeds == (0, 1, 2, 3, 4)  # the failed seed is a member of its group
+        assert group.failed == (1 if n == 100 else 0)
+        assert group.ok == len(objective) == (4 if n == 100 else 5)
+        s = group.metrics["result.objective"]
+        assert s.count == len(objective) and s.failed == group.failed
+        assert s.mean == pytest.approx(np.mean(objective), abs=1e-15)
+        assert s.std == pytest.approx(np.std(objective, ddof=0), abs=1e-15)
+        assert s.std != pytest.approx(np.std(objective, ddof=1), abs=1e-6)  # population std
+        assert s.exact == 3.354519583635523
+        d = group.metrics["result.distance_to_exact"]
+        assert d.mean == pytest.approx(np.mean(distance), abs=1e-15)
+        assert d.std == pytest.approx(np.std(distance), abs=1e-15)
+        assert d.exact is None  # no result.exact.distance_to_exact column
+
+
+def test_one_group_per_combination_seeds_pooled(tmp_path):
+    """Two algorithms x two alphas x 3 seeds: four groups of three, seeds never a key."""
+    rows = [
+        _row(f"{a}{x}{s}", "sample", a, "nchain", {"alpha": x}, s, {"objective": 10 * x + s})
+        for a in ("qreps", "reps")
+        for x in (1.0, 2.0)
+        for s in (2, 0, 1)
+    ]
+    result = report(_write(tmp_path, rows), metrics=["result.objective"])
+    keys = [(g.get("algorithm"), g.get("alpha")) for g in result.groups]
+    assert keys == [("qreps", 1.0), ("qreps", 2.0), ("reps", 1.0), ("reps", 2.0)]
+    for group in result.groups:
+        assert group.seeds == (0, 1, 2)
+        expected = [10 * group.get("alpha") + s for s in (0, 1, 2)]
+        assert group.values["result.objective"] == tuple(expected)
+        assert group.metrics["result.objective"].mean == pytest.approx(np.mean(expected))
+
+
+def test_mann_whitney_u_against_scipy_separated_and_identical(tmp_path):
+    rng = np.random.default_rng(3)
+    mixed = {"iql": rng.normal(0, 1, 5), "cql": rng.normal(0.5, 1, 6)}
+    separated = {"iql": [1.0, 2.0, 3.0, 4.0, 5.0], "cql": [6.0, 7.0, 8.0, 9.0, 10.0]}
+    identical = {"iql": [4.0] * 5, "cql": [4.0] * 5}
+    rows = []
+    for dataset, samples in (("mixed", mixed), ("separated", separated), ("same", identical)):
+        for algorithm, sample in samples.items():
+            for seed, value in enumerate(sample):
+                rows.append(
+                    _row(
+                        f"{dataset}-{algorithm}-{seed}",
+                        "train",
+                        algorithm,
+                        "cartpole",
+                        {"dataset": f"cartpole:{dataset}"},
+                        seed,
+                        {"return": float(value)},
+                    )
+                )
+    result = report(_write(tmp_path, rows))
+    assert result.metrics == ("result.return",)  # train's headline without normalized_return
+    tests = {dict(c.context)["dataset"]: c for c in result.comparisons}
+    assert len(result.comparisons) == 3
+    for dataset, samples in (("mixed", mixed), ("separated", separated), ("same", identical)):
+        c = tests[f"cartpole:{dataset}"]
+        assert (c.compare, c.a, c.b, c.metric) == ("algorithm", "cql", "iql", "result.return")
+        assert (c.n_a, c.n_b) == (len(samples["cql"]), len(samples["iql"]))
+        expected = mannwhitneyu(samples["cql"], samples["iql"], alternative="two-sided")
+        assert c.u == pytest.approx(float(expected.statistic), abs=1e-12)
+        assert c.p == pytest.approx(float(expected.pvalue), abs=1e-12)
+    assert tests["cartpole:separated"].p == pytest.approx(P_SEPARATED_5_5, abs=1e-12)
+    assert tests["cartpole:separated"].u == 25.0  # every cql value above every iql value
+    assert tests["cartpole:same"].p == 1.0
+    assert 0.01 < tests["cartpole:mixed"].p < 1.0
+
+
+def test_mann_whitney_u_compare_key_and_single_values(tmp_path):
+    """[report] compare = a parameter; exact solves (one value per group) are not tested."""
+    rows = [
+        _row(
+            f"s{a}",
+            "solve",
+            "cql",
+            "lineworld",
+            {"alpha": a, "lr": None},
+            None,
+            {"objective": -a, "policy_value": 1.0},
+        )
+        for a in (0.1, 1.0)
+    ]
+    rows += [
+        _row(
+            f"t{lr}{s}",
+            "train",
+            "iql",
+            "nchain",
+            {"alpha": None, "lr": lr},
+            s,
+            {"policy_value": lr * 100 + s},
+        )
+        for lr in (0.01, 0.1)
+        for s in range(3)
+    ]
+    result = report(_write(tmp_path, rows, '[report]\ncompare = "lr"\n'), metrics=["policy_value"])
+    assert result.metrics == ("result.policy_value",)  # "policy_value" read as its result column
+    assert [(c.a, c.b) for c in result.comparisons] == [(0.01, 0.1)]
+    expected = mannwhitneyu([1.0, 2.0, 3.0], [10.0, 11.0, 12.0], alternative="two-sided")
+    assert result.comparisons[0].p == pytest.approx(expected.pvalue, abs=1e-12)
+
+
+def test_a_figure_per_swept_parameter_with_band_and_exact_line(sampled):
+    directory, values = sampled
+    result = report(directory)
+    path = os.path.join(directory, "figures", "transitions.png")
+    assert result.figures == {"transitions": path}  # eta has one value: no figure
+    assert not os.path.exists(os.path.join(directory, "figures", "eta.png"))
+    with open(path, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    figure = draw_figure(result, "transitions")
+    objective_ax, distance_ax = figure.axes
+    assert objective_ax.get_xlabel() == "transitions"
+    mean = [np.mean(np.array(values[n])[:, 0]) for n in (100, 1000)]
+    std = [np.std(np.array(values[n])[:, 0]) for n in (100, 1000)]
+    data, exact = objective_ax.get_lines()
+    assert data.get_xdata().tolist() == [100.0, 1000.0]
+    np.testing.assert_allclose(data.get_ydata(), mean, rtol=0, atol=1e-14)
+    assert exact.get_linestyle() == "--" and exact.get_label() == "exact"
+    assert exact.get_xdata().tolist() == [100.0, 1000.0]
+    assert exact.get_ydata().tolist() == [3.354519583635523] * 2
+    (band,) = objective_ax.collections  # the ± std band: its outline spans mean - std .. mean + std
+    vertices = band.get_paths()[0].vertices
+    for x, m, s in zip((100.0, 1000.0), mean, std, strict=True):
+        ys = vertices[np.isclose(vertices[:, 0], x), 1]
+        assert ys.min() == pytest.approx(m - s, abs=1e-12)
+        assert ys.max() == pytest.approx(m + s, abs=1e-12)
+    assert [line.get_linestyle() for line in distance_ax.get_lines()] == ["-"]  # no exact there
+    assert objective_ax.get_xscale() == "linear"
+
+
+def test_exact_line_from_solve_rows_and_log_axis(tmp_path):
+    """Train cells over alpha with 3 seeds, the exact solve at each alpha: one line, the solves
+    its dashed exact answer (and not a line of their own); [report] log_x gives a log axis."""
+    exact = {0.1: 9.5, 1.0: 7.25, 10.0: -1.0}
+    rows = [
+        _row(
+            f"s{a}",
+            "solve",
+            "cql",
+            "lineworld",
+            {"alpha": a, "steps": None},
+            None,
+            {"objective": 0.0, "policy_value": v},
+        )
+        for a, v in exact.items()
+    ]
+    rows += [
+        _row(
+            f"t{a}{s}",
+            "train",
+            "cql",
+            "lineworld",
+            {"alpha": a, "steps": 200},
+            s,
+            {"policy_value": v - 0.5 * s},
+        )
+        for a, v in exact.items()
+        for s in range(3)
+    ]
+    directory = _write(tmp_path, rows, '[report]\nlog_x = ["alpha"]\n')
+    result = report(directory, metrics=["result.policy_value"])
+    (line,) = figure_lines(result, "alpha")
+    assert dict(line.key)["command"] == "train"
+    assert line.x == (0.1, 1.0, 10.0) and line.exact_x == line.x
+    assert line.exact == tuple(exact.values())
+    assert line.mean == pytest.approx([v - 0.5 for v in exact.values()], abs=1e-12)
+    assert line.std == pytest.approx([np.std([0.0, 0.5, 1.0])] * 3, abs=1e-12)
+    (ax,) = draw_figure(result, "alpha").axes
+    assert ax.get_xscale() == "log"
+    dashed = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+    assert [ln.get_ydata().tolist() for ln in dashed] == [list(exact.values())]
+    assert len(ax.get_lines()) == 2  # the train line and its exact answer
+    assert os.path.exists(result.figures["alpha"])
+
+
+def test_exact_solve_sweep_alone_is_its_own_line(tmp_path):
+    rows = [
+        _row(
+            f"s{a}",
+            "solve",
+            "cql",
+            "lineworld",
+            {"alpha": a},
+            None,
+            {"objective": -a, "policy_value": 2 * a},
+        )
+        for a in (0.01, 0.1, 1.0)
+    ]
+    result = report(_write(tmp_path, rows))
+    assert result.metrics == HEADLINE["solve"]
+    assert result.comparisons == ()
+    lines = figure_lines(result, "alpha")
+    assert [(ln.metric, ln.mean, ln.std, ln.exact) for ln in lines] == [
+        ("result.objective", (-0.01, -0.1, -1.0), (0.0, 0.0, 0.0), ()),
+        ("result.policy_value", (0.02, 0.2, 2.0), (0.0, 0.0, 0.0), ()),
+    ]
+
+
+def test_headline_metrics_per_command(tmp_path):
+    rows = [
+        _row("a", "crosscheck", "iql", "nchain", {}, 0, {"max_abs_error": 1e-4, "steps": 2000}),
+        _row("b", "train", "iql", "cartpole", {}, 0, {"normalized_return": 2.5, "return": 34.0}),
+        _row("c", "train", "iql", "nchain", {}, 0, {"policy_value": 15.5}),
+    ]
+    result = report(_write(tmp_path, rows))
+    assert result.metrics == ("result.max_abs_error", "result.normalized_return")
+    assert result.figures == {}
+
+
+def test_one_line_errors(tmp_path, sampled):
+    with pytest.raises(InvalidInputError, match=r"no results table in .*results\.csv does not"):
+        report(tmp_path / "nothing-here")
+    directory, _ = sampled
+    with pytest.raises(InvalidInputError) as error:
+        report(directory, metrics=["result.objectiv"])
+    message = str(error.value)
+    assert "\n" not in message
+    assert message.startswith("--metric: 'result.objectiv' is not a column of the table; valid: ")
+    assert "result.objective, result.distance_to_exact, result.exact.objective" in message
+    assert "result.solver" not in message  # a string column is not a metric
+    with pytest.raises(InvalidInputError, match=r"'result.solver' holds no numbers; valid: "):
+        report(directory, metrics=["result.solver"])
+    toml = os.path.join(directory, "sweep.toml")
+    for text, match in (
+        ('[report]\nmetric = ["x"]\n', r"sweep.toml: report.metric: unknown key; allowed: metrics"),
+        ('[report]\nmetrics = ["x"]\n', r"report.metrics: 'x' is not a column"),
+        ('[report]\ncompare = "seed"\n', r"report.compare: 'seed' is not a key .* algorithm, env"),
+        (
+            '[report]\nlog_x = ["gamma"]\n',
+            r"log_x: 'gamma' is not a parameter .*: transitions, eta",
+        ),
+        ("[report\n", r"sweep.toml: not a TOML file"),
+    ):
+        with open(toml, "w") as f:
+            f.write(text)
+        with pytest.raises(InvalidInputError, match=match):
+            report(directory)
+
+
+def test_log_axis_refuses_nonpositive_values(tmp_path):
+    rows = [
+        _row(f"s{a}", "solve", "cql", "lineworld", {"alpha": a}, None, {"objective": a})
+        for a in (0.0, 1.0)
+    ]
+    directory = _write(tmp_path, rows, '[report]\nlog_x = ["alpha"]\n')
+    with pytest.raises(InvalidInputError, match=r"log_x: alpha takes the value 0.0, which a log"):
+        report(directory)
+
+
+def test_missing_matplotlib_is_one_line_only_where_a_figure_is_drawn(sampled, monkeypatch):
+    directory, _ = sampled
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)  # the import fails
+    with pytest.raises(
+        InvalidInputError, match=r"need matplotlib: pip install -e '\.\[examples\]'"
+    ):
+        report(directory)
+    flat = os.path.join(directory, "flat")  # nothing swept: no figure, no matplotlib needed
+    os.mkdir(flat)
+    rows = [
+        _row(f"c{s}", "sample", "qreps", "nchain", {}, s, {"distance_to_exact": s}) for s in (0, 1)
+    ]
+    assert report(_write(flat, rows)).figures == {}
+
+
+def test_cli_text_and_json(sampled):
+    directory, values = sampled
+    args = argparse.Namespace(dir=directory, metric=None, figures=None, json=False)
+    stdout, stderr = io.StringIO(), io.StringIO()
+    assert main_report(args, stdout, stderr) == 0
+    text = stdout.getvalue()
+    objective = np.array(values[1000])[:, 0]
+    assert f"{np.mean(objective):.6g} ± {np.std(objective):.3g}" in text
+    assert "| algorithm | transitions | n | failed | objective | exact objective |" in text
+    assert "| qreps | 100 | 4 | 1 |" in text
+    assert "fixed: command = sample, env = nchain, eta = 10.0" in text
+    assert os.path.join(directory, "figures", "transitions.png") in text
+    assert stderr.getvalue() == ""
+
+    args = argparse.Namespace(
+        dir=directory, metric=["result.objective"], figures=str(directory) + "/f", json=True
+    )
+    stdout = io.StringIO()
+    assert main_report(args, stdout, io.StringIO()) == 0
+    record = json.loads(stdout.getvalue())
+    again = report(directory, ["result.objective"], figures=str(directory) + "/f")
+    assert record == json.loads(json.dumps(report_json(again)))
+    assert record["metrics"] == ["result.objective"]
+    assert record["figures"] == {"transitions": str(directory) + "/f/transitions.png"}
+    first = record["groups"][0]
+    assert first["key"] == {
+        "command": "sample",
+        "algorithm": "qreps",
+        "env": "nchain",
+        "transitions": 100,
+        "eta": 10.0,
+    }
+    assert first["seeds"] == [0, 1, 2, 3, 4] and (first["ok"], first["failed"]) == (4, 1)
+    summary = first["metrics"]["result.objective"]
+    assert summary["mean"] == pytest.approx(np.mean(np.array(values[100])[:, 0]), abs=1e-15)
+    assert summary["count"] == 4 and summary["exact"] == 3.354519583635523
+    assert record["comparisons"] == []
+
+
+def test_json_nan_is_null_and_p_nan(tmp_path):
+    rows = [
+        _row(f"{a}{s}", "sample", a, "nchain", {}, s, {"distance_to_exact": v})
+        for a, sample in (("qreps", [1.0, float("nan")]), ("reps", [2.0, 3.0]))
+        for s, v in enumerate(sample)
+    ]
+    directory = _write(tmp_path, rows)
+    stdout = io.StringIO()
+    args = argparse.Namespace(dir=directory, metric=None, figures=None, json=True)
+    assert main_report(args, stdout, io.StringIO()) == 0
+    record = json.loads(stdout.getvalue())
+    (c,) = record["comparisons"]
+    assert (c["a"], c["b"], c["p"]) == ("qreps", "reps", None)
+    assert record["groups"][0]["metrics"]["result.distance_to_exact"]["mean"] is None  # NaN
+    assert "nan" in format_report(report(directory))
+
+
+def test_not_a_folder_is_one_line(tmp_path):
+    args = argparse.Namespace(dir=str(tmp_path / "x"), metric=None, figures=None, json=False)
+    with pytest.raises(InvalidInputError, match=r"no sweep folder .*x'"):
+        main_report(args, io.StringIO(), io.StringIO())
+
+
+def test_import_pulls_in_neither_matplotlib_nor_torch():
+    code = (
+        "import sys, exactrl.sweep_report; "
+        "print(*(m in sys.modules for m in ('matplotlib', 'torch')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
