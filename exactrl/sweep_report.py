@@ -42,13 +42,16 @@ parameter named in ``[report] log_x`` gets a log axis. Drawn with matplotlib's A
 
 Mann-Whitney U
 --------------
-Between every pair of values :math:`a < b` of the ``compare`` key (``[report] compare``, default
-``algorithm``) within groups equal in every other key, per metric, over the seeds: the two-sided
-:func:`scipy.stats.mannwhitneyu` test of the two samples (exact distribution for small samples
-without ties, as scipy's ``method="auto"``), with :math:`U` the statistic of the :math:`a`
-sample. A pair is tested only where both samples hold at least two values (a single value, e.g.
-an exact solve, has no distribution over seeds). With 5 against 5 seeds the smallest possible
-:math:`p` is :math:`2 / \binom{10}{5} = 2/252 \approx 0.0079`.
+Between every pair of groups whose ``compare`` key (``[report] compare``, default ``algorithm``)
+holds two values :math:`a < b` and which are equal in every other key, per metric, over the
+seeds: the two-sided :func:`scipy.stats.mannwhitneyu` test of the two samples (exact
+distribution for small samples without ties, as scipy's ``method="auto"``), with :math:`U` the
+statistic of the :math:`a` sample. "Equal" skips a parameter that one of the two leaves unset
+(empty): in a sweep whose ``[[cases]]`` give each algorithm its own options (IQL ``tau``, CQL
+``alpha``), IQL and CQL on one dataset are compared. A pair is tested only where both samples
+hold at least two values (a single value, e.g. an exact solve, has no distribution over seeds).
+With 5 against 5 seeds the smallest possible :math:`p` is
+:math:`2 / \binom{10}{5} = 2/252 \approx 0.0079`.
 
 Examples
 --------
@@ -167,8 +170,9 @@ class Group:
 
 @dataclasses.dataclass(frozen=True)
 class Comparison:
-    """A two-sided Mann-Whitney U test of ``metric`` between the groups whose ``compare`` key is
-    ``a`` and ``b``, equal in the other keys (``context``); ``u`` is the statistic of ``a``."""
+    """A two-sided Mann-Whitney U test of ``metric`` between the groups ``key_a`` and ``key_b``,
+    whose ``compare`` key is ``a`` and ``b``; ``context`` holds the other keys they share (they
+    agree in every key both set), those both set; ``u`` is the statistic of the ``a`` sample."""
 
     context: tuple[tuple[str, Value], ...]
     compare: str
@@ -179,6 +183,8 @@ class Comparison:
     n_b: int
     u: float
     p: float
+    key_a: tuple[tuple[str, Value], ...] = ()
+    key_b: tuple[tuple[str, Value], ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,40 +346,57 @@ def _exact_column(metric: str) -> str:
     return EXACT + metric[len(RESULT) :] if metric.startswith(RESULT) else ""
 
 
+def _agree(first: Group, second: Group, skip: Sequence[str]) -> bool:
+    """Whether two groups are equal in every key outside ``skip`` that both set (a None
+    parameter is one the cell does not set, e.g. another algorithm's option in [[cases]])."""
+    return all(
+        a == b or a is None or b is None
+        for (name, a), (_, b) in zip(first.key, second.key, strict=True)
+        if name not in skip
+    )
+
+
 def _comparisons(
     groups: Sequence[Group], compare: str, metrics: Sequence[str]
 ) -> tuple[Comparison, ...]:
     from scipy.stats import mannwhitneyu
 
-    contexts: dict[tuple, list[Group]] = {}
-    for group in groups:
-        context = tuple((k, v) for k, v in group.key if k != compare)
-        contexts.setdefault(context, []).append(group)
     found = []
-    for context, members in contexts.items():
-        for first, second in itertools.combinations(members, 2):  # groups are sorted: a < b
-            for metric in metrics:
-                x, y = first.values[metric], second.values[metric]
-                if len(x) < 2 or len(y) < 2:
-                    continue
-                if any(math.isnan(v) for v in x + y):
-                    u, p = math.nan, math.nan
-                else:
-                    test = mannwhitneyu(x, y, alternative="two-sided")
-                    u, p = float(test.statistic), float(test.pvalue)
-                found.append(
-                    Comparison(
-                        context=context,
-                        compare=compare,
-                        a=first.get(compare),
-                        b=second.get(compare),
-                        metric=metric,
-                        n_a=len(x),
-                        n_b=len(y),
-                        u=u,
-                        p=p,
-                    )
+    for first, second in itertools.combinations(groups, 2):
+        a, b = first.get(compare), second.get(compare)
+        if a is None or b is None or a == b or not _agree(first, second, (compare,)):
+            continue
+        if _order(a) > _order(b):
+            first, second, a, b = second, first, b, a
+        context = tuple(
+            (name, value)
+            for (name, value), (_, other) in zip(first.key, second.key, strict=True)
+            if name != compare and value == other and value is not None
+        )
+        for metric in metrics:
+            x, y = first.values[metric], second.values[metric]
+            if len(x) < 2 or len(y) < 2:
+                continue
+            if any(math.isnan(v) for v in x + y):
+                u, p = math.nan, math.nan
+            else:
+                test = mannwhitneyu(x, y, alternative="two-sided")
+                u, p = float(test.statistic), float(test.pvalue)
+            found.append(
+                Comparison(
+                    context=context,
+                    compare=compare,
+                    a=a,
+                    b=b,
+                    metric=metric,
+                    n_a=len(x),
+                    n_b=len(y),
+                    u=u,
+                    p=p,
+                    key_a=first.key,
+                    key_b=second.key,
                 )
+            )
     return tuple(found)
 
 
@@ -384,20 +407,6 @@ def _swept(groups: Sequence[Group], parameters: Sequence[str]) -> list[str]:
         for name in parameters
         if len({float(v) for g in groups if is_number(v := g.get(name))}) >= 2
     ]
-
-
-def _compatible(solve: Group, group: Group, param: str) -> bool:
-    """Whether the solve group ``solve`` gives the exact answer of ``group``'s cell: same
-    algorithm and env and ``param``, equal in every other parameter both give."""
-    for (name, mine), (_, theirs) in zip(solve.key, group.key, strict=True):
-        if name == "command":
-            continue
-        if name in ("algorithm", "env", param):
-            if mine != theirs:
-                return False
-        elif mine is not None and theirs is not None and mine != theirs:
-            return False
-    return True
 
 
 def _label(key: tuple[tuple[str, Value], ...], varying: Sequence[str]) -> str:
@@ -415,7 +424,8 @@ def figure_lines(report: Report, param: str) -> list[Line]:
 
     The exact answer at ``x``: the line's own ``exact`` summary there, else, for a line whose
     command is not ``solve``, the mean of the one value the matching ``solve`` groups give
-    (:func:`_compatible`; none if they disagree). A solve line used so is not a line itself.
+    (equal ``param``, agreeing elsewhere as for the tests; none if they disagree). A solve line
+    used so is not a line itself.
     """
     if param not in report.parameters:
         raise InvalidInputError(
@@ -446,7 +456,9 @@ def figure_lines(report: Report, param: str) -> list[Line]:
                     matches = [
                         s
                         for s in solves
-                        if _compatible(s, group, param) and s.metrics[metric].count > 0
+                        if s.get(param) == group.get(param)
+                        and _agree(s, group, ("command",))
+                        and s.metrics[metric].count > 0
                     ]
                     found = {s.metrics[metric].mean for s in matches}
                     if len(found) == 1:
@@ -624,6 +636,24 @@ def _cell(value: Value) -> str:
     return "—" if value is None else str(value)
 
 
+def _side(report: Report, comparison: Comparison, key: tuple[tuple[str, Value], ...]) -> str:
+    """One side of a test: its ``compare`` value, with the parameters outside the shared context
+    that its groups sweep (so that two tests of one pair of values can be told apart)."""
+    mine = dict(key)
+    value = mine[comparison.compare]
+    alike = [g for g in report.groups if g.get(comparison.compare) == value]
+    context = dict(comparison.context)
+    extra = [
+        f"{name}={mine[name]}"
+        for name in report.parameters
+        if name != comparison.compare
+        and name not in context
+        and mine[name] is not None
+        and len({_order(g.get(name)) for g in alike if g.get(name) is not None}) > 1
+    ]
+    return _cell(value) + (f" ({', '.join(extra)})" if extra else "")
+
+
 def format_report(report: Report) -> str:
     """The readable report: a Markdown table of the groups (keys that vary, seeds, failed, each
     metric's ``mean ± std`` and its exact value where there is one), then the p-values."""
@@ -665,10 +695,11 @@ def format_report(report: Report) -> str:
                 cells.append(_number(s.exact))
         lines.append("| " + " | ".join(cells) + " |")
     if report.comparisons:
+        contexts = [dict(c.context) for c in report.comparisons]
         context_keys = [
             name
-            for name in varying
-            if name != report.compare and name in dict(report.comparisons[0].context)
+            for name in report.group_keys
+            if name != report.compare and len({_order(c.get(name)) for c in contexts}) > 1
         ]
         lines += [
             "",
@@ -677,11 +708,11 @@ def format_report(report: Report) -> str:
             "| " + " | ".join([*context_keys, "a", "b", "metric", "n", "U", "p"]) + " |",
             "|" + "---|" * (len(context_keys) + 3) + "---:|" * 3,
         ]
-        for c in report.comparisons:
-            context = dict(c.context)
-            cells = [_cell(context[name]) for name in context_keys]
-            cells += [_cell(c.a), _cell(c.b), c.metric.removeprefix(RESULT)]
-            cells += [f"{c.n_a} vs {c.n_b}", _number(c.u, 4), _number(c.p, 3)]
+        for c, context in zip(report.comparisons, contexts, strict=True):
+            cells = [_cell(context.get(name)) for name in context_keys]
+            cells += [_side(report, c, c.key_a), _side(report, c, c.key_b)]
+            cells += [c.metric.removeprefix(RESULT), f"{c.n_a} vs {c.n_b}"]
+            cells += [_number(c.u, 4), _number(c.p, 3)]
             lines.append("| " + " | ".join(cells) + " |")
     elif report.metrics:
         lines += [

@@ -454,3 +454,59 @@ def test_import_pulls_in_neither_matplotlib_nor_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_mann_whitney_u_across_cases_with_their_own_options(tmp_path):
+    """[[cases]] give each algorithm its own options: an option one group leaves unset does not
+    separate it from another; one both set to different values does (steps 100 vs 200)."""
+    rng = np.random.default_rng(11)
+    options = {
+        "iql": [{"tau": 0.7, "alpha": None}, {"tau": 0.9, "alpha": None}],
+        "cql": [{"tau": None, "alpha": 1.0}],
+        "bc": [{"tau": None, "alpha": None}],
+    }
+    rows, samples = [], {}
+    for algorithm, settings in options.items():
+        for number, params in enumerate(settings):
+            for steps in (100, 200):
+                values = rng.normal(number + len(algorithm), 1.0, 4).tolist()
+                samples[(algorithm, params["tau"], steps)] = values
+                for seed, value in enumerate(values):
+                    rows.append(
+                        _row(
+                            f"{algorithm}{number}{steps}{seed}",
+                            "train",
+                            algorithm,
+                            "cartpole",
+                            {**params, "steps": steps},
+                            seed,
+                            {"normalized_return": value, "return": 2 * value},
+                        )
+                    )
+    result = report(_write(tmp_path, rows))
+    assert result.metrics == ("result.normalized_return",)
+    pairs = sorted(
+        (dict(c.context)["steps"], c.a, dict(c.key_a)["tau"], c.b, dict(c.key_b)["tau"])
+        for c in result.comparisons
+    )
+    expected = [
+        (steps, a, ta, b, tb)
+        for steps in (100, 200)
+        for a, ta, b, tb in [
+            ("bc", None, "cql", None),
+            ("bc", None, "iql", 0.7),
+            ("bc", None, "iql", 0.9),
+            ("cql", None, "iql", 0.7),
+            ("cql", None, "iql", 0.9),
+        ]
+    ]
+    assert pairs == expected  # no test across steps, none of iql against itself
+    for c in result.comparisons:
+        steps = dict(c.context)["steps"]
+        x = samples[(c.a, dict(c.key_a)["tau"], steps)]
+        y = samples[(c.b, dict(c.key_b)["tau"], steps)]
+        assert c.p == pytest.approx(mannwhitneyu(x, y, alternative="two-sided").pvalue, abs=1e-12)
+        assert dict(c.context).get("tau") is None and "alpha" not in dict(c.context)
+    text = format_report(result)
+    assert "| 100 | cql | iql (tau=0.7) | normalized_return | 4 vs 4 |" in text
+    assert "| 200 | bc | cql | normalized_return | 4 vs 4 |" in text
