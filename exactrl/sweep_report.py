@@ -172,7 +172,7 @@ class Group:
 class Comparison:
     """A two-sided Mann-Whitney U test of ``metric`` between the groups ``key_a`` and ``key_b``,
     whose ``compare`` key is ``a`` and ``b``; ``context`` holds the other keys they share (they
-    agree in every key both set), those both set; ``u`` is the statistic of the ``a`` sample."""
+    agree in every key both set) where both set them; ``u`` is the statistic of the ``a`` sample."""
 
     context: tuple[tuple[str, Value], ...]
     compare: str
@@ -209,8 +209,8 @@ class Report:
 @dataclasses.dataclass(frozen=True)
 class Line:
     """One line of a figure (:func:`figure_lines`): the groups equal in every key but ``param``,
-    ``mean ± std`` of ``metric`` at each ``x`` (where a row holds it) and the exact answer at
-    ``exact_x`` (empty where there is none)."""
+    ``mean ± std`` of ``metric`` over ``count`` values at each ``x`` (where a row holds it) and
+    the exact answer at ``exact_x`` (empty where there is none)."""
 
     param: str
     metric: str
@@ -219,6 +219,7 @@ class Line:
     x: tuple[float, ...]
     mean: tuple[float, ...]
     std: tuple[float, ...]
+    count: tuple[int, ...]
     exact_x: tuple[float, ...]
     exact: tuple[float, ...]
 
@@ -482,6 +483,7 @@ def figure_lines(report: Report, param: str) -> list[Line]:
                     x=tuple(float(g.get(param)) for g in have),  # type: ignore[arg-type]
                     mean=tuple(g.metrics[metric].mean for g in have),  # type: ignore[misc]
                     std=tuple(g.metrics[metric].std for g in have),  # type: ignore[misc]
+                    count=tuple(g.metrics[metric].count for g in have),
                     exact_x=tuple(exact_x),
                     exact=tuple(exact),
                 )
@@ -525,7 +527,11 @@ def draw_figure(report: Report, param: str):
             ax.set_xscale("log")
         ax.set_xlabel(param)
         ax.set_ylabel(metric.removeprefix(RESULT))
-        ax.set_title(f"{metric.removeprefix(RESULT)} against {param} (mean ± std over seeds)")
+        most = max((n for line in mine for n in line.count), default=0)
+        ax.set_title(
+            metric.removeprefix(RESULT)
+            + (f" (mean ± std over up to {most} seeds)" if most > 1 else " (one cell per point)")
+        )
         ax.title.set_fontsize("medium")
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
@@ -687,7 +693,12 @@ def format_report(report: Report) -> str:
         cells = [_cell(group.get(name)) for name in varying] + [str(group.ok), str(group.failed)]
         for metric in report.metrics:
             s = group.metrics[metric]
-            text = "—" if s.mean is None else f"{_number(s.mean)} ± {_number(s.std, 3)}"
+            if s.mean is None:
+                text = "—"
+            elif s.count == 1:  # one value (an exact solve, one seed): no spread to show
+                text = _number(s.mean)
+            else:
+                text = f"{_number(s.mean)} ± {_number(s.std, 3)}"
             if s.count and s.count < group.ok:
                 text += f" (n = {s.count})"
             cells.append(text)
@@ -715,10 +726,13 @@ def format_report(report: Report) -> str:
             cells += [_number(c.u, 4), _number(c.p, 3)]
             lines.append("| " + " | ".join(cells) + " |")
     elif report.metrics:
-        lines += [
-            "",
-            f"no Mann-Whitney U test: no two values of {report.compare} with >= 2 seeds each",
-        ]
+        values = {_order(g.get(report.compare)) for g in report.groups}
+        why = (
+            f"{report.compare} takes one value"
+            if len(values) < 2
+            else f"no two values of {report.compare} with >= 2 values each in comparable groups"
+        )
+        lines += ["", f"no Mann-Whitney U test: {why}"]
     if report.figures:
         lines += ["", "figures: " + ", ".join(report.figures.values())]
     return "\n".join(lines)

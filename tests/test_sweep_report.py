@@ -249,6 +249,9 @@ def test_a_figure_per_swept_parameter_with_band_and_exact_line(sampled):
         assert ys.max() == pytest.approx(m + s, abs=1e-12)
     assert [line.get_linestyle() for line in distance_ax.get_lines()] == ["-"]  # no exact there
     assert objective_ax.get_xscale() == "linear"
+    assert "over up to 5 seeds" in objective_ax.get_title()
+    first = figure_lines(result, "transitions")[0]
+    assert (first.metric, first.count) == ("result.objective", (4, 5))
 
 
 def test_exact_line_from_solve_rows_and_log_axis(tmp_path):
@@ -313,10 +316,13 @@ def test_exact_solve_sweep_alone_is_its_own_line(tmp_path):
     assert result.metrics == HEADLINE["solve"]
     assert result.comparisons == ()
     lines = figure_lines(result, "alpha")
-    assert [(ln.metric, ln.mean, ln.std, ln.exact) for ln in lines] == [
-        ("result.objective", (-0.01, -0.1, -1.0), (0.0, 0.0, 0.0), ()),
-        ("result.policy_value", (0.02, 0.2, 2.0), (0.0, 0.0, 0.0), ()),
+    assert [(ln.metric, ln.mean, ln.std, ln.count, ln.exact) for ln in lines] == [
+        ("result.objective", (-0.01, -0.1, -1.0), (0.0, 0.0, 0.0), (1, 1, 1), ()),
+        ("result.policy_value", (0.02, 0.2, 2.0), (0.0, 0.0, 0.0), (1, 1, 1), ()),
     ]
+    text = format_report(result)
+    assert "| cql | 0.01 | 1 | 0 | -0.01 | 0.02 |" in text  # one value: no "± 0"
+    assert "no Mann-Whitney U test: algorithm takes one value" in text
 
 
 def test_headline_metrics_per_command(tmp_path):
