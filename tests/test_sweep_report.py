@@ -516,3 +516,21 @@ def test_mann_whitney_u_across_cases_with_their_own_options(tmp_path):
     text = format_report(result)
     assert "| 100 | cql | iql (tau=0.7) | normalized_return | 4 vs 4 |" in text
     assert "| 200 | bc | cql | normalized_return | 4 vs 4 |" in text
+
+
+def test_no_test_between_single_values(tmp_path):
+    """Two exact solves (one value each, no seeds) have no distribution to test; nor has a group
+    with one ok seed against five."""
+    rows = [
+        _row(f"s{a}", "solve", a, "lineworld", {}, None, {"objective": v, "policy_value": v})
+        for a, v in (("cql", 1.0), ("cql-bohn", 2.0))
+    ]
+    rows += [_row(f"t{s}", "train", "iql", "nchain", {}, s, {"policy_value": s}) for s in range(5)]
+    rows += [_row("u0", "train", "cql", "nchain", {}, 0, {"policy_value": 9.0})]
+    rows += [_row(f"u{s}", "train", "cql", "nchain", {}, s, status="failed") for s in (1, 2)]
+    result = report(_write(tmp_path, rows), metrics=["result.policy_value"])
+    assert result.comparisons == ()
+    assert [(g.get("algorithm"), g.ok, g.failed) for g in result.groups][-2:] == [
+        ("cql", 1, 2),
+        ("iql", 5, 0),
+    ]
