@@ -518,8 +518,10 @@ def draw_figure(report: Report, param: str):
             color = f"C{number % 10}"
             if line.x:
                 mean, std = np.array(line.mean), np.array(line.std)
+                with np.errstate(all="ignore"):  # a diverged cell (inf, nan): no band, no warning
+                    low, high = mean - std, mean + std
                 ax.plot(line.x, mean, "o-", color=color, label=line.label)
-                ax.fill_between(line.x, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+                ax.fill_between(line.x, low, high, color=color, alpha=0.2, lw=0)
             if line.exact:
                 label = "exact" if len(mine) == 1 else f"exact ({line.label})"
                 ax.plot(line.exact_x, line.exact, "--", color=color, label=label)
@@ -753,6 +755,7 @@ def report_json(report: Report) -> dict[str, Any]:
         "group_keys": list(report.group_keys),
         "parameters": list(report.parameters),
         "compare": report.compare,
+        "log_x": list(report.log_x),
         "groups": [
             {
                 "key": dict(g.key),
