@@ -77,12 +77,15 @@ import math
 import os
 import tomllib
 from collections.abc import Mapping, Sequence
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
 from exactrl.errors import InvalidInputError
 from exactrl.sweep_table import Value, is_number, read_table
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = [
     "HEADLINE",
@@ -491,7 +494,7 @@ def figure_lines(report: Report, param: str) -> list[Line]:
     return lines
 
 
-def _matplotlib_figure():
+def _matplotlib_figure() -> type[Figure]:
     try:
         from matplotlib.figure import Figure
     except ImportError:
@@ -501,7 +504,7 @@ def _matplotlib_figure():
     return Figure
 
 
-def draw_figure(report: Report, param: str):
+def draw_figure(report: Report, param: str) -> Figure | None:
     """The :class:`matplotlib.figure.Figure` of ``param``: a panel per metric with a line
     (:func:`figure_lines`), a ± std band per line and the exact answer dashed; None where no
     metric has a point. It is not saved (:func:`report` saves them)."""
@@ -509,8 +512,7 @@ def draw_figure(report: Report, param: str):
     metrics = [m for m in report.metrics if any(line.metric == m for line in lines)]
     if not metrics:
         return None
-    Figure = _matplotlib_figure()
-    figure = Figure(figsize=(5.0 * len(metrics), 3.8), layout="constrained")
+    figure = _matplotlib_figure()(figsize=(5.0 * len(metrics), 3.8), layout="constrained")
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
     for ax, metric in zip(axes, metrics, strict=True):
         mine = [line for line in lines if line.metric == metric]
