@@ -506,16 +506,18 @@ def _matplotlib_figure() -> type[Figure]:
 
 def draw_figure(report: Report, param: str) -> Figure | None:
     """The :class:`matplotlib.figure.Figure` of ``param``: a panel per metric with a line
-    (:func:`figure_lines`), a ± std band per line and the exact answer dashed; None where no
-    metric has a point. It is not saved (:func:`report` saves them)."""
+    (:func:`figure_lines`), a ± std band per line and the exact answer dashed (one dashed line
+    per distinct answer, in the colour of its first line); None where no metric has a point.
+    It is not saved (:func:`report` saves them)."""
     lines = figure_lines(report, param)
     metrics = [m for m in report.metrics if any(line.metric == m for line in lines)]
     if not metrics:
         return None
-    figure = _matplotlib_figure()(figsize=(5.0 * len(metrics), 3.8), layout="constrained")
+    figure = _matplotlib_figure()(figsize=(5.5 * len(metrics), 4.6), layout="constrained")
     axes = figure.subplots(1, len(metrics), squeeze=False)[0]
     for ax, metric in zip(axes, metrics, strict=True):
         mine = [line for line in lines if line.metric == metric]
+        exacts: dict[tuple, list[int]] = {}  # one dashed line per distinct exact answer
         for number, line in enumerate(mine):
             color = f"C{number % 10}"
             if line.x:
@@ -525,8 +527,20 @@ def draw_figure(report: Report, param: str) -> Figure | None:
                 ax.plot(line.x, mean, "o-", color=color, label=line.label)
                 ax.fill_between(line.x, low, high, color=color, alpha=0.2, lw=0)
             if line.exact:
-                label = "exact" if len(mine) == 1 else f"exact ({line.label})"
-                ax.plot(line.exact_x, line.exact, "--", color=color, label=label)
+                exacts.setdefault((line.exact_x, line.exact), []).append(number)
+        varying = [
+            name
+            for name, _ in (mine[0].key if mine else ())
+            if len({_order(dict(line.key)[name]) for line in mine}) > 1
+        ]
+        for (exact_x, exact), numbers in exacts.items():
+            shared = [
+                (name, value)
+                for name, value in mine[numbers[0]].key
+                if name in varying and all(dict(mine[n].key)[name] == value for n in numbers)
+            ]
+            label = "exact" if len(exacts) == 1 else f"exact ({_label(tuple(shared), varying)})"
+            ax.plot(exact_x, exact, "--", color=f"C{numbers[0] % 10}", label=label)
         if param in report.log_x:
             ax.set_xscale("log")
         ax.set_xlabel(param)
@@ -538,7 +552,7 @@ def draw_figure(report: Report, param: str) -> Figure | None:
         )
         ax.title.set_fontsize("medium")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     return figure
 
 

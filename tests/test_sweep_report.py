@@ -534,3 +534,32 @@ def test_no_test_between_single_values(tmp_path):
         ("cql", 1, 2),
         ("iql", 5, 0),
     ]
+
+
+def test_one_dashed_line_per_distinct_exact_answer(tmp_path):
+    """Lines that share an exact answer (it does not depend on steps) share one dashed line."""
+    exact = {"nchain": 3.35, "nchain:slip=0": 9.21}
+    rows = [
+        _row(f"{env}{steps}{n}{s}", "sample", "qreps", env, {"transitions": n, "steps": steps}, s,
+             {"objective": exact[env] + 1000 / steps + s, "exact.objective": exact[env]})
+        for env in exact
+        for steps in (3000, 30000)
+        for n in (100, 1000)
+        for s in range(2)
+    ]  # fmt: skip
+    result = report(_write(tmp_path, rows), metrics=["objective"])
+    (ax,) = draw_figure(result, "transitions").axes
+    dashed = {
+        ln.get_label(): ln.get_ydata().tolist()
+        for ln in ax.get_lines()
+        if ln.get_linestyle() == "--"
+    }
+    assert dashed == {"exact (nchain)": [3.35, 3.35], "exact (nchain:slip=0)": [9.21, 9.21]}
+    solid = [ln.get_label() for ln in ax.get_lines() if ln.get_linestyle() == "-"]
+    assert solid == [
+        "nchain, steps=3000",
+        "nchain, steps=30000",
+        "nchain:slip=0, steps=3000",
+        "nchain:slip=0, steps=30000",
+    ]
+    assert len(figure_lines(result, "transitions")) == 4
