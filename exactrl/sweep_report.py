@@ -725,10 +725,12 @@ def format_report(report: Report) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     if report.comparisons:
         contexts = [dict(c.context) for c in report.comparisons]
-        context_keys = [
+        context_keys = [  # the keys that vary over the groups and that some test shares
             name
             for name in report.group_keys
-            if name != report.compare and len({_order(c.get(name)) for c in contexts}) > 1
+            if name != report.compare
+            and len({_order(g.get(name)) for g in report.groups}) > 1
+            and any(name in c for c in contexts)
         ]
         lines += [
             "",

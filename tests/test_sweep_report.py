@@ -563,3 +563,20 @@ def test_one_dashed_line_per_distinct_exact_answer(tmp_path):
         "nchain:slip=0, steps=30000",
     ]
     assert len(figure_lines(result, "transitions")) == 4
+
+
+def test_p_value_table_names_the_context_even_where_one_context_is_tested(tmp_path):
+    """Two datasets, only one with two seeds per learner: its test still says which dataset."""
+    rows = [
+        _row(f"{a}{d}{s}", "train", a, "cartpole", {"dataset": d}, s, {"return": 10.0 * s + len(a)})
+        for a in ("bc", "iql")
+        for d, seeds in (("cartpole:medium", 2), ("cartpole:random", 1))
+        for s in range(seeds)
+    ]
+    result = report(_write(tmp_path, rows))
+    (c,) = result.comparisons
+    expected = mannwhitneyu([2.0, 12.0], [3.0, 13.0], alternative="two-sided")
+    assert (dict(c.context)["dataset"], c.p) == ("cartpole:medium", pytest.approx(expected.pvalue))
+    text = format_report(result)
+    assert "| dataset | a | b | metric | n | U | p |" in text
+    assert f"| cartpole:medium | bc | iql | return | 2 vs 2 | 1 | {expected.pvalue:.3g} |" in text
