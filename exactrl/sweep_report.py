@@ -174,8 +174,9 @@ class Group:
 @dataclasses.dataclass(frozen=True)
 class Comparison:
     """A two-sided Mann-Whitney U test of ``metric`` between the groups ``key_a`` and ``key_b``,
-    whose ``compare`` key is ``a`` and ``b``; ``context`` holds the other keys they share (they
-    agree in every key both set) where both set them; ``u`` is the statistic of the ``a`` sample."""
+    whose ``compare`` key is ``a`` and ``b`` (they agree in every other key both set);
+    ``context`` holds the keys other than ``compare`` that both set to one value; ``n_a, n_b``
+    are the sample sizes and ``u`` is the statistic of the ``a`` sample."""
 
     context: tuple[tuple[str, Value], ...]
     compare: str
