@@ -402,7 +402,13 @@ def _comparisons(
                     key_b=second.key,
                 )
             )
-    return tuple(found)
+
+    def order(c: Comparison) -> tuple:
+        context = dict(c.context)
+        where = tuple(_order(context.get(name)) for name, _ in c.key_a if name != compare)
+        return (where, _order(c.a), _order(c.b), c.key_a, c.key_b, metrics.index(c.metric))
+
+    return tuple(sorted(found, key=order))
 
 
 def _swept(groups: Sequence[Group], parameters: Sequence[str]) -> list[str]:
@@ -733,18 +739,31 @@ def format_report(report: Report) -> str:
             and len({_order(g.get(name)) for g in report.groups}) > 1
             and any(name in c for c in contexts)
         ]
+        tested = [m for m in report.metrics if any(c.metric == m for c in report.comparisons)]
+        pairs: dict[tuple, dict[str, Comparison]] = {}  # one row per pair of groups
+        for c in report.comparisons:
+            pairs.setdefault((c.key_a, c.key_b), {})[c.metric] = c
         lines += [
             "",
-            f"Mann-Whitney U (two-sided, over seeds) between values of {report.compare}:",
+            f"Mann-Whitney U p-values (two-sided, over seeds) between values of {report.compare}:",
             "",
-            "| " + " | ".join([*context_keys, "a", "b", "metric", "n", "U", "p"]) + " |",
-            "|" + "---|" * (len(context_keys) + 3) + "---:|" * 3,
+            "| "
+            + " | ".join([*context_keys, "a", "b", "n"] + [m.removeprefix(RESULT) for m in tested])
+            + " |",
+            "|" + "---|" * (len(context_keys) + 2) + "---:|" * (1 + len(tested)),
         ]
-        for c, context in zip(report.comparisons, contexts, strict=True):
+        for tests in pairs.values():
+            first = next(iter(tests.values()))
+            context = dict(first.context)
             cells = [_cell(context.get(name)) for name in context_keys]
-            cells += [_side(report, c, c.key_a), _side(report, c, c.key_b)]
-            cells += [c.metric.removeprefix(RESULT), f"{c.n_a} vs {c.n_b}"]
-            cells += [_number(c.u, 4), _number(c.p, 3)]
+            cells += [_side(report, first, first.key_a), _side(report, first, first.key_b)]
+            cells.append(f"{first.n_a} vs {first.n_b}")
+            for metric in tested:
+                c = tests.get(metric)
+                text = "—" if c is None else _number(c.p, 3)
+                if c is not None and (c.n_a, c.n_b) != (first.n_a, first.n_b):
+                    text += f" ({c.n_a} vs {c.n_b})"
+                cells.append(text)
             lines.append("| " + " | ".join(cells) + " |")
     elif report.metrics:
         values = {_order(g.get(report.compare)) for g in report.groups}

@@ -513,9 +513,14 @@ def test_mann_whitney_u_across_cases_with_their_own_options(tmp_path):
         y = samples[(c.b, dict(c.key_b)["tau"], steps)]
         assert c.p == pytest.approx(mannwhitneyu(x, y, alternative="two-sided").pvalue, abs=1e-12)
         assert dict(c.context).get("tau") is None and "alpha" not in dict(c.context)
-    text = format_report(result)
-    assert "| 100 | cql | iql (tau=0.7) | normalized_return | 4 vs 4 |" in text
-    assert "| 200 | bc | cql | normalized_return | 4 vs 4 |" in text
+    text = format_report(result)  # a row per pair of groups, a p column per metric
+    assert "| steps | a | b | n | normalized_return |" in text  # no test shares a tau
+    for c in result.comparisons:
+        tau = dict(c.key_b)["tau"]
+        b = c.b if tau is None else f"{c.b} (tau={tau})"
+        assert f"| {dict(c.context)['steps']} | {c.a} | {b} | 4 vs 4 | {c.p:.3g} |" in text
+    rows = [line for line in text.splitlines() if line.startswith(("| 100 |", "| 200 |"))]
+    assert len(rows) == 10 and rows[0].startswith("| 100 | bc | cql |")  # by context
 
 
 def test_no_test_between_single_values(tmp_path):
@@ -578,5 +583,5 @@ def test_p_value_table_names_the_context_even_where_one_context_is_tested(tmp_pa
     expected = mannwhitneyu([2.0, 12.0], [3.0, 13.0], alternative="two-sided")
     assert (dict(c.context)["dataset"], c.p) == ("cartpole:medium", pytest.approx(expected.pvalue))
     text = format_report(result)
-    assert "| dataset | a | b | metric | n | U | p |" in text
-    assert f"| cartpole:medium | bc | iql | return | 2 vs 2 | 1 | {expected.pvalue:.3g} |" in text
+    assert "| dataset | a | b | n | return |" in text
+    assert f"| cartpole:medium | bc | iql | 2 vs 2 | {expected.pvalue:.3g} |" in text
