@@ -44,3 +44,27 @@ def test_one_cell_and_its_dataset(tmp_path, capsys, monkeypatch) -> None:
     capsys.readouterr()
     assert script.main([*TINY, "--out", out]) == 0
     assert "0 cells to run (1 already done)" in capsys.readouterr().out
+
+
+HALFCHEETAH = Path(__file__).resolve().parents[1] / "bench" / "halfcheetah_offline.py"
+
+
+def _halfcheetah_script():
+    spec = importlib.util.spec_from_file_location("halfcheetah_offline", HALFCHEETAH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_halfcheetah_table_without_its_datasets_says_how_to_make_them(
+    tmp_path, monkeypatch
+) -> None:
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    script = _halfcheetah_script()
+    try:
+        script.main(["--estimate", "--out", str(tmp_path / "results")])
+    except SystemExit as stop:
+        message = str(stop.code)
+    else:
+        raise AssertionError("no SystemExit without the datasets")
+    assert "halfcheetah-medium-v0" in message and "bench/make_halfcheetah.py" in message

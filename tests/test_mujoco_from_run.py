@@ -206,3 +206,28 @@ def test_random_return_is_the_stated_measurement(monkeypatch):
     direct = mt.evaluate_policy(ENV, policy, 2, seed=0)
     assert mt.random_return(ENV) == float(direct.mean())
     assert -600 < direct.mean() < 0  # the constant's 1000 episodes: -283.4 ± 79.4
+
+
+def test_the_halfcheetah_table_script_runs_on_datasets_made_from_a_run(run_dir, root, tmp_path):
+    """bench/halfcheetah_offline.py: one tiny BC cell on a 'medium' dataset made from the tiny
+    run under the id the script reads, scored with the reference returns recorded from it."""
+    import importlib.util
+    from pathlib import Path
+
+    script_path = Path(__file__).resolve().parents[1] / "bench" / "halfcheetah_offline.py"
+    spec = importlib.util.spec_from_file_location("halfcheetah_offline", script_path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    did = mt.make_dataset_from_run(ENV, run_dir, "medium", 1, seed=1, name="halfcheetah-medium")
+    assert did == script.DATASET_IDS["medium"]
+    out = str(tmp_path / "results")
+    tiny = ["--seeds", "1", "--steps", "5", "--algos", "bc", "--eval-episodes", "1"]
+    assert script.main([*tiny, "--out", out]) == 0
+    results = json.loads(Path(out + ".json").read_text())
+    record = results["datasets"]["medium"]
+    assert record["transitions"] == 1000 and record["episodes"] == 1
+    assert record["spec"].startswith("medium: halfcheetah-medium-v0")
+    cell = results["cells"]["bc|medium|0"]
+    low, high = mt.reference_returns(ENV)
+    assert abs(cell["normalized_return"] - 100 * (cell["return"] - low) / (high - low)) < 1e-9
+    assert "| medium | BC | 1 |" in Path(out + ".md").read_text()
