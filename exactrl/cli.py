@@ -8,6 +8,7 @@
     exactrl train ALG ENV [...]       # torch learners: exactrl/cli_train.py
     exactrl crosscheck ALG ENV [...]
     exactrl dataset make|list [...]   # MuJoCo datasets in Minari's format: exactrl/cli_dataset.py
+    exactrl sweep FILE [...]          # sweeps of these commands: exactrl/cli_sweep.py
 
 Errors are one line on stderr saying what is wrong and how to fix it; the exit status is 2 for bad
 input and 1 for a solver that failed. No traceback reaches the user unless ``EXACTRL_DEBUG=1``.
@@ -215,6 +216,9 @@ def _build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     from exactrl import cli_dataset  # mujoco/minari only inside its handler
 
     cli_dataset.add_parser(commands)
+    from exactrl import cli_sweep  # the sweep engines only inside its handler
+
+    cli_sweep.add_parser(commands, list(sys.argv[1:] if argv is None else argv))
     return parser
 
 
@@ -1082,6 +1086,10 @@ def _run(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         from exactrl import cli_dataset
 
         return cli_dataset.dataset(args, stdout, stderr)
+    if args.command == "sweep":
+        from exactrl import cli_sweep
+
+        return cli_sweep.sweep(args, stdout, stderr)
     return _export(args, stdout, stderr)
 
 

@@ -32,7 +32,7 @@ from collections.abc import Iterable, Mapping
 from exactrl._atomic import atomic_open
 from exactrl.errors import InvalidInputError
 
-__all__ = ["Table", "format_value", "is_number", "parse_value", "read_table"]
+__all__ = ["Table", "drop_rows", "format_value", "is_number", "parse_value", "read_table"]
 
 Value = str | int | float | bool | None
 
@@ -182,6 +182,39 @@ class Table:
                 f.write(_line(values + [""] * (len(columns) - len(values))))
             f.write(_line(fields.get(key, "") for key in columns))
         self.columns = columns
+
+
+def drop_rows(path: str | os.PathLike, cell_ids: Iterable[str]) -> int:
+    """Remove the rows whose ``cell_id`` is in ``cell_ids`` from the table at ``path``, in one
+    atomic rewrite (a reader sees the old table or the new one); return how many went.
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     table = Table(os.path.join(d, "results.csv"))
+    ...     for key in "abc":
+    ...         table.append({"cell_id": key, "status": "ok"})
+    ...     removed = drop_rows(table.path, {"b", "z"})
+    ...     removed, [row["cell_id"] for row in read_table(table.path)]
+    (1, ['a', 'c'])
+    """
+    path, drop = os.fspath(path), set(cell_ids)
+    if not drop or not os.path.exists(path):
+        return 0
+    lines = list(csv.reader(io.StringIO(_complete_text(path), newline="")))
+    if not lines:
+        return 0
+    header = lines[0]
+    column = header.index("cell_id") if "cell_id" in header else None
+    if column is None:
+        return 0
+    kept = [f for f in lines[1:] if not (len(f) > column and f[column] in drop)]
+    removed = len(lines) - 1 - len(kept)
+    if removed:
+        with atomic_open(path, "w") as f:
+            f.write(_line(header))
+            for values in kept:
+                f.write(_line(values))
+    return removed
 
 
 def is_number(value: Value) -> bool:
