@@ -889,12 +889,11 @@ def run_local(
                     on_row(row)
                 elif worker.process.sentinel in ready:
                     lost(worker)
-        for worker in workers:
-            with contextlib.suppress(OSError):
-                worker.conn.send(None)
     finally:
+        # idle workers hold no state (a clean exit of one that imported torch takes seconds);
+        # busy ones only at Ctrl-C or an error here, and their cells have no row yet
         for worker in workers:
-            if worker.process.is_alive() and worker.cell is not None:
+            if worker.process.is_alive():
                 worker.process.terminate()
         for worker in workers:
             worker.process.join(timeout=10)
