@@ -8,7 +8,8 @@
 
 ``exactrl sweep FILE`` (:func:`exactrl.sweep.run_sweep`) prints one summary line and exits 0 if
 every cell of the sweep has an ``ok`` row, 1 if some failed (also a failed row kept from an
-earlier run), 2 for bad input and 130 when interrupted (rerun the same command to resume).
+earlier run), 2 for bad input and 130 when interrupted by Ctrl-C or SIGTERM (rerun the same
+command to resume).
 ``report`` is :func:`exactrl.sweep_report.main_report`. Which of the two parsers is built
 depends on the word after ``sweep`` (as ``train`` builds its options from its command line), so a
 sweep file named ``report`` is given as ``./report``.
@@ -19,6 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
+import threading
 from typing import Any, TextIO
 
 from exactrl.errors import InvalidInputError
@@ -107,6 +110,18 @@ def _report(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     return sweep_report.main_report(args, stdout, stderr)
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_as_interrupt() -> Any:
+    """SIGTERM (a scheduler's stop, ``kill``) ends the sweep as Ctrl-C does: workers stopped,
+    rows kept. Returns the handler to restore (None off the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
 def sweep(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     """The handler of ``exactrl sweep`` (module docstring for the exit statuses)."""
     if args.sweep_action == "report":
@@ -116,6 +131,7 @@ def sweep(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
     out = args.out_dir
     if out is None:
         out = os.path.join("sweeps", load_sweep(args.file).name)
+    previous = _terminate_as_interrupt()
     try:
         counts = run_sweep(
             args.file,
@@ -133,6 +149,9 @@ def sweep(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
         if args.json:
             stdout.write(json.dumps(interrupted.counts) + "\n")
         return EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     failed = counts["failed"] + counts["skipped_failed"]
     if args.json:
         stdout.write(json.dumps(counts) + "\n")

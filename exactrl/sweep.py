@@ -38,6 +38,14 @@ Decisions where the shared design (``SWEEP_SPEC.md``) is silent:
   flight), and its exit signal is known. A worker that died is replaced.
 - A row of a cell whose worker died has ``exit_code`` 128 + the signal number (the shells'
   convention) or the worker's exit status.
+- ``--jobs`` defaults to :func:`os.cpu_count` divided by the largest ``ceil(cpus)`` of the
+  cells' ``[resources]`` (a cell of 4 threads on 16 cores: 4 at once), not to the core count,
+  which would oversubscribe the cores; ``gpus`` is for Ray only (the local engine runs what it
+  is given).
+- An integer given to a float option (``alpha = 1``) is made a float (``1.0``) before the id is
+  taken: the same run has one id, so ``alpha = [1, 1.0]`` is a duplicate cell.
+- An error of the sweep's own machinery in a worker (not of the command: a full disk) is a
+  failed row ``sweep worker error: ...``, not a crashed sweep.
 - The exit status of ``exactrl sweep`` counts every cell of the sweep: a failed row kept from an
   earlier run (not retried) still makes it 1.
 """
@@ -271,6 +279,16 @@ def _flag_options(command: str) -> frozenset[str]:
     return frozenset(name for name, flag in _command_options(command).items() if flag)
 
 
+@cache
+def _float_options(command: str) -> frozenset[str]:
+    """The options of ``command`` whose argparse type is float."""
+    return frozenset(
+        action.dest
+        for action in _command_parser(command)._actions
+        if action.type is float and action.option_strings
+    )
+
+
 def _algorithms(command: str) -> tuple[str, ...]:
     if command == "solve":
         from exactrl.algorithms import ALGORITHMS
@@ -487,6 +505,8 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         if key in data and not isinstance(data[key], str):
             _fail(source, key, f"got {data[key]!r}", "a string")
     sweep_name = data.get("name", name or os.path.splitext(os.path.basename(source))[0])
+    if not sweep_name or sweep_name in (".", "..") or any(c in sweep_name for c in "/\\"):
+        _fail(source, "name", f"{sweep_name!r} cannot name a folder", "a name without / or \\")
     seeds = _seeds(source, data["seeds"]) if "seeds" in data else [0]
     grid = data.get("grid", {})
     if not isinstance(grid, dict):
@@ -541,6 +561,10 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
                     (k.replace("_", "-") for k in choices),
                 )
         cell_seeds: list[int | None] = seeds if "seed" in allowed else [None]
+        floats = _float_options(command)
+        for key, values in options.items():  # alpha = 1 is alpha = 1.0: one cell, one id
+            if key in floats:
+                options[key] = [_as_float(v) for v in values]
         keys = list(options)
         for algorithm, env, values, seed in itertools.product(
             algorithms, env_specs, itertools.product(*(options[k] for k in keys)), cell_seeds
@@ -568,6 +592,10 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         parameters=tuple(parameters),
         report=report,
     )
+
+
+def _as_float(value: Scalar) -> Scalar:
+    return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
 
 
 def _check_argv(source: str, cell: Cell) -> None:
@@ -750,7 +778,9 @@ def execute_cell(cell: Cell, out_dir: str | os.PathLike) -> Row:
     return _row(cell, exit_code=code, error=error, attempts=attempt, time_s=elapsed, record=record)
 
 
-def died_row(cell: Cell, out_dir: str | os.PathLike, cause: str, exit_code: int, time_s: float):
+def died_row(
+    cell: Cell, out_dir: str | os.PathLike, cause: str, exit_code: int, time_s: float
+) -> Row:
     """The failed row of a cell whose worker died ``retries + 1`` times: ``worker died: ...``."""
     attempts = attempts_of(out_dir, cell.id)
     return _row(
@@ -779,6 +809,14 @@ def _worker_main(conn: Any, out_dir: str) -> None:
             row = execute_cell(cell, out_dir)
         except KeyboardInterrupt:
             return
+        except Exception as error:  # the sweep's own failure (a full disk): a row, not a crash
+            row = _row(
+                cell,
+                exit_code=1,
+                error=f"sweep worker error: {type(error).__name__}: {error}",
+                attempts=attempts_of(out_dir, cell.id),
+                time_s=0.0,
+            )
         conn.send(row)
 
 
@@ -826,7 +864,8 @@ def run_local(
     on_row : callable
         Called in this process with each row as it arrives.
     jobs : int, optional
-        Worker processes (default :func:`os.cpu_count`).
+        Worker processes (default :func:`os.cpu_count` divided by the largest ``ceil(cpus)``
+        of the cells, at least 1).
     address : None
         Only for the Ray engine; must be None.
     """
@@ -836,7 +875,9 @@ def run_local(
     if address is not None:
         raise InvalidInputError("--address is for --engine ray; the local engine takes none")
     out_dir = os.fspath(out_dir)
-    jobs = jobs or os.cpu_count() or 1
+    if jobs is None:  # as many cells at once as their declared cpus fit in the cores
+        widest = max((math.ceil(cell.resources.cpus) for cell in cells), default=1)
+        jobs = max(1, (os.cpu_count() or 1) // widest)
     context = multiprocessing.get_context("spawn")
     queue: deque[Cell] = deque(cells)
     deaths: dict[str, int] = {}
@@ -873,8 +914,14 @@ def run_local(
             idle = [w for w in workers if w.cell is None]
             while queue and (idle or len(workers) < jobs):
                 worker = idle.pop() if idle else start_worker()
+                try:
+                    worker.conn.send(queue[0])
+                except OSError:  # an idle worker that died: replace it, the cell never started
+                    workers.remove(worker)
+                    worker.process.join(timeout=5)
+                    worker.conn.close()
+                    continue
                 worker.cell, worker.started = queue.popleft(), time.perf_counter()
-                worker.conn.send(worker.cell)
             busy = [w for w in workers if w.cell is not None]
             ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
             for worker in busy:
@@ -1014,8 +1061,8 @@ def run_sweep(
         ``runs/<id>`` (train cells), ``running/`` and ``attempts/``.
     engine : {"local", "ray"}
     jobs : int, optional
-        Local worker processes (default :func:`os.cpu_count`); for Ray, at most this many cells
-        at once.
+        Local worker processes (default :func:`os.cpu_count` over the cells' ``ceil(cpus)``);
+        for Ray, at most this many cells at once.
     address : str, optional
         The Ray cluster (None: a local instance).
     retries : int
@@ -1093,6 +1140,8 @@ def run_sweep(
             run_engine(todo, out_dir, retries=retries, on_row=on_row, jobs=jobs, address=address)
     except KeyboardInterrupt:
         bar.close()
+        # from the table, not the counter: Ctrl-C can land between a row's write and its count
+        counts["done"] = len(ids & {row["cell_id"] for row in read_table(table_path)})
         counts["interrupted"] = True
         counts["time_s"] = time.perf_counter() - start
         raise SweepInterrupted(counts) from None

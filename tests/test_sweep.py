@@ -88,6 +88,8 @@ BAD_FILES = [
     (BASE + "[[cases]]\ntol = 1e-6\n[[cases]]\ntol = 1e-6\n", r"cells: the cell 'solve cql line"),
     (BASE + "[grid]\ngamma = 'high'\n", r"cell 'solve cql lineworld gamma=high'.*invalid float"),
     (BASE + "seeds = [", r"^s\.toml: not valid TOML"),
+    (BASE + "[grid]\nalpha = [1, 1.0]\n", r"cells: the cell 'solve cql lineworld alpha=1\.0' is"),
+    (BASE + "name = 'a/b'\n", r"name: 'a/b' cannot name a folder"),
 ]
 
 
@@ -174,6 +176,13 @@ def test_cells_are_cases_times_grid_times_seeds() -> None:
     assert set(got) == expected
     assert {c.command for c in sweep.cells} == {"sample"}
     assert sweep.parameters == ("gamma", "transitions", "steps")
+
+
+def test_an_int_given_to_a_float_option_is_a_float() -> None:
+    (cell,) = parse_sweep(BASE + "[grid]\nalpha = 1\nmax_iter = 50\n").cells
+    assert cell.params == (("alpha", 1.0), ("max_iter", 50))
+    assert isinstance(cell.params[0][1], float) and isinstance(cell.params[1][1], int)
+    assert cell.id == parse_sweep(BASE + "[grid]\nalpha = 1.0\nmax-iter = 50\n").cells[0].id
 
 
 def test_solve_cells_are_not_repeated_over_seeds() -> None:
@@ -463,3 +472,59 @@ def test_a_local_solve_sweep_imports_neither_torch_ray_nor_matplotlib(tmp_path: 
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
     )
     assert result.stdout.splitlines()[-1] == "0 []", result.stderr
+
+
+def test_the_ray_engine_is_called_with_the_shared_signature(tmp_path: Path, monkeypatch) -> None:
+    """A stand-in ``exactrl.sweep_ray`` records its call and runs the cells in this process."""
+    import importlib.machinery
+    import importlib.util
+    import types
+
+    calls = []
+
+    def run_ray(cells, out_dir, *, retries, on_row, jobs=None, address=None):
+        calls.append((list(cells), out_dir, retries, jobs, address))
+        for cell in cells:
+            on_row(execute_cell(cell, out_dir))
+
+    module = types.ModuleType("exactrl.sweep_ray")
+    module.run_ray = run_ray
+    monkeypatch.setitem(sys.modules, "exactrl.sweep_ray", module)
+    find_spec = importlib.util.find_spec
+    ray_spec = importlib.machinery.ModuleSpec("ray", None)
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda n, *a: ray_spec if n == "ray" else find_spec(n, *a)
+    )
+    path, out = write(tmp_path, SOLVES), tmp_path / "out"
+    counts = run_sweep(path, out, engine="ray", jobs=3, address="auto", retries=1, progress=False)
+    ((cells, out_dir, retries, jobs, address),) = calls
+    assert [c.id for c in cells] == [c.id for c in load_sweep(path).cells]
+    assert (out_dir, retries, jobs, address) == (str(out), 1, 3, "auto")
+    assert counts["ok"] == 4 and len(read_table(out / "results.csv")) == 4
+
+
+def test_progress_is_a_line_per_5_percent_off_a_tty_and_redrawn_on_one() -> None:
+    from exactrl.sweep import _ProgressBar
+
+    stream = io.StringIO()
+    bar = _ProgressBar(40, stream)
+    for k in range(40):
+        bar.update(ok=k != 7)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 20 and "\r" not in stream.getvalue()
+    assert lines[0].startswith("[#") and " 2/40 cells, 0 failed, " in lines[0]
+    assert " 40/40 cells, 1 failed, " in lines[-1] and "#" * _ProgressBar.WIDTH in lines[-1]
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    terminal = Terminal()
+    bar = _ProgressBar(3, terminal)
+    for _ in range(3):
+        bar.update(ok=True)
+    bar.close()
+    text = terminal.getvalue()
+    assert text.count("\r") == 3 and text.endswith(" left\n") and text.count("\n") == 1
+    quiet = _ProgressBar(3, None)
+    quiet.update(ok=True)  # no stream: nothing drawn, nothing raised

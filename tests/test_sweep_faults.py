@@ -210,8 +210,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a process is POSIX")
-def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) -> None:
+@pytest.mark.skipif(sys.platform == "win32", reason="signals to a process group are POSIX")
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path, stop) -> None:
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) or SIGTERM to the driver
+    alone (``kill PID``, a scheduler's stop)."""
     path, out = write(tmp_path, INTERRUPTED), tmp_path / "out"
     cells = load_sweep(path).cells
     solves = sum(cell.command == "solve" for cell in cells)
@@ -232,7 +235,10 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) 
             return rows >= solves and running.is_dir() and bool(os.listdir(running))
 
         wait_for(sampling, "the sampled cells to start")
-        os.killpg(process.pid, signal.SIGINT)  # Ctrl-C: the driver and its workers
+        if stop == "ctrl-c":
+            os.killpg(process.pid, signal.SIGINT)  # the driver and its workers
+        else:
+            process.send_signal(signal.SIGTERM)
         stdout, stderr = process.communicate(timeout=PATIENCE_S)
     finally:
         if process.poll() is None:
