@@ -67,7 +67,7 @@ import sys
 import time
 import tomllib
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from functools import cache
 from typing import Any, TextIO
 
@@ -985,6 +985,7 @@ class _ProgressBar:
         self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
         self.step = max(1, math.ceil(PROGRESS_STEP * total))
         self.next_line = self.step
+        self.drawn = 0
 
     def update(self, ok: bool) -> None:
         self.done += 1
@@ -992,7 +993,9 @@ class _ProgressBar:
         if self.stream is None:
             return
         if self.tty:
-            self.stream.write("\r" + self.line())
+            line = self.line()
+            self.stream.write("\r" + line.ljust(self.drawn))  # a shorter line wipes the last
+            self.drawn = len(line)
         elif self.done >= self.next_line or self.done == self.total:
             self.stream.write(self.line() + "\n")
             self.next_line = (self.done // self.step + 1) * self.step
@@ -1034,6 +1037,11 @@ def _engine(engine: str) -> Callable[..., None]:
     except ImportError as error:
         if (error.name or "").partition(".")[0] == "ray":
             raise InvalidInputError(RAY_MISSING) from None
+        if error.name == "exactrl.sweep_ray":
+            raise InvalidInputError(
+                "the ray engine is not part of this installation of exactrl "
+                "(exactrl/sweep_ray.py is missing); reinstall exactrl or use --engine local"
+            ) from None
         raise
     return run_ray
 
@@ -1092,11 +1100,68 @@ def run_sweep(
         raise InvalidInputError(f"--retries must be an integer >= 0; got {retries!r}")
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise InvalidInputError(f"--jobs must be an integer >= 1; got {jobs!r}")
+    if engine == "local" and address is not None:
+        raise InvalidInputError("--address is for --engine ray; the local engine takes none")
     sweep = load_sweep(path)
     out_dir = os.fspath(out_dir)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise InvalidInputError(f"--out {out_dir!r} is a file; give a folder for the sweep")
     os.makedirs(out_dir, exist_ok=True)
+    with _lock(out_dir):
+        return _run_sweep(
+            sweep,
+            out_dir,
+            run_engine,
+            start,
+            jobs,
+            address,
+            retries,
+            retry_failed,
+            (stream or sys.stderr) if progress else None,
+        )
+
+
+@contextlib.contextmanager
+def _lock(out_dir: str) -> Iterator[None]:
+    """Hold ``DIR/lock`` (:func:`fcntl.flock`, released when the process ends however it
+    ends): a second sweep in the same folder would run the same cells twice."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no lock
+        yield
+        return
+    path = os.path.join(out_dir, "lock")
+    with open(path, "a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            raise InvalidInputError(
+                f"{out_dir}: another exactrl sweep is running in this folder (pid {holder}); "
+                "wait for it to finish or give another --out"
+            ) from None
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _run_sweep(
+    sweep: Sweep,
+    out_dir: str,
+    run_engine: Callable[..., None],
+    start: float,
+    jobs: int | None,
+    address: str | None,
+    retries: int,
+    retry_failed: bool,
+    stream: TextIO | None,
+) -> dict[str, Any]:
+    """:func:`run_sweep` once the folder is locked."""
     with atomic_open(os.path.join(out_dir, SWEEP_NAME), "w") as f:
         f.write(sweep.text)
     table_path = os.path.join(out_dir, TABLE_NAME)
@@ -1125,7 +1190,7 @@ def run_sweep(
         "interrupted": False,
     }
     table = Table(table_path)
-    bar = _ProgressBar(len(todo), (stream or sys.stderr) if progress else None)
+    bar = _ProgressBar(len(todo), stream)
 
     def on_row(row: Row) -> None:
         table.append(row)

@@ -528,3 +528,20 @@ def test_progress_is_a_line_per_5_percent_off_a_tty_and_redrawn_on_one() -> None
     assert text.count("\r") == 3 and text.endswith(" left\n") and text.count("\n") == 1
     quiet = _ProgressBar(3, None)
     quiet.update(ok=True)  # no stream: nothing drawn, nothing raised
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="the folder lock is fcntl's")
+def test_a_second_sweep_in_the_same_folder_is_refused(tmp_path: Path) -> None:
+    import fcntl
+
+    path, out = write(tmp_path, SOLVES), tmp_path / "out"
+    out.mkdir()
+    with open(out / "lock", "w") as held:
+        held.write("4242")
+        held.flush()
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(InvalidInputError, match=r"another exactrl sweep is running in this "
+                           r"folder \(pid 4242\); wait for it"):  # fmt: skip
+            run_sweep(path, out, progress=False)
+    assert not (out / "results.csv").exists()
+    assert run_sweep(path, out, jobs=2, progress=False)["ok"] == 4  # released: it runs
