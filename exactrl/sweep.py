@@ -18,6 +18,11 @@ A cell's id is the first 16 hex digits of the SHA-256 of its command, algorithm,
 parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell that has a
 row: resume and deduplication need nothing but the table.
 
+The sweep's folder ``DIR``: ``sweep.toml`` (the file's text), ``results.csv`` (the table, written
+by the driver alone), ``runs/<id>/`` (a ``train`` cell's run folder), ``running/<id>.json``
+(``{"pid", "host", "started_at", "attempt"}`` while a cell runs), ``attempts/<id>`` (a line per
+start of the cell, across processes and engines) and ``lock`` (one sweep per folder at a time).
+
 Decisions where the shared design (``SWEEP_SPEC.md``) is silent:
 
 - A list inside a ``[[cases]]`` table is swept within that case, as in ``[grid]`` (so one case
@@ -82,6 +87,8 @@ __all__ = [
     "Resources",
     "Sweep",
     "SweepInterrupted",
+    "attempts_of",
+    "died_row",
     "execute_cell",
     "load_sweep",
     "parse_sweep",
