@@ -918,6 +918,9 @@ def run_local(
 
     try:
         while queue or any(w.cell is not None for w in workers):
+            for worker in [w for w in workers if w.cell is None and not w.process.is_alive()]:
+                workers.remove(worker)  # died idle (after its last row): no cell to charge
+                worker.conn.close()
             idle = [w for w in workers if w.cell is None]
             while queue and (idle or len(workers) < jobs):
                 worker = idle.pop() if idle else start_worker()

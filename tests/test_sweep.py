@@ -364,32 +364,31 @@ checkpoint_every = 10
 
 
 def test_train_cells_get_their_own_run_folder_and_resume(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
-    path, out = write(tmp_path, TRAIN), tmp_path / "out"
-    cells = load_sweep(path).cells
-    assert all("--resume" not in cell.argv(out) for cell in cells)
-    counts = run_sweep(path, out, jobs=1, progress=False)  # one torch import
-    assert counts["ok"] == 2
-    rows = {r["cell_id"]: r for r in read_table(out / "results.csv")}
-    for cell in cells:
-        run = out / "runs" / cell.id
-        summary = json.loads((run / "summary.json").read_text())
-        assert rows[cell.id]["result.out"] == str(run)
-        assert rows[cell.id]["result.policy_value"] == summary["policy_value"]
-        assert rows[cell.id]["result.resumed_from"] == 0
-        assert json.loads((run / "config.json").read_text())["config"]["seed"] == cell.seed
-        assert cell.argv(out)[-3:] == ["--out", str(run), "--resume"]
-    # a train cell run again continues its run folder from its checkpoint (in this process:
-    # the workers run exactly this)
+    """In this process (torch is imported once): the workers run exactly ``execute_cell``; a
+    train cell through the engine is in tests/test_sweep_faults.py."""
     torch = pytest.importorskip("torch")
     threads = torch.get_num_threads()
+    out = tmp_path / "out"
+    cells = load_sweep(write(tmp_path, TRAIN)).cells
+    assert len(cells) == 2 and all("--resume" not in cell.argv(out) for cell in cells)
     try:
-        row = execute_cell(cells[0], out)
+        rows = {cell.id: execute_cell(cell, out) for cell in cells}
+        for cell in cells:
+            run = out / "runs" / cell.id
+            row = rows[cell.id]
+            assert row["status"] == "ok", row["error"]
+            summary = json.loads((run / "summary.json").read_text())
+            assert row["result.out"] == str(run) and row["result.resumed_from"] == 0
+            assert row["result.policy_value"] == summary["policy_value"]
+            assert json.loads((run / "config.json").read_text())["config"]["seed"] == cell.seed
+            assert cell.argv(out)[-3:] == ["--out", str(run), "--resume"]
+        # a train cell run again continues its run folder from its checkpoint
+        again = execute_cell(cells[0], out)
     finally:
         torch.set_num_threads(threads)
-    assert row["status"] == "ok", row["error"]
-    assert row["result.resumed_from"] == 20 and row["attempts"] == 2
-    assert row["result.policy_value"] == rows[cells[0].id]["result.policy_value"]
+    assert again["status"] == "ok", again["error"]
+    assert again["result.resumed_from"] == 20 and again["attempts"] == 2
+    assert again["result.policy_value"] == rows[cells[0].id]["result.policy_value"]
 
 
 # ------------------------------------------------------------------------------------ CLI

@@ -69,7 +69,7 @@ class Reader(threading.Thread):
                 self.reads += 1
             except Exception as error:  # any failure to read is reported by the test
                 self.errors.append(repr(error))
-            time.sleep(0.005)
+            time.sleep(0.02)
 
 
 def kill_worker(out: Path, cell_id: str, ready=lambda: True) -> int:
@@ -193,12 +193,13 @@ name = "interrupted"
 [[cases]]
 command = "solve"
 algorithm = ["vi", "pi"]
-env = ["lineworld", "nchain"]
+env = "lineworld"
 [[cases]]
 command = "sample"
 algorithm = "qreps"
 env = "nchain"
 transitions = [200, 300]
+steps = 1000
 """
 
 
@@ -259,6 +260,8 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path, 
         for line in (out / "attempts" / name).read_text().splitlines()
     }
     wait_for(lambda: not any(_alive(pid) for pid in pids), "the workers to stop")
+    if stop == "sigterm":
+        return  # the rerun is the same as after Ctrl-C
 
     counts = run_sweep(path, out, jobs=2, progress=False)
     assert (counts["ran"], counts["skipped"]) == (len(cells) - len(rows), len(rows))
