@@ -840,6 +840,21 @@ def _death(exitcode: int | None) -> tuple[str, int]:
     return f"the process running it exited with status {exitcode}", exitcode
 
 
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored in this process meanwhile (main thread only; elsewhere a no-op)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 @dataclasses.dataclass
 class _Worker:
     process: Any
@@ -893,7 +908,8 @@ def run_local(
     def start_worker() -> _Worker:
         parent, child = context.Pipe()
         process = context.Process(target=_worker_main, args=(child, out_dir), daemon=True)
-        process.start()
+        with _sigint_ignored():  # inherited through exec: a worker ignores Ctrl-C from birth
+            process.start()
         child.close()
         worker = _Worker(process, parent)
         workers.append(worker)

@@ -269,3 +269,35 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path, 
     assert [{k: new[k] for k in old} for new, old in zip(after, rows, strict=False)] == rows
     assert sorted(row["cell_id"] for row in after) == sorted(cell.id for cell in cells)
     assert {row["status"] for row in after} == {"ok"}
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="signals to a process group are POSIX")
+def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path: Path) -> None:
+    """The workers ignore SIGINT from birth (not only once their loop runs): a Ctrl-C while
+    they import exactrl is the driver's one line, not a worker's traceback."""
+    gammas = ", ".join(repr(0.5 + k / 100) for k in range(40))
+    path = write(tmp_path, f'command = "solve"\nalgorithm = "vi"\nenv = "lineworld"\n'
+                           f"[grid]\ngamma = [{gammas}]\n")  # fmt: skip
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "exactrl", "sweep", str(path), "--out", str(out), "--quiet"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        wait_for(lambda: (out / "sweep.toml").exists(), "the sweep to start")
+        time.sleep(0.2)  # the workers are being spawned now
+        os.killpg(process.pid, signal.SIGINT)
+        _, stderr = process.communicate(timeout=PATIENCE_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode in (0, 130)  # 0: it had finished (a fast machine)
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    if process.returncode == 130:
+        assert stderr.splitlines() == [stderr.splitlines()[-1]]
+        assert stderr.startswith("exactrl: interrupted: ")
