@@ -756,6 +756,17 @@ def execute_cell(cell: Cell, out_dir: str | os.PathLike) -> Row:
     ------
     KeyboardInterrupt
         The command was interrupted (exit 130): that is no result, so no row.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = tempfile.mkdtemp()
+    >>> row = execute_cell(Cell("solve", "vi", "nchain", (("gamma", 0.9),), None), folder)
+    >>> row["status"], row["attempts"], row["result.gamma"], row["result.status"]
+    ('ok', 1, 0.9, 'optimal')
+    >>> bad = execute_cell(Cell("solve", "vi", "nchain:n=1", (), None), folder)
+    >>> bad["status"], bad["exit_code"], bad["error"]
+    ('failed', 2, 'exactrl: error: nchain: n must be an integer >= 2; got n = 1')
     """
     out_dir = os.fspath(out_dir)
     attempt = _start_attempt(out_dir, cell)
@@ -1119,6 +1130,19 @@ def run_sweep(
         A bad sweep file or argument (nothing has run).
     SweepInterrupted
         Ctrl-C: the workers stopped, every row written kept.
+
+    Examples
+    --------
+    >>> import pathlib, tempfile
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> lines = ['command = "solve"', 'algorithm = "vi"', 'env = "nchain"', "[grid]",
+    ...          "gamma = [0.5, 0.9]"]
+    >>> _ = (folder / "demo.toml").write_text("".join(line + chr(10) for line in lines))
+    >>> counts = run_sweep(folder / "demo.toml", folder / "out", jobs=1, progress=False)
+    >>> counts["ok"], counts["failed"], counts["skipped"]
+    (2, 0, 0)
+    >>> run_sweep(folder / "demo.toml", folder / "out", progress=False)["skipped"]  # resumed
+    2
     """
     start = time.perf_counter()
     run_engine = _engine(engine)
