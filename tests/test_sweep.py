@@ -453,7 +453,10 @@ def test_cli_ray_engine_without_ray_is_one_line(tmp_path: Path, monkeypatch) -> 
 
 
 def test_cli_report_without_its_module_is_one_line(tmp_path: Path, monkeypatch) -> None:
+    import exactrl
+
     monkeypatch.setitem(sys.modules, "exactrl.sweep_report", None)
+    monkeypatch.delattr(exactrl, "sweep_report", raising=False)  # imported by another test
     code, _, stderr = run_cli(["sweep", "report", str(tmp_path)])
     assert code == 2 and stderr.count("\n") == 1
     assert "exactrl sweep report needs exactrl/sweep_report.py" in stderr
