@@ -585,3 +585,52 @@ def test_p_value_table_names_the_context_even_where_one_context_is_tested(tmp_pa
     text = format_report(result)
     assert "| dataset | a | b | n | return |" in text
     assert f"| cartpole:medium | bc | iql | 2 vs 2 | {expected.pvalue:.3g} |" in text
+
+
+EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
+
+
+@pytest.mark.parametrize(
+    ("name", "cells"),
+    [("cql_alpha_lineworld", 27), ("qreps_samples_nchain", 60), ("cartpole_offline", 60)],
+)
+def test_example_sweep_files_are_valid_and_their_report_table_too(name, cells, tmp_path):
+    """The example files pass the sweep's own validation (every cell's argv through the real
+    parser) and their [report] tables pass the report's (on a table of their cells' keys)."""
+    sweep = pytest.importorskip("exactrl.sweep")  # the runner (branch sweep-core)
+    path = os.path.join(EXAMPLES, "sweeps", f"{name}.toml")
+    loaded = sweep.load_sweep(path)
+    assert len(loaded.cells) == cells
+    with open(path) as f:
+        header = f.read().split("\nname = ")[0]
+    assert f"exactrl sweep examples/sweeps/{name}.toml --out" in header and "# Time:" in header
+    rows = []
+    for number, cell in enumerate(loaded.cells):
+        metrics = {m.removeprefix("result."): 1.0 + number for m in loaded.report["metrics"]}
+        metrics.pop("time_s", None)
+        params = dict(cell.params)
+        rows.append(
+            _row(cell.id, cell.command, cell.algorithm, cell.env, params, cell.seed, metrics)
+        )
+    with open(path) as f:
+        toml = f.read()
+    result = report(_write(tmp_path, rows, toml), figures=tmp_path / "figures")
+    assert result.metrics == tuple(loaded.report["metrics"])
+    assert set(result.figures) == set(loaded.report.get("log_x", ()))  # each log axis is drawn
+
+
+def test_cli_sweep_report_exit_statuses(sampled, tmp_path, capsys):
+    """`exactrl sweep report` through the real command line: 0 and the JSON; 2 and one line."""
+    pytest.importorskip("exactrl.cli_sweep")
+    from exactrl.cli import main
+
+    directory, _ = sampled
+    assert main(["sweep", "report", directory, "--json", "--metric", "objective"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["metrics"] == ["result.objective"] and len(record["groups"]) == 2
+    assert main(["sweep", "report", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("exactrl: error: no sweep folder")
+    assert main(["sweep", "report", directory, "--metric", "result.nope"]) == 2
+    err = capsys.readouterr().err
+    assert "'result.nope' is not a column of the table; valid: time_s, result.objective," in err
