@@ -779,7 +779,13 @@ def format_report(report: Report) -> str:
 
 
 def report_json(report: Report) -> dict[str, Any]:
-    """The report as one JSON-ready object (``--json``; non-finite numbers become null)."""
+    """The report as one JSON-ready object (``--json``; non-finite numbers become null).
+
+    Keys: ``dir, rows, ok, failed, metrics, group_keys, parameters, compare, log_x``; ``groups``,
+    each ``{key: {name: value}, seeds, ok, failed, metrics: {M: {mean, std, count, failed,
+    exact}}}``; ``comparisons``, each ``{context, compare, a, b, metric, n_a, n_b, U, p, key_a,
+    key_b}``; ``figures`` ``{param: path}``.
+    """
 
     def summary(s: Summary) -> dict[str, Any]:
         return dataclasses.asdict(s)
@@ -815,6 +821,8 @@ def report_json(report: Report) -> dict[str, Any]:
                 "n_b": c.n_b,
                 "U": c.u,
                 "p": c.p,
+                "key_a": dict(c.key_a),
+                "key_b": dict(c.key_b),
             }
             for c in report.comparisons
         ],

@@ -443,6 +443,10 @@ def test_json_nan_is_null_and_p_nan(tmp_path):
     record = json.loads(stdout.getvalue())
     (c,) = record["comparisons"]
     assert (c["a"], c["b"], c["p"]) == ("qreps", "reps", None)
+    assert set(c) == {"context", "compare", "a", "b", "metric", "n_a", "n_b", "U", "p", "key_a",
+                      "key_b"}  # fmt: skip
+    assert c["key_a"]["algorithm"] == "qreps" and c["context"] == {"command": "sample",
+                                                                   "env": "nchain"}  # fmt: skip
     assert record["groups"][0]["metrics"]["result.distance_to_exact"]["mean"] is None  # NaN
     assert "nan" in format_report(report(directory))
 
