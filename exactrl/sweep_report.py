@@ -27,7 +27,8 @@ Metrics
 -------
 ``--metric COL`` (repeatable; ``objective`` is read as ``result.objective`` where only that is a
 column), else ``[report] metrics``, else the headline of each command in the table:
-:data:`HEADLINE` (for ``train`` the first of its list that the table holds).
+:data:`HEADLINE` (for ``train`` the first of its list that the table holds). A metric is a
+``result.`` column that holds numbers, or ``time_s`` (the wall time of a cell).
 
 Figures
 -------
