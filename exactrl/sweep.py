@@ -14,9 +14,9 @@ None). Each cell is one command line, ``exactrl COMMAND ALG ENV --opt value ... 
 its row in ``DIR/results.csv`` (:mod:`exactrl.sweep_table`) holds the parameters, the seed, the
 status, the time and every scalar of the command's JSON record as ``result.PATH``.
 
-A cell's id is the first 16 hex digits of the SHA-256 of its command, algorithm, environment,
-parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell that has a
-row: resume and deduplication need nothing but the table.
+A cell's id is ``c`` and the first 16 hex digits of the SHA-256 of its command, algorithm,
+environment, parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell
+that has a row: resume and deduplication need nothing but the table.
 
 The sweep's folder ``DIR``: ``sweep.toml`` (the file's text), ``results.csv`` (the table, written
 by the driver alone), ``runs/<id>/`` (a ``train`` cell's run folder), ``running/<id>.json``
@@ -191,7 +191,9 @@ class Cell:
 
     @property
     def id(self) -> str:
-        """The first 16 hex digits of the SHA-256 of the cell's canonical JSON (module docs)."""
+        """``c`` and the first 16 hex digits of the SHA-256 of the cell's canonical JSON (module
+        docs). The letter keeps every id a string: about 1 bare 16-hex-digit id in 700 reads as a
+        number (``"24606e7892374128"``), in the table and in any CSV reader."""
         key = {
             "command": self.command,
             "algorithm": self.algorithm,
@@ -200,7 +202,7 @@ class Cell:
             "seed": self.seed,
         }
         text = json.dumps(key, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+        return "c" + hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
     def label(self) -> str:
         """``command algorithm env k=v ... seed=S``, for messages."""

@@ -119,10 +119,20 @@ def test_cell_id_is_the_sha256_of_the_canonical_json_written_by_hand() -> None:
         '{"algorithm":"qreps","command":"sample","env":"nchain",'
         '"params":{"eta":2.0,"transitions":100},"seed":3}'
     )
-    assert cell.id == hashlib.sha256(text.encode()).hexdigest()[:16]
+    assert cell.id == "c" + hashlib.sha256(text.encode()).hexdigest()[:16]
     solve = Cell("solve", "vi", "lineworld", (), None)
     text = '{"algorithm":"vi","command":"solve","env":"lineworld","params":{},"seed":null}'
-    assert solve.id == hashlib.sha256(text.encode()).hexdigest()[:16]
+    assert solve.id == "c" + hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def test_every_cell_id_is_a_string_the_table_gives_back() -> None:
+    """A bare 16-hex-digit id reads as a number about 1 time in 700 ("24606e7892374128"): of
+    these 5000 ids some would (P(none) ~ 0.1 %), and their rows would stop a sweep."""
+    from exactrl.sweep_table import parse_value
+
+    cells = [Cell("solve", "vi", "nchain", (("gamma", 0.5 + k * 1e-5),), None) for k in range(5000)]
+    assert all(parse_value(c.id) == c.id and c.id[0].isalpha() for c in cells)
+    assert len({c.id for c in cells}) == len(cells)
 
 
 def test_cell_ids_are_deterministic_unique_and_ignore_order_and_resources() -> None:
