@@ -83,8 +83,9 @@ def infeasible(cells: Iterable[Cell], nodes: Sequence[dict[str, Any]]) -> str | 
 
     ``nodes`` are ``ray.nodes()``: a node can hold a cell when its total ``CPU`` and ``GPU``
     resources are at least the cell's ``cpus`` and ``gpus``. Ray would keep such a task pending
-    for ever, waiting for a node that never comes; :func:`run_ray` checks it where it started the
-    instance itself (on a cluster an autoscaler may still add such a node).
+    for ever, waiting for a node that never comes; :func:`run_ray` checks it on an instance of
+    this machine that it started or joined itself (a cluster's autoscaler may still add such a
+    node).
     """
     totals = [node.get("Resources", {}) for node in nodes if node.get("Alive", True)]
     biggest_cpu = max((float(t.get("CPU", 0)) for t in totals), default=0.0)
@@ -102,22 +103,24 @@ def infeasible(cells: Iterable[Cell], nodes: Sequence[dict[str, Any]]) -> str | 
     return None
 
 
-def _init(ray, address: str | None) -> bool:
-    """Connect to (or start) the Ray instance unless one is up; whether this call started one."""
+def _init(ray, address: str | None) -> tuple[bool, bool]:
+    """Connect to (or start) the Ray instance unless one is up.
+
+    Returns whether this call started or joined one (then it shuts it down at the end) and
+    whether that is this machine's own (no address, no ``RAY_ADDRESS``: a new local instance, or
+    the one ``ray start --head`` left here), whose nodes no autoscaler grows.
+    """
     if ray.is_initialized():
-        return False
-    options: dict[str, Any] = {"logging_level": "warning"}
-    if address is None and not os.environ.get("RAY_ADDRESS"):
-        options["include_dashboard"] = False  # a new local instance: no web server needed
+        return False, False
     try:
-        ray.init(address=address, **options)
+        ray.init(address=address, logging_level="warning")
     except (ConnectionError, ValueError, RuntimeError) as exc:
         where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
         raise InvalidInputError(
             f"could not start or reach {where}: {_one_line(exc)}; check the address "
             "(`ray status` on the head node prints it) or leave --address out for a local instance"
         ) from None
-    return True
+    return True, address is None and not os.environ.get("RAY_ADDRESS")
 
 
 def run_ray(
@@ -165,9 +168,9 @@ def run_ray(
         return
     ray = _import_ray()
     out_dir = os.path.abspath(os.fspath(out_dir))
-    started = _init(ray, address)
+    started, local = _init(ray, address)
     try:
-        if started and (problem := infeasible(cells, ray.nodes())):
+        if local and (problem := infeasible(cells, ray.nodes())):
             raise InvalidInputError(problem)
         task = ray.remote(_execute)
         waiting = list(reversed(cells))

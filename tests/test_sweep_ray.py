@@ -216,3 +216,29 @@ def test_importing_exactrl_and_its_sweeps_does_not_import_ray() -> None:
     code = "import sys, exactrl, exactrl.sweep, exactrl.sweep_ray; print('ray' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_an_instance_it_starts_is_checked_and_shut_down(tmp_path) -> None:
+    # A fresh process (no Ray in it): run_ray starts the instance itself, refuses a cell no node
+    # can hold before running anything, and shuts down what it started, error or not.
+    code = f"""
+import ray
+from exactrl.errors import InvalidInputError
+from exactrl.sweep import Cell, Resources
+from exactrl.sweep_ray import run_ray
+huge = Cell("solve", "vi", "nchain", (), None, Resources(cpus=1000))
+try:
+    run_ray([huge], {str(tmp_path)!r}, retries=0, on_row=print)
+except InvalidInputError as error:
+    print("refused:", error)
+import os
+print("after the error:", ray.is_initialized(), os.listdir({str(tmp_path)!r}))
+rows = []
+run_ray([Cell("solve", "vi", "nchain", (), None)], {str(tmp_path)!r}, retries=0, on_row=rows.append)
+print("row:", rows[0]["status"], "after the run:", ray.is_initialized())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    lines = out.stdout.splitlines()
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert lines[0].startswith("refused: cell ") and "asks for cpus = 1000, gpus = 0" in lines[0]
+    assert lines[1:] == ["after the error: False []", "row: ok after the run: False"]
