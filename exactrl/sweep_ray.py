@@ -45,18 +45,21 @@ import contextlib
 import datetime
 import json
 import os
+import socket
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from exactrl.errors import InvalidInputError
 from exactrl.sweep import RAY_MISSING, Cell, Row, _running_path, died_row, execute_cell
 
-__all__ = ["infeasible", "run_ray"]
+__all__ = ["check_address", "infeasible", "run_ray"]
 
 #: The exit code of a row whose worker died under Ray: Ray does not say how (signal or status).
 DIED_EXIT_CODE = 1
 #: Seconds to wait for cancelled tasks to end before their ``running`` files are removed.
 CANCEL_WAIT_S = 5.0
+#: Seconds a TCP connection to ``--address`` may take before the address is refused.
+CONNECT_TIMEOUT_S = 5.0
 
 
 def _import_ray():
@@ -103,6 +106,29 @@ def infeasible(cells: Iterable[Cell], nodes: Sequence[dict[str, Any]]) -> str | 
     return None
 
 
+def check_address(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse at once a ``HOST:PORT`` (or ``ray://HOST:PORT``) where nothing listens.
+
+    ``ray.init`` retries such an address for minutes before it gives up; a TCP connection that is
+    refused or times out after ``timeout`` seconds says the same at once. Other addresses
+    (``"auto"``, ``"local"``) are left to Ray.
+
+    >>> check_address("auto")  # nothing to check here
+    """
+    text = address.removeprefix("ray://")
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise InvalidInputError(
+            f"--address {address!r}: no Ray cluster answers there ({_one_line(exc)}); start one "
+            "with `ray start --head`, give the address `ray status` prints on its head node, or "
+            "leave --address out for a local instance"
+        ) from None
+
+
 def _init(ray, address: str | None) -> tuple[bool, bool]:
     """Connect to (or start) the Ray instance unless one is up.
 
@@ -112,6 +138,8 @@ def _init(ray, address: str | None) -> tuple[bool, bool]:
     """
     if ray.is_initialized():
         return False, False
+    if address is not None:
+        check_address(address)
     try:
         ray.init(address=address, logging_level="warning")
     except (ConnectionError, ValueError, RuntimeError) as exc:

@@ -5,6 +5,7 @@ failed row when retries are exhausted), Ctrl-C, and that ``import exactrl`` neve
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,7 +17,7 @@ import ray
 
 from exactrl.errors import InvalidInputError
 from exactrl.sweep import RAY_MISSING, Cell, Resources, attempts_of, execute_cell, run_local
-from exactrl.sweep_ray import infeasible, run_ray
+from exactrl.sweep_ray import check_address, infeasible, run_ray
 
 #: Columns that differ between two runs of the same cell: the wall times, the machine and the
 #: clock. result.time_s is the command's own solver time; the check below asserts it is the only
@@ -232,6 +233,7 @@ try:
 except InvalidInputError as error:
     print("refused:", error)
 import os
+import re
 print("after the error:", ray.is_initialized(), os.listdir({str(tmp_path)!r}))
 rows = []
 run_ray([Cell("solve", "vi", "nchain", (), None)], {str(tmp_path)!r}, retries=0, on_row=rows.append)
@@ -242,3 +244,20 @@ print("row:", rows[0]["status"], "after the run:", ray.is_initialized())
     assert out.returncode == 0, out.stderr[-2000:]
     assert lines[0].startswith("refused: cell ") and "asks for cpus = 1000, gpus = 0" in lines[0]
     assert lines[1:] == ["after the error: False []", "row: ok after the run: False"]
+
+
+def test_an_address_where_no_cluster_answers_is_refused_at_once(tmp_path) -> None:
+    # ray.init would retry it for minutes; the CLI says so in one line, exit 2, before any cell
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('command = "solve"\nalgorithm = "vi"\nenv = "nchain"\n')
+    argv = [sys.executable, "-m", "exactrl", "sweep", str(sweep), "--out", str(tmp_path / "out")]
+    argv += ["--engine", "ray", "--address", "127.0.0.1:1"]
+    start = time.monotonic()
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert time.monotonic() - start < 30
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert "--address '127.0.0.1:1': no Ray cluster answers there (" in out.stderr
+    assert not (tmp_path / "out" / "results.csv").exists()
+    with pytest.raises(InvalidInputError, match=re.escape("ray://127.0.0.1:1")):
+        check_address("ray://127.0.0.1:1")
