@@ -50,7 +50,16 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from exactrl.errors import InvalidInputError
-from exactrl.sweep import RAY_MISSING, Cell, Row, _running_path, died_row, execute_cell
+from exactrl.sweep import (
+    RAY_MISSING,
+    Cell,
+    Row,
+    _row,
+    _running_path,
+    attempts_of,
+    died_row,
+    execute_cell,
+)
 
 __all__ = ["check_address", "infeasible", "run_ray"]
 
@@ -71,8 +80,22 @@ def _import_ray():
 
 
 def _execute(cell: Cell, out_dir: str) -> Row:
-    """The task's body, on a Ray worker: the cell's row."""
-    return execute_cell(cell, out_dir)
+    """The task's body, on a Ray worker: the cell's row.
+
+    An exception of :func:`~exactrl.sweep.execute_cell` itself (the sweep's own failure, e.g. a
+    full disk; a failed command is a row already) is a failed row ``sweep worker error: ...``,
+    as in the local engine's workers, not a crashed sweep.
+    """
+    try:
+        return execute_cell(cell, out_dir)
+    except Exception as error:
+        return _row(
+            cell,
+            exit_code=1,
+            error=f"sweep worker error: {type(error).__name__}: {error}",
+            attempts=attempts_of(out_dir, cell.id),
+            time_s=0.0,
+        )
 
 
 def _one_line(exc: BaseException, limit: int = 300) -> str:
@@ -221,7 +244,7 @@ def run_ray(
                     more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
                     ready += more
                 for ref in ready:
-                    on_row(_row(ray, ref, pending.pop(ref), out_dir, retries))
+                    on_row(_finished(ray, ref, pending.pop(ref), out_dir))
         except BaseException:
             _cancel(ray, pending, out_dir)
             raise
@@ -242,13 +265,12 @@ def _cancel(ray, pending: dict[Any, Cell], out_dir: str) -> None:
             os.remove(_running_path(out_dir, cell.id))
 
 
-def _row(ray, ref, cell: Cell, out_dir: str, retries: int) -> Row:
+def _finished(ray, ref, cell: Cell, out_dir: str) -> Row:
     """The row of a finished task: the cell's own, or a failed row when its worker died."""
     try:
         return ray.get(ref)
     except ray.exceptions.RayTaskError as exc:
-        # execute_cell itself raised (it never does for a failed command): the engine's bug or
-        # the file system's fault, not the cell's; raised as the local engine would
+        # the task raised past _execute (a KeyboardInterrupt in the worker): raised here as such
         raise exc.as_instanceof_cause() from None
     except ray.exceptions.RayError as exc:  # the worker or its node died, retries exhausted
         return died_row(

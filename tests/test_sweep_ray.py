@@ -119,6 +119,26 @@ def test_the_same_cells_give_the_same_rows_on_both_engines(tmp_path) -> None:
     assert seed0 != seed1, "the seed reaches the sampled cells"
 
 
+def test_a_failure_of_the_sweep_itself_is_the_same_failed_row_on_both_engines(tmp_path) -> None:
+    # DIR/running is a file: execute_cell cannot start the cell (the sweep's fault, not the
+    # command's); both engines' workers turn that into one failed row, not a crash
+    cell = _quick(0.75)
+    rows = {}
+    for engine, run in (("local", run_local), ("ray", run_ray)):
+        (tmp_path / engine).mkdir()
+        (tmp_path / engine / "running").write_text("")
+        found: list[dict] = []
+        run([cell], tmp_path / engine, retries=2, on_row=found.append, jobs=1)
+        rows[engine] = {k: v for k, v in found[0].items() if k not in TIMING}
+    assert rows["ray"] == rows["local"]
+    assert (rows["ray"]["status"], rows["ray"]["exit_code"], rows["ray"]["attempts"]) == (
+        "failed",
+        1,
+        0,
+    )
+    assert rows["ray"]["error"].startswith("sweep worker error: FileExistsError: ")
+
+
 def test_a_cell_holds_the_cpus_it_declares(tmp_path) -> None:
     # Second route: DIR/running/ watched from outside. Cells of 2 CPUs on a 2-CPU instance never
     # run two at once; cells of 1 CPU do (so the watcher would see an overlap).
