@@ -18,6 +18,11 @@ A cell's id is the first 16 hex digits of the SHA-256 of its command, algorithm,
 parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell that has a
 row: resume and deduplication need nothing but the table.
 
+The sweep's folder ``DIR``: ``sweep.toml`` (the file's text), ``results.csv`` (the table, written
+by the driver alone), ``runs/<id>/`` (a ``train`` cell's run folder), ``running/<id>.json``
+(``{"pid", "host", "started_at", "attempt"}`` while a cell runs), ``attempts/<id>`` (a line per
+start of the cell, across processes and engines) and ``lock`` (one sweep per folder at a time).
+
 Decisions where the shared design (``SWEEP_SPEC.md``) is silent:
 
 - A list inside a ``[[cases]]`` table is swept within that case, as in ``[grid]`` (so one case
@@ -38,6 +43,14 @@ Decisions where the shared design (``SWEEP_SPEC.md``) is silent:
   flight), and its exit signal is known. A worker that died is replaced.
 - A row of a cell whose worker died has ``exit_code`` 128 + the signal number (the shells'
   convention) or the worker's exit status.
+- ``--jobs`` defaults to :func:`os.cpu_count` divided by the largest ``ceil(cpus)`` of the
+  cells' ``[resources]`` (a cell of 4 threads on 16 cores: 4 at once), not to the core count,
+  which would oversubscribe the cores; ``gpus`` is for Ray only (the local engine runs what it
+  is given).
+- An integer given to a float option (``alpha = 1``) is made a float (``1.0``) before the id is
+  taken: the same run has one id, so ``alpha = [1, 1.0]`` is a duplicate cell.
+- An error of the sweep's own machinery in a worker (not of the command: a full disk) is a
+  failed row ``sweep worker error: ...``, not a crashed sweep.
 - The exit status of ``exactrl sweep`` counts every cell of the sweep: a failed row kept from an
   earlier run (not retried) still makes it 1.
 """
@@ -59,7 +72,7 @@ import sys
 import time
 import tomllib
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from functools import cache
 from typing import Any, TextIO
 
@@ -74,6 +87,8 @@ __all__ = [
     "Resources",
     "Sweep",
     "SweepInterrupted",
+    "attempts_of",
+    "died_row",
     "execute_cell",
     "load_sweep",
     "parse_sweep",
@@ -269,6 +284,16 @@ def _command_options(command: str) -> dict[str, bool]:
 
 def _flag_options(command: str) -> frozenset[str]:
     return frozenset(name for name, flag in _command_options(command).items() if flag)
+
+
+@cache
+def _float_options(command: str) -> frozenset[str]:
+    """The options of ``command`` whose argparse type is float."""
+    return frozenset(
+        action.dest
+        for action in _command_parser(command)._actions
+        if action.type is float and action.option_strings
+    )
 
 
 def _algorithms(command: str) -> tuple[str, ...]:
@@ -487,6 +512,8 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         if key in data and not isinstance(data[key], str):
             _fail(source, key, f"got {data[key]!r}", "a string")
     sweep_name = data.get("name", name or os.path.splitext(os.path.basename(source))[0])
+    if not sweep_name or sweep_name in (".", "..") or any(c in sweep_name for c in "/\\"):
+        _fail(source, "name", f"{sweep_name!r} cannot name a folder", "a name without / or \\")
     seeds = _seeds(source, data["seeds"]) if "seeds" in data else [0]
     grid = data.get("grid", {})
     if not isinstance(grid, dict):
@@ -541,6 +568,10 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
                     (k.replace("_", "-") for k in choices),
                 )
         cell_seeds: list[int | None] = seeds if "seed" in allowed else [None]
+        floats = _float_options(command)
+        for key, values in options.items():  # alpha = 1 is alpha = 1.0: one cell, one id
+            if key in floats:
+                options[key] = [_as_float(v) for v in values]
         keys = list(options)
         for algorithm, env, values, seed in itertools.product(
             algorithms, env_specs, itertools.product(*(options[k] for k in keys)), cell_seeds
@@ -568,6 +599,10 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         parameters=tuple(parameters),
         report=report,
     )
+
+
+def _as_float(value: Scalar) -> Scalar:
+    return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
 
 
 def _check_argv(source: str, cell: Cell) -> None:
@@ -721,6 +756,17 @@ def execute_cell(cell: Cell, out_dir: str | os.PathLike) -> Row:
     ------
     KeyboardInterrupt
         The command was interrupted (exit 130): that is no result, so no row.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = tempfile.mkdtemp()
+    >>> row = execute_cell(Cell("solve", "vi", "nchain", (("gamma", 0.9),), None), folder)
+    >>> row["status"], row["attempts"], row["result.gamma"], row["result.status"]
+    ('ok', 1, 0.9, 'optimal')
+    >>> bad = execute_cell(Cell("solve", "vi", "nchain:n=1", (), None), folder)
+    >>> bad["status"], bad["exit_code"], bad["error"]
+    ('failed', 2, 'exactrl: error: nchain: n must be an integer >= 2; got n = 1')
     """
     out_dir = os.fspath(out_dir)
     attempt = _start_attempt(out_dir, cell)
@@ -750,7 +796,9 @@ def execute_cell(cell: Cell, out_dir: str | os.PathLike) -> Row:
     return _row(cell, exit_code=code, error=error, attempts=attempt, time_s=elapsed, record=record)
 
 
-def died_row(cell: Cell, out_dir: str | os.PathLike, cause: str, exit_code: int, time_s: float):
+def died_row(
+    cell: Cell, out_dir: str | os.PathLike, cause: str, exit_code: int, time_s: float
+) -> Row:
     """The failed row of a cell whose worker died ``retries + 1`` times: ``worker died: ...``."""
     attempts = attempts_of(out_dir, cell.id)
     return _row(
@@ -779,6 +827,14 @@ def _worker_main(conn: Any, out_dir: str) -> None:
             row = execute_cell(cell, out_dir)
         except KeyboardInterrupt:
             return
+        except Exception as error:  # the sweep's own failure (a full disk): a row, not a crash
+            row = _row(
+                cell,
+                exit_code=1,
+                error=f"sweep worker error: {type(error).__name__}: {error}",
+                attempts=attempts_of(out_dir, cell.id),
+                time_s=0.0,
+            )
         conn.send(row)
 
 
@@ -793,6 +849,21 @@ def _death(exitcode: int | None) -> tuple[str, int]:
     if exitcode is None:
         return "the process running it stopped answering", 1
     return f"the process running it exited with status {exitcode}", exitcode
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored in this process meanwhile (main thread only; elsewhere a no-op)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @dataclasses.dataclass
@@ -826,7 +897,8 @@ def run_local(
     on_row : callable
         Called in this process with each row as it arrives.
     jobs : int, optional
-        Worker processes (default :func:`os.cpu_count`).
+        Worker processes (default :func:`os.cpu_count` divided by the largest ``ceil(cpus)``
+        of the cells, at least 1).
     address : None
         Only for the Ray engine; must be None.
     """
@@ -836,7 +908,9 @@ def run_local(
     if address is not None:
         raise InvalidInputError("--address is for --engine ray; the local engine takes none")
     out_dir = os.fspath(out_dir)
-    jobs = jobs or os.cpu_count() or 1
+    if jobs is None:  # as many cells at once as their declared cpus fit in the cores
+        widest = max((math.ceil(cell.resources.cpus) for cell in cells), default=1)
+        jobs = max(1, (os.cpu_count() or 1) // widest)
     context = multiprocessing.get_context("spawn")
     queue: deque[Cell] = deque(cells)
     deaths: dict[str, int] = {}
@@ -845,7 +919,8 @@ def run_local(
     def start_worker() -> _Worker:
         parent, child = context.Pipe()
         process = context.Process(target=_worker_main, args=(child, out_dir), daemon=True)
-        process.start()
+        with _sigint_ignored():  # inherited through exec: a worker ignores Ctrl-C from birth
+            process.start()
         child.close()
         worker = _Worker(process, parent)
         workers.append(worker)
@@ -870,11 +945,20 @@ def run_local(
 
     try:
         while queue or any(w.cell is not None for w in workers):
+            for worker in [w for w in workers if w.cell is None and not w.process.is_alive()]:
+                workers.remove(worker)  # died idle (after its last row): no cell to charge
+                worker.conn.close()
             idle = [w for w in workers if w.cell is None]
             while queue and (idle or len(workers) < jobs):
                 worker = idle.pop() if idle else start_worker()
+                try:
+                    worker.conn.send(queue[0])
+                except OSError:  # an idle worker that died: replace it, the cell never started
+                    workers.remove(worker)
+                    worker.process.join(timeout=5)
+                    worker.conn.close()
+                    continue
                 worker.cell, worker.started = queue.popleft(), time.perf_counter()
-                worker.conn.send(worker.cell)
             busy = [w for w in workers if w.cell is not None]
             ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
             for worker in busy:
@@ -938,6 +1022,7 @@ class _ProgressBar:
         self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
         self.step = max(1, math.ceil(PROGRESS_STEP * total))
         self.next_line = self.step
+        self.drawn = 0
 
     def update(self, ok: bool) -> None:
         self.done += 1
@@ -945,7 +1030,9 @@ class _ProgressBar:
         if self.stream is None:
             return
         if self.tty:
-            self.stream.write("\r" + self.line())
+            line = self.line()
+            self.stream.write("\r" + line.ljust(self.drawn))  # a shorter line wipes the last
+            self.drawn = len(line)
         elif self.done >= self.next_line or self.done == self.total:
             self.stream.write(self.line() + "\n")
             self.next_line = (self.done // self.step + 1) * self.step
@@ -987,6 +1074,11 @@ def _engine(engine: str) -> Callable[..., None]:
     except ImportError as error:
         if (error.name or "").partition(".")[0] == "ray":
             raise InvalidInputError(RAY_MISSING) from None
+        if error.name == "exactrl.sweep_ray":
+            raise InvalidInputError(
+                "the ray engine is not part of this installation of exactrl "
+                "(exactrl/sweep_ray.py is missing); reinstall exactrl or use --engine local"
+            ) from None
         raise
     return run_ray
 
@@ -1014,8 +1106,8 @@ def run_sweep(
         ``runs/<id>`` (train cells), ``running/`` and ``attempts/``.
     engine : {"local", "ray"}
     jobs : int, optional
-        Local worker processes (default :func:`os.cpu_count`); for Ray, at most this many cells
-        at once.
+        Local worker processes (default :func:`os.cpu_count` over the cells' ``ceil(cpus)``);
+        for Ray, at most this many cells at once.
     address : str, optional
         The Ray cluster (None: a local instance).
     retries : int
@@ -1038,6 +1130,19 @@ def run_sweep(
         A bad sweep file or argument (nothing has run).
     SweepInterrupted
         Ctrl-C: the workers stopped, every row written kept.
+
+    Examples
+    --------
+    >>> import pathlib, tempfile
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> lines = ['command = "solve"', 'algorithm = "vi"', 'env = "nchain"', "[grid]",
+    ...          "gamma = [0.5, 0.9]"]
+    >>> _ = (folder / "demo.toml").write_text("".join(line + chr(10) for line in lines))
+    >>> counts = run_sweep(folder / "demo.toml", folder / "out", jobs=1, progress=False)
+    >>> counts["ok"], counts["failed"], counts["skipped"]
+    (2, 0, 0)
+    >>> run_sweep(folder / "demo.toml", folder / "out", progress=False)["skipped"]  # resumed
+    2
     """
     start = time.perf_counter()
     run_engine = _engine(engine)
@@ -1045,11 +1150,68 @@ def run_sweep(
         raise InvalidInputError(f"--retries must be an integer >= 0; got {retries!r}")
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise InvalidInputError(f"--jobs must be an integer >= 1; got {jobs!r}")
+    if engine == "local" and address is not None:
+        raise InvalidInputError("--address is for --engine ray; the local engine takes none")
     sweep = load_sweep(path)
     out_dir = os.fspath(out_dir)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise InvalidInputError(f"--out {out_dir!r} is a file; give a folder for the sweep")
     os.makedirs(out_dir, exist_ok=True)
+    with _lock(out_dir):
+        return _run_sweep(
+            sweep,
+            out_dir,
+            run_engine,
+            start,
+            jobs,
+            address,
+            retries,
+            retry_failed,
+            (stream or sys.stderr) if progress else None,
+        )
+
+
+@contextlib.contextmanager
+def _lock(out_dir: str) -> Iterator[None]:
+    """Hold ``DIR/lock`` (:func:`fcntl.flock`, released when the process ends however it
+    ends): a second sweep in the same folder would run the same cells twice."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no lock
+        yield
+        return
+    path = os.path.join(out_dir, "lock")
+    with open(path, "a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            raise InvalidInputError(
+                f"{out_dir}: another exactrl sweep is running in this folder (pid {holder}); "
+                "wait for it to finish or give another --out"
+            ) from None
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _run_sweep(
+    sweep: Sweep,
+    out_dir: str,
+    run_engine: Callable[..., None],
+    start: float,
+    jobs: int | None,
+    address: str | None,
+    retries: int,
+    retry_failed: bool,
+    stream: TextIO | None,
+) -> dict[str, Any]:
+    """:func:`run_sweep` once the folder is locked."""
     with atomic_open(os.path.join(out_dir, SWEEP_NAME), "w") as f:
         f.write(sweep.text)
     table_path = os.path.join(out_dir, TABLE_NAME)
@@ -1078,7 +1240,7 @@ def run_sweep(
         "interrupted": False,
     }
     table = Table(table_path)
-    bar = _ProgressBar(len(todo), (stream or sys.stderr) if progress else None)
+    bar = _ProgressBar(len(todo), stream)
 
     def on_row(row: Row) -> None:
         table.append(row)
@@ -1093,6 +1255,8 @@ def run_sweep(
             run_engine(todo, out_dir, retries=retries, on_row=on_row, jobs=jobs, address=address)
     except KeyboardInterrupt:
         bar.close()
+        # from the table, not the counter: Ctrl-C can land between a row's write and its count
+        counts["done"] = len(ids & {row["cell_id"] for row in read_table(table_path)})
         counts["interrupted"] = True
         counts["time_s"] = time.perf_counter() - start
         raise SweepInterrupted(counts) from None

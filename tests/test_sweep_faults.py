@@ -69,7 +69,7 @@ class Reader(threading.Thread):
                 self.reads += 1
             except Exception as error:  # any failure to read is reported by the test
                 self.errors.append(repr(error))
-            time.sleep(0.005)
+            time.sleep(0.02)
 
 
 def kill_worker(out: Path, cell_id: str, ready=lambda: True) -> int:
@@ -193,12 +193,13 @@ name = "interrupted"
 [[cases]]
 command = "solve"
 algorithm = ["vi", "pi"]
-env = ["lineworld", "nchain"]
+env = "lineworld"
 [[cases]]
 command = "sample"
 algorithm = "qreps"
 env = "nchain"
 transitions = [200, 300]
+steps = 1000
 """
 
 
@@ -210,8 +211,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a process is POSIX")
-def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) -> None:
+@pytest.mark.skipif(sys.platform == "win32", reason="signals to a process group are POSIX")
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path, stop) -> None:
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) or SIGTERM to the driver
+    alone (``kill PID``, a scheduler's stop)."""
     path, out = write(tmp_path, INTERRUPTED), tmp_path / "out"
     cells = load_sweep(path).cells
     solves = sum(cell.command == "solve" for cell in cells)
@@ -232,7 +236,10 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) 
             return rows >= solves and running.is_dir() and bool(os.listdir(running))
 
         wait_for(sampling, "the sampled cells to start")
-        os.killpg(process.pid, signal.SIGINT)  # Ctrl-C: the driver and its workers
+        if stop == "ctrl-c":
+            os.killpg(process.pid, signal.SIGINT)  # the driver and its workers
+        else:
+            process.send_signal(signal.SIGTERM)
         stdout, stderr = process.communicate(timeout=PATIENCE_S)
     finally:
         if process.poll() is None:
@@ -253,6 +260,8 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) 
         for line in (out / "attempts" / name).read_text().splitlines()
     }
     wait_for(lambda: not any(_alive(pid) for pid in pids), "the workers to stop")
+    if stop == "sigterm":
+        return  # the rerun is the same as after Ctrl-C
 
     counts = run_sweep(path, out, jobs=2, progress=False)
     assert (counts["ran"], counts["skipped"]) == (len(cells) - len(rows), len(rows))
@@ -260,3 +269,35 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path) 
     assert [{k: new[k] for k in old} for new, old in zip(after, rows, strict=False)] == rows
     assert sorted(row["cell_id"] for row in after) == sorted(cell.id for cell in cells)
     assert {row["status"] for row in after} == {"ok"}
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="signals to a process group are POSIX")
+def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path: Path) -> None:
+    """The workers ignore SIGINT from birth (not only once their loop runs): a Ctrl-C while
+    they import exactrl is the driver's one line, not a worker's traceback."""
+    gammas = ", ".join(repr(0.5 + k / 100) for k in range(40))
+    path = write(tmp_path, f'command = "solve"\nalgorithm = "vi"\nenv = "lineworld"\n'
+                           f"[grid]\ngamma = [{gammas}]\n")  # fmt: skip
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "exactrl", "sweep", str(path), "--out", str(out), "--quiet"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        wait_for(lambda: (out / "sweep.toml").exists(), "the sweep to start")
+        time.sleep(0.2)  # the workers are being spawned now
+        os.killpg(process.pid, signal.SIGINT)
+        _, stderr = process.communicate(timeout=PATIENCE_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode in (0, 130)  # 0: it had finished (a fast machine)
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    if process.returncode == 130:
+        assert stderr.splitlines() == [stderr.splitlines()[-1]]
+        assert stderr.startswith("exactrl: interrupted: ")
