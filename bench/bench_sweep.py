@@ -37,6 +37,7 @@ markers (``<!-- bench_sweep_quick -->`` with ``--quick``); the rest of the file 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import shlex
@@ -50,7 +51,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from _common import machine, update_section
 
-from exactrl.sweep import Cell, execute_cell, load_sweep, run_sweep
+from exactrl.sweep import Cell, execute_cell, load_sweep, parse_sweep, run_sweep
 from exactrl.sweep_table import Table, parse_value, read_table
 
 #: The repository root: the engines' workers import exactrl from it.
@@ -62,36 +63,40 @@ SERIAL_CELLS = 300
 TABLE_ROWS = 1000
 
 
-def _gammas(n: int) -> list[float]:
-    """``n`` distinct discounts in [0.5, 0.99) whose cells' ids the table can hold.
+def _holdable(cell: Cell) -> bool:
+    """Whether the table can hold the cell's id as a string.
 
     About 1 id in 700 is all decimal digits or digits around one ``e`` (``"24606e7892374128"``),
     which :func:`~exactrl.sweep_table.format_value` refuses as a string that reads back as a
-    number; such a cell's row would stop the sweep. Those discounts are skipped here (the next
-    ones taken) until the table holds such ids.
+    number: such a cell's row stops the sweep. The benchmark's sweeps skip those cells (taking
+    the next discount or seed instead) until the table holds such ids.
     """
-    chosen, k = [], 0
-    while len(chosen) < n:
-        gamma = 0.5 + 0.49 * k / n
-        k += 1
-        cell = Cell("solve", "vi", "nchain", (("gamma", gamma),), None)
-        if parse_value(cell.id) == cell.id:
-            chosen.append(gamma)
-    return chosen
+    return parse_value(cell.id) == cell.id
 
 
 def solves_sweep(n: int) -> str:
-    values = ", ".join(repr(g) for g in _gammas(n))
+    """``n`` cells of ``solve vi nchain``, one per discount in [0.5, 0.99)."""
+    gammas, k = [], 0
+    while len(gammas) < n:
+        gamma = 0.5 + 0.49 * k / n
+        k += 1
+        if _holdable(Cell("solve", "vi", "nchain", (("gamma", gamma),), None)):
+            gammas.append(gamma)
     head = 'name = "tiny-solves"\ncommand = "solve"\nalgorithm = "vi"\nenv = "nchain"\n'
-    return f"{head}\n[grid]\ngamma = [{values}]\n"
+    return f"{head}\n[grid]\ngamma = [{', '.join(map(repr, gammas))}]\n"
 
 
 def train_sweep(cells: int, steps: int) -> str:
-    return (
-        'name = "cartpole-tiny"\ncommand = "train"\nalgorithm = "bc"\nenv = "cartpole"\n'
-        f"seeds = {cells}\n\n[grid]\n"
-        f'dataset = "cartpole:medium,episodes=5"\nsteps = {steps}\neval_episodes = 2\n'
-    )
+    """``cells`` seeds of a tiny ``train bc cartpole`` (module docstring)."""
+    head = 'name = "cartpole-tiny"\ncommand = "train"\nalgorithm = "bc"\nenv = "cartpole"\n'
+    grid = f'\n[grid]\ndataset = "cartpole:medium,episodes=5"\nsteps = {steps}\neval_episodes = 2\n'
+    probe = parse_sweep(head + "seeds = 1\n" + grid).cells[0]
+    seeds, seed = [], 0
+    while len(seeds) < cells:
+        if _holdable(dataclasses.replace(probe, seed=seed)):
+            seeds.append(seed)
+        seed += 1
+    return f"{head}seeds = {seeds}\n{grid}"
 
 
 def _stamp(text: str) -> float:
@@ -172,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(solves, "w") as f:
             f.write(solves_sweep(args.solves))
         cost = serial_cost(solves, os.path.join(folder, "serial"), min(SERIAL_CELLS, args.solves))
+        print(f"c = {cost * 1e3:.1f} ms per cell without an engine", flush=True)
         runs = []
         for engine in ("local", "ray"):
             for jobs in (1, 2):
