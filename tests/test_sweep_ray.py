@@ -124,11 +124,10 @@ def test_a_failure_of_the_sweep_itself_is_the_same_failed_row_on_both_engines(tm
     # command's); both engines' workers turn that into one failed row, not a crash
     cell = _quick(0.75)
     rows = {}
+    (tmp_path / "running").write_text("")  # one folder for both: the message names it
     for engine, run in (("local", run_local), ("ray", run_ray)):
-        (tmp_path / engine).mkdir()
-        (tmp_path / engine / "running").write_text("")
         found: list[dict] = []
-        run([cell], tmp_path / engine, retries=2, on_row=found.append, jobs=1)
+        run([cell], tmp_path, retries=2, on_row=found.append, jobs=1)
         rows[engine] = {k: v for k, v in found[0].items() if k not in TIMING}
     assert rows["ray"] == rows["local"]
     assert (rows["ray"]["status"], rows["ray"]["exit_code"], rows["ray"]["attempts"]) == (
