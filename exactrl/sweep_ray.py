@@ -21,8 +21,11 @@ killer, a lost node), at most ``retries`` times (``max_retries``). Each start of
 counted by :func:`~exactrl.sweep.execute_cell` in ``DIR/attempts/<id>``, so a retried cell's row
 says ``attempts = 2`` or more, and a retried ``train`` cell resumes from its last checkpoint in
 ``DIR/runs/<id>``. A cell whose retries are exhausted is a failed row, ``error = "worker died:
-..."`` (Ray's reason), built as the local engine builds it. A failed *command* is no fault: its
-task returns the failed row that :func:`~exactrl.sweep.execute_cell` makes, and it is not retried.
+..."`` (Ray's reason), built as the local engine builds it (:func:`~exactrl.sweep.died_row`;
+``exit_code`` 1: Ray does not report the dead worker's signal or status). A failed *command* is no
+fault: its task returns the failed row that :func:`~exactrl.sweep.execute_cell` makes, and it is
+not retried; an exception of the sweep itself in the worker (a full disk) is a failed row ``sweep
+worker error: ...``, as in the local engine.
 
 On a cluster of several machines, ``DIR`` must be a path that every node sees (a shared file
 system) for the attempt counts and the checkpoints of retried ``train`` cells; the rows come back
