@@ -19,9 +19,9 @@ Usage::
 
    from the rows' ``finished_at`` stamps. The cost of one cell without any engine, ``c``, is
    :func:`~exactrl.sweep.execute_cell` called in this process on the first cells (after one
-   warm-up call); with one job, ``1/\text{rows/s} - c`` is the engine's (and the table's) time per
-   cell. The table alone (:meth:`~exactrl.sweep_table.Table.append` of rows like these, each
-   fsync'd) is timed too.
+   warm-up call), measured just before each run (the load drifts); with one job,
+   ``1/\text{rows/s} - c`` is the engine's (and the table's) time per cell. The table alone
+   (:meth:`~exactrl.sweep_table.Table.append` of rows like these, each fsync'd) is timed too.
 2. **Training speed-up.** ``--train-cells`` seeds of ``train bc cartpole --dataset
    cartpole:medium,episodes=5 --steps S --eval-episodes 2`` (each cell: a dataset, S gradient
    steps, two evaluation episodes, a run folder with a checkpoint) through the local engine with
@@ -58,7 +58,7 @@ from exactrl.sweep_table import Table, parse_value, read_table
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 #: The cells timed in this process without an engine (after one warm-up call).
-SERIAL_CELLS = 300
+SERIAL_CELLS = 100
 #: Rows appended in the table-alone measurement.
 TABLE_ROWS = 1000
 
@@ -176,12 +176,14 @@ def main(argv: list[str] | None = None) -> int:
         solves = os.path.join(folder, "solves.toml")
         with open(solves, "w") as f:
             f.write(solves_sweep(args.solves))
-        cost = serial_cost(solves, os.path.join(folder, "serial"), min(SERIAL_CELLS, args.solves))
-        print(f"c = {cost * 1e3:.1f} ms per cell without an engine", flush=True)
         runs = []
         for engine in ("local", "ray"):
             for jobs in (1, 2):
+                # c at the load of this run (the machine's load drifts between runs)
+                serial = os.path.join(folder, f"serial-{engine}-{jobs}")
+                cost = serial_cost(solves, serial, min(SERIAL_CELLS, args.solves))
                 run = timed_run(solves, os.path.join(folder, f"{engine}-{jobs}"), engine, jobs)
+                run["cost"] = cost
                 print(run, flush=True)
                 runs.append(run)
         example = read_table(os.path.join(folder, "local-1", "results.csv"))[0]
@@ -199,21 +201,22 @@ def main(argv: list[str] | None = None) -> int:
         f"### Engine overhead: {args.solves} cells of `exactrl solve vi nchain --gamma G` "
         "through `run_sweep`",
         "",
-        f"One cell without an engine (`execute_cell` in the benchmark's process, median of "
-        f"{min(SERIAL_CELLS, args.solves)}): c = {cost * 1e3:.1f} ms. The table alone "
+        f"c = one cell without an engine (`execute_cell` in the benchmark's process, median of "
+        f"{min(SERIAL_CELLS, args.solves)}, measured just before each run). The table alone "
         f"(fsync'd appends of such rows): {appends:.0f} rows/s.",
         "",
         "| engine | jobs | load avg before | wall (s) | first row after (s) | rows/s, steady "
-        "| wall per row (ms) | engine + table per cell, 1/rate − c (ms) | failed |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| wall per row (ms) | c (ms) | engine + table per cell, 1/rate − c (ms) | failed |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for run in runs:
         per_row = 1e3 / run["steady"]
-        overhead = f"{per_row - cost * 1e3:.1f}" if run["jobs"] == 1 else "—"
+        cost = run["cost"] * 1e3
+        overhead = f"{per_row - cost:.1f}" if run["jobs"] == 1 else "—"
         lines.append(
             f"| {run['engine']} | {run['jobs']} | {run['load']:.2f} | {run['wall']:.1f} | "
-            f"{run['first']:.1f} | {run['steady']:.0f} | {per_row:.1f} | {overhead} | "
-            f"{run['failed']} |"
+            f"{run['first']:.1f} | {run['steady']:.0f} | {per_row:.1f} | {cost:.1f} | "
+            f"{overhead} | {run['failed']} |"
         )
     one, two = trains
     lines += [
