@@ -87,8 +87,13 @@ def parse_value(text: str) -> Value:
 
 
 def _line(values: Iterable[str]) -> str:
+    """One CSV line. A field with a carriage return is quoted (all of the line's are then):
+    :mod:`csv` quotes only the characters of its line terminator, ``\n`` here, and its reader
+    ends a record at an unquoted ``\r``."""
+    values = list(values)
+    quoting = csv.QUOTE_ALL if any("\r" in v for v in values) else csv.QUOTE_MINIMAL
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerow(list(values))
+    csv.writer(buffer, lineterminator="\n", quoting=quoting).writerow(values)
     return buffer.getvalue()
 
 

@@ -62,6 +62,15 @@ def test_an_interrupted_append_is_skipped_then_cut_off(tmp_path) -> None:
     assert path.read_text() == "cell_id,x\na,1\nb,2\nc,30\n"
 
 
+def test_strings_with_line_breaks_come_back_whole(tmp_path) -> None:
+    """Hypothesis found it: csv leaves a lone carriage return unquoted; its reader splits there."""
+    path = tmp_path / "results.csv"
+    table = Table(path)
+    for i, text in enumerate(["0\r0", "a\nb", "x\r\ny", "plain"]):
+        table.append({"cell_id": f"c{i}", "s": text})
+    assert [r["s"] for r in read_table(path)] == ["0\r0", "a\nb", "x\r\ny", "plain"]
+
+
 def test_a_new_column_rewrites_the_header_and_keeps_the_rows(tmp_path) -> None:
     path = tmp_path / "results.csv"
     table = Table(path)
