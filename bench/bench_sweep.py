@@ -17,10 +17,10 @@ Usage::
 
        \text{rows/s} = \frac{N - 1}{t_\text{last} - t_\text{first}}
 
-   from the rows' ``finished_at`` stamps. The cost of one cell without any engine, ``c``, is
-   :func:`~exactrl.sweep.execute_cell` called in this process on the first cells (after one
-   warm-up call), measured just before each run (the load drifts); with one job,
-   ``1/\text{rows/s} - c`` is the engine's (and the table's) time per cell. The table alone
+   from the rows' ``finished_at`` stamps. The cost of one cell without any engine, ``c``, is the
+   median of the rows' own ``time_s`` (the command's wall time inside its worker) in the same
+   run, so it is measured at that run's load; a worker spends ``jobs / rows/s`` per row, and
+   ``jobs / rows/s - c`` is what the engine and the table add per cell. The table alone
    (:meth:`~exactrl.sweep_table.Table.append` of rows like these, each fsync'd) is timed too.
 2. **Training speed-up.** ``--train-cells`` seeds of ``train bc cartpole --dataset
    cartpole:medium,episodes=5 --steps S --eval-episodes 2`` (each cell: a dataset, S gradient
@@ -29,7 +29,11 @@ Usage::
    thread (``cpus = 1``).
 
 The machine may be shared: the load average is printed before each run (with 2 cores and other
-work, 2 processes cannot give 2x). ``--quick`` runs 200 solves and 20 training cells of 20 steps
+work, 2 processes cannot give 2x). Ray runs its workers at niceness 15 (its ``worker_niceness``;
+the local engine's workers keep the caller's), so on a machine busy with other work Ray's cells
+yield to it: measured here with two training jobs at niceness 0 beside it, a pure-Python loop took
+1.41 s in a Ray task against 0.07 s in the driver, and the cells' own ``time_s`` was 0.24-0.26 s
+under Ray against 12 ms under the local engine (``--quick``, same run). ``--quick`` runs 200 solves and 20 training cells of 20 steps
 (a smoke test, about a minute). The lines go into ``--out`` between ``<!-- bench_sweep -->``
 markers (``<!-- bench_sweep_quick -->`` with ``--quick``); the rest of the file is kept.
 """
@@ -37,7 +41,6 @@ markers (``<!-- bench_sweep_quick -->`` with ``--quick``); the rest of the file 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import os
 import shlex
@@ -51,37 +54,19 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from _common import machine, update_section
 
-from exactrl.sweep import Cell, execute_cell, load_sweep, parse_sweep, run_sweep
-from exactrl.sweep_table import Table, parse_value, read_table
+from exactrl.sweep import run_sweep
+from exactrl.sweep_table import Table, read_table
 
 #: The repository root: the engines' workers import exactrl from it.
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: The cells timed in this process without an engine (after one warm-up call).
-SERIAL_CELLS = 100
 #: Rows appended in the table-alone measurement.
 TABLE_ROWS = 1000
 
 
-def _holdable(cell: Cell) -> bool:
-    """Whether the table can hold the cell's id as a string.
-
-    About 1 id in 700 is all decimal digits or digits around one ``e`` (``"24606e7892374128"``),
-    which :func:`~exactrl.sweep_table.format_value` refuses as a string that reads back as a
-    number: such a cell's row stops the sweep. The benchmark's sweeps skip those cells (taking
-    the next discount or seed instead) until the table holds such ids.
-    """
-    return parse_value(cell.id) == cell.id
-
-
 def solves_sweep(n: int) -> str:
     """``n`` cells of ``solve vi nchain``, one per discount in [0.5, 0.99)."""
-    gammas, k = [], 0
-    while len(gammas) < n:
-        gamma = 0.5 + 0.49 * k / n
-        k += 1
-        if _holdable(Cell("solve", "vi", "nchain", (("gamma", gamma),), None)):
-            gammas.append(gamma)
+    gammas = [0.5 + 0.49 * k / n for k in range(n)]
     head = 'name = "tiny-solves"\ncommand = "solve"\nalgorithm = "vi"\nenv = "nchain"\n'
     return f"{head}\n[grid]\ngamma = [{', '.join(map(repr, gammas))}]\n"
 
@@ -90,13 +75,7 @@ def train_sweep(cells: int, steps: int) -> str:
     """``cells`` seeds of a tiny ``train bc cartpole`` (module docstring)."""
     head = 'name = "cartpole-tiny"\ncommand = "train"\nalgorithm = "bc"\nenv = "cartpole"\n'
     grid = f'\n[grid]\ndataset = "cartpole:medium,episodes=5"\nsteps = {steps}\neval_episodes = 2\n'
-    probe = parse_sweep(head + "seeds = 1\n" + grid).cells[0]
-    seeds, seed = [], 0
-    while len(seeds) < cells:
-        if _holdable(dataclasses.replace(probe, seed=seed)):
-            seeds.append(seed)
-        seed += 1
-    return f"{head}seeds = {seeds}\n{grid}"
+    return f"{head}seeds = {cells}\n{grid}"
 
 
 def _stamp(text: str) -> float:
@@ -122,22 +101,10 @@ def timed_run(sweep_file: str, out_dir: str, engine: str, jobs: int) -> dict:
         "wall": wall,
         "first": stamps[0] - start_wall,
         "steady": steady,
+        "cost": statistics.median(row["time_s"] for row in rows),
         "rows": len(rows),
         "failed": counts["failed"],
     }
-
-
-def serial_cost(sweep_file: str, out_dir: str, count: int) -> float:
-    """Median seconds of :func:`execute_cell` in this process (no engine, no table)."""
-    cells = load_sweep(sweep_file).cells[: count + 1]
-    times = []
-    for k, cell in enumerate(cells):
-        start = time.perf_counter()
-        row = execute_cell(cell, out_dir)
-        if k:  # the first call pays the imports
-            times.append(time.perf_counter() - start)
-        assert row["status"] == "ok", row["error"]
-    return statistics.median(times)
 
 
 def table_rate(row: dict, out_dir: str, count: int) -> float:
@@ -179,11 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = []
         for engine in ("local", "ray"):
             for jobs in (1, 2):
-                # c at the load of this run (the machine's load drifts between runs)
-                serial = os.path.join(folder, f"serial-{engine}-{jobs}")
-                cost = serial_cost(solves, serial, min(SERIAL_CELLS, args.solves))
                 run = timed_run(solves, os.path.join(folder, f"{engine}-{jobs}"), engine, jobs)
-                run["cost"] = cost
                 print(run, flush=True)
                 runs.append(run)
         example = read_table(os.path.join(folder, "local-1", "results.csv"))[0]
@@ -201,18 +164,19 @@ def main(argv: list[str] | None = None) -> int:
         f"### Engine overhead: {args.solves} cells of `exactrl solve vi nchain --gamma G` "
         "through `run_sweep`",
         "",
-        f"c = one cell without an engine (`execute_cell` in the benchmark's process, median of "
-        f"{min(SERIAL_CELLS, args.solves)}, measured just before each run). The table alone "
-        f"(fsync'd appends of such rows): {appends:.0f} rows/s.",
+        "c = the median of the rows' own `time_s` in the same run (a cell's wall time inside its "
+        "worker: the command itself); a worker spends jobs/rate per row, so jobs/rate − c is "
+        "what the engine and the table add per cell. The table alone (fsync'd appends of such "
+        f"rows): {appends:.0f} rows/s.",
         "",
         "| engine | jobs | load avg before | wall (s) | first row after (s) | rows/s, steady "
-        "| wall per row (ms) | c (ms) | engine + table per cell, 1/rate − c (ms) | failed |",
+        "| wall per row (ms) | c (ms) | engine + table per cell, jobs/rate − c (ms) | failed |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for run in runs:
         per_row = 1e3 / run["steady"]
         cost = run["cost"] * 1e3
-        overhead = f"{per_row - cost:.1f}" if run["jobs"] == 1 else "—"
+        overhead = f"{run['jobs'] * per_row - cost:.1f}"
         lines.append(
             f"| {run['engine']} | {run['jobs']} | {run['load']:.2f} | {run['wall']:.1f} | "
             f"{run['first']:.1f} | {run['steady']:.0f} | {per_row:.1f} | {cost:.1f} | "
