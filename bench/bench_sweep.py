@@ -33,8 +33,8 @@ work, 2 processes cannot give 2x). Ray runs its workers at niceness 15 (its ``wo
 the local engine's workers keep the caller's), so on a machine busy with other work Ray's cells
 yield to it: measured here with two training jobs at niceness 0 beside it, a pure-Python loop took
 1.41 s in a Ray task against 0.07 s in the driver, and the cells' own ``time_s`` was 0.24-0.26 s
-under Ray against 12 ms under the local engine (``--quick``, same run). ``--quick`` runs 200 solves and 20 training cells of 20 steps
-(a smoke test, about a minute). The lines go into ``--out`` between ``<!-- bench_sweep -->``
+under Ray against 12 ms under the local engine (``--quick``, same run). ``--quick`` runs 200
+solves and 20 training cells of 20 steps (a smoke test, about a minute). The lines go into ``--out`` between ``<!-- bench_sweep -->``
 markers (``<!-- bench_sweep_quick -->`` with ``--quick``); the rest of the file is kept.
 """
 
@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         "c = the median of the rows' own `time_s` in the same run (a cell's wall time inside its "
         "worker: the command itself); a worker spends jobs/rate per row, so jobs/rate − c is "
         "what the engine and the table add per cell. The table alone (fsync'd appends of such "
-        f"rows): {appends:.0f} rows/s.",
+        f"rows): {appends:.0f} rows/s. Ray's workers run at niceness 15: with other work on the "
+        "machine their c grows.",
         "",
         "| engine | jobs | load avg before | wall (s) | first row after (s) | rows/s, steady "
         "| wall per row (ms) | c (ms) | engine + table per cell, jobs/rate − c (ms) | failed |",
