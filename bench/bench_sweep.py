@@ -34,8 +34,9 @@ the local engine's workers keep the caller's), so on a machine busy with other w
 yield to it: measured here with two training jobs at niceness 0 beside it, a pure-Python loop took
 1.41 s in a Ray task against 0.07 s in the driver, and the cells' own ``time_s`` was 0.24-0.26 s
 under Ray against 12 ms under the local engine (``--quick``, same run). ``--quick`` runs 200
-solves and 20 training cells of 20 steps (a smoke test, about a minute). The lines go into ``--out`` between ``<!-- bench_sweep -->``
-markers (``<!-- bench_sweep_quick -->`` with ``--quick``); the rest of the file is kept.
+solves and 20 training cells of 20 steps (a smoke test, about a minute). The lines go into
+``--out`` between ``<!-- bench_sweep -->`` markers (``<!-- bench_sweep_quick -->`` with
+``--quick``); the rest of the file is kept.
 """
 
 from __future__ import annotations
