@@ -2,7 +2,9 @@ r"""The offline results tables (bench/cartpole_offline.py, bench/mujoco_offline.
 machinery both share. A table is a :class:`Bench` (its task, datasets, settings); :func:`main`
 parses the command line, trains every (learner, dataset, seed) cell not yet in the results file,
 and writes ``OUT.json`` and ``OUT.md`` atomically after every cell (resumable: a rerun with the same
-settings skips the finished cells; other settings are refused unless ``--fresh``).
+settings skips the finished cells; other settings are refused unless ``--fresh``). Two processes
+can share the work with disjoint ``--algos`` and their own ``--out``; ``--merge OTHER`` then adds
+the other's cells (the same settings only).
 
 Columns. Normalized score :math:`100 (R - R_{\rm random})/(R_{\rm expert} - R_{\rm random})` and
 raw return :math:`R`, mean ± std over seeds; the wall time of one training run; the two-sided
@@ -297,6 +299,13 @@ def main(bench: Bench, default_out: str, argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=default_out, help="path without extension (.json, .md)")
     parser.add_argument("--estimate", action="store_true", help="print the estimate and stop")
     parser.add_argument("--fresh", action="store_true", help="discard an existing results file")
+    parser.add_argument(
+        "--merge",
+        metavar="OTHER",
+        action="append",
+        default=[],
+        help="first add the cells of OTHER.json (another process's --out, the same settings)",
+    )
     args = parser.parse_args(argv)
 
     import torch
@@ -330,6 +339,16 @@ def main(bench: Bench, default_out: str, argv: list[str] | None = None) -> int:
             return 2
     if results is None:
         results = {"settings": mine, "cells": {}, "datasets": {}}
+    for other in args.merge:
+        with open(other + ".json") as f:
+            theirs = json.load(f)
+        if theirs.get("settings") != results["settings"]:
+            print(f"--merge {other}: made with other settings ({theirs.get('command')})",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        results["cells"] = {**theirs["cells"], **results["cells"]}
+        for key in ("algos_order", "datasets_order"):
+            results[key] = list(dict.fromkeys(results.get(key, []) + theirs.get(key, [])))
     results["command"] = command
     results["algos_order"] = list(dict.fromkeys(results.get("algos_order", []) + algos))
     results["datasets_order"] = list(dict.fromkeys(results.get("datasets_order", []) + datasets))

@@ -46,6 +46,29 @@ def test_one_cell_and_its_dataset(tmp_path, capsys, monkeypatch) -> None:
     assert "0 cells to run (1 already done)" in capsys.readouterr().out
 
 
+def test_two_processes_cells_merge_into_one_table(tmp_path, capsys) -> None:
+    """Disjoint --algos in two --out files, then --merge: one table with both, nothing rerun;
+    a file made with other settings is refused."""
+    script = _script()
+    tiny = [a for a in TINY if a not in ("--algos", "bc")]
+    first, second = str(tmp_path / "first"), str(tmp_path / "second")
+    assert script.main([*tiny, "--algos", "bc", "--out", first]) == 0
+    assert script.main([*tiny, "--algos", "iql", "--out", second]) == 0
+    theirs = json.loads(Path(second + ".json").read_text())["cells"]
+    capsys.readouterr()
+    assert script.main([*tiny, "--algos", "bc,iql", "--out", first, "--merge", second]) == 0
+    assert "0 cells to run (2 already done)" in capsys.readouterr().out
+    merged = json.loads(Path(first + ".json").read_text())
+    assert sorted(merged["cells"]) == ["bc|medium|0", "iql|medium|0"]
+    assert merged["cells"]["iql|medium|0"] == theirs["iql|medium|0"]
+    assert "| medium | IQL | 1 |" in Path(first + ".md").read_text()
+    other = str(tmp_path / "other")
+    assert script.main([*tiny, "--steps", "6", "--algos", "bc", "--out", other]) == 0
+    capsys.readouterr()
+    assert script.main([*tiny, "--algos", "bc", "--out", first, "--merge", other]) == 2
+    assert "made with other settings" in capsys.readouterr().err
+
+
 HALFCHEETAH = Path(__file__).resolve().parents[1] / "bench" / "halfcheetah_offline.py"
 
 
