@@ -14,6 +14,13 @@ None). Each cell is one command line, ``exactrl COMMAND ALG ENV --opt value ... 
 its row in ``DIR/results.csv`` (:mod:`exactrl.sweep_table`) holds the parameters, the seed, the
 status, the time and every scalar of the command's JSON record as ``result.PATH``.
 
+The table. A row's columns, in this order: ``cell_id, command, algorithm, env``, each parameter
+(its key in the file, ``_`` form), ``seed, status`` (``ok`` or ``failed``), ``exit_code, error``
+(the command's last stderr line, or ``worker died: ...``), ``attempts, time_s`` (the last
+attempt's wall time), ``host, finished_at`` (ISO-8601 UTC), then ``result.PATH`` for every scalar
+leaf of the command's JSON record (nested keys joined by ``.``; lists left out). The columns that
+are neither :data:`RESERVED` nor ``result.*`` are the parameters.
+
 A cell's id is ``c`` and the first 16 hex digits of the SHA-256 of its command, algorithm,
 environment, parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell
 that has a row: resume and deduplication need nothing but the table.
@@ -23,7 +30,7 @@ by the driver alone), ``runs/<id>/`` (a ``train`` cell's run folder), ``running/
 (``{"pid", "host", "started_at", "attempt"}`` while a cell runs), ``attempts/<id>`` (a line per
 start of the cell, across processes and engines) and ``lock`` (one sweep per folder at a time).
 
-Decisions where the shared design (``SWEEP_SPEC.md``) is silent:
+Decisions the design leaves open, and how they were taken:
 
 - A list inside a ``[[cases]]`` table is swept within that case, as in ``[grid]`` (so one case
   can sweep ``transitions`` while an exact ``solve`` case beside it does not); a key given both in
@@ -94,11 +101,13 @@ __all__ = [
     "parse_sweep",
     "run_local",
     "run_sweep",
+    "running_path",
+    "worker_execute",
 ]
 
 #: The commands a sweep can run.
 COMMANDS = ("solve", "sample", "crosscheck", "train")
-#: The columns of a row that are not parameters (``SWEEP_SPEC.md``, "A row").
+#: The columns of a row that are not parameters (the module docstring, "The table").
 RESERVED = frozenset(
     {
         "cell_id",
@@ -177,7 +186,7 @@ class Cell:
     --------
     >>> cell = Cell("solve", "cql", "lineworld", (("alpha", 0.1),), None)
     >>> cell.id
-    'bb2dd242c8f2c10a'
+    'cbb2dd242c8f2c10a'
     >>> cell.argv("out")
     ['solve', 'cql', 'lineworld', '--alpha', '0.1', '--json']
     """
@@ -482,7 +491,7 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
     Raises
     ------
     InvalidInputError
-        One line ``SOURCE: KEY: what is wrong; allowed: ...`` (``SWEEP_SPEC.md``, "The sweep file").
+        One line ``SOURCE: KEY: what is wrong; allowed: ...``.
 
     Examples
     --------
@@ -653,7 +662,7 @@ def _row(
     time_s: float,
     record: Mapping[str, Any] | None = None,
 ) -> Row:
-    """A row in the column order of ``SWEEP_SPEC.md`` ("A row")."""
+    """A row, its columns in the order of the module docstring ("The table")."""
     row: Row = {
         "cell_id": cell.id,
         "command": cell.command,
@@ -708,13 +717,15 @@ def _start_attempt(out_dir: str, cell: Cell) -> int:
         os.close(fd)
     attempt = attempts_of(out_dir, cell.id)
     running = {"pid": os.getpid(), "host": host, "started_at": started, "attempt": attempt}
-    with atomic_open(_running_path(out_dir, cell.id), "w") as f:
+    with atomic_open(running_path(out_dir, cell.id), "w") as f:
         json.dump(running, f)
     return attempt
 
 
-def _running_path(out_dir: str, cell_id: str) -> str:
-    return os.path.join(out_dir, "running", cell_id + ".json")
+def running_path(out_dir: str | os.PathLike, cell_id: str) -> str:
+    """``DIR/running/<id>.json``: the cell's ``{"pid", "host", "started_at", "attempt"}`` while
+    it runs (an engine removes it when the worker that ran it died)."""
+    return os.path.join(os.fspath(out_dir), "running", cell_id + ".json")
 
 
 def _last_line(text: str) -> str | None:
@@ -786,7 +797,7 @@ def execute_cell(cell: Cell, out_dir: str | os.PathLike) -> Row:
         elapsed = time.perf_counter() - start
     finally:
         with contextlib.suppress(FileNotFoundError):
-            os.remove(_running_path(out_dir, cell.id))
+            os.remove(running_path(out_dir, cell.id))
     if code == EXIT_INTERRUPTED:
         raise KeyboardInterrupt
     record = _record(stdout.getvalue())
@@ -812,6 +823,22 @@ def died_row(
     )
 
 
+def worker_execute(cell: Cell, out_dir: str | os.PathLike) -> Row:
+    """What an engine's worker runs for a cell: :func:`execute_cell`, with an exception of the
+    sweep's own machinery (not of the command: a full disk) turned into the failed row ``sweep
+    worker error: ...``, so that it is a row, not a crashed sweep."""
+    try:
+        return execute_cell(cell, out_dir)
+    except Exception as error:
+        return _row(
+            cell,
+            exit_code=1,
+            error=f"sweep worker error: {type(error).__name__}: {error}",
+            attempts=attempts_of(out_dir, cell.id),
+            time_s=0.0,
+        )
+
+
 # ------------------------------------------------------------------------------ local engine
 
 
@@ -826,17 +853,9 @@ def _worker_main(conn: Any, out_dir: str) -> None:
         if cell is None:
             return
         try:
-            row = execute_cell(cell, out_dir)
+            row = worker_execute(cell, out_dir)
         except KeyboardInterrupt:
             return
-        except Exception as error:  # the sweep's own failure (a full disk): a row, not a crash
-            row = _row(
-                cell,
-                exit_code=1,
-                error=f"sweep worker error: {type(error).__name__}: {error}",
-                attempts=attempts_of(out_dir, cell.id),
-                time_s=0.0,
-            )
         conn.send(row)
 
 
@@ -936,7 +955,7 @@ def run_local(
         if cell is None:
             return
         with contextlib.suppress(FileNotFoundError):
-            os.remove(_running_path(out_dir, cell.id))
+            os.remove(running_path(out_dir, cell.id))
         deaths[cell.id] = deaths.get(cell.id, 0) + 1
         used = max(attempts_of(out_dir, cell.id), deaths[cell.id])
         if used < retries + 1:
@@ -988,7 +1007,7 @@ def run_local(
                 worker.process.join()
             if worker.cell is not None:
                 with contextlib.suppress(FileNotFoundError):
-                    os.remove(_running_path(out_dir, worker.cell.id))
+                    os.remove(running_path(out_dir, worker.cell.id))
 
 
 # -------------------------------------------------------------------------------- the sweep

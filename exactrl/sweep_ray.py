@@ -53,16 +53,7 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from exactrl.errors import InvalidInputError
-from exactrl.sweep import (
-    RAY_MISSING,
-    Cell,
-    Row,
-    _row,
-    _running_path,
-    attempts_of,
-    died_row,
-    execute_cell,
-)
+from exactrl.sweep import RAY_MISSING, Cell, Row, died_row, running_path, worker_execute
 
 __all__ = ["check_address", "infeasible", "run_ray"]
 
@@ -80,25 +71,6 @@ def _import_ray():
     except ImportError:
         raise InvalidInputError(RAY_MISSING) from None
     return ray
-
-
-def _execute(cell: Cell, out_dir: str) -> Row:
-    """The task's body, on a Ray worker: the cell's row.
-
-    An exception of :func:`~exactrl.sweep.execute_cell` itself (the sweep's own failure, e.g. a
-    full disk; a failed command is a row already) is a failed row ``sweep worker error: ...``,
-    as in the local engine's workers, not a crashed sweep.
-    """
-    try:
-        return execute_cell(cell, out_dir)
-    except Exception as error:
-        return _row(
-            cell,
-            exit_code=1,
-            error=f"sweep worker error: {type(error).__name__}: {error}",
-            attempts=attempts_of(out_dir, cell.id),
-            time_s=0.0,
-        )
 
 
 def _one_line(exc: BaseException, limit: int = 300) -> str:
@@ -226,7 +198,7 @@ def run_ray(
     try:
         if local and (problem := infeasible(cells, ray.nodes())):
             raise InvalidInputError(problem)
-        task = ray.remote(_execute)
+        task = ray.remote(worker_execute)
         waiting = list(reversed(cells))
         limit = jobs or len(cells)
         pending: dict[Any, Cell] = {}
@@ -265,7 +237,7 @@ def _cancel(ray, pending: dict[Any, Cell], out_dir: str) -> None:
         ray.wait(list(pending), num_returns=len(pending), timeout=CANCEL_WAIT_S)
     for cell in pending.values():
         with contextlib.suppress(FileNotFoundError):
-            os.remove(_running_path(out_dir, cell.id))
+            os.remove(running_path(out_dir, cell.id))
 
 
 def _finished(ray, ref, cell: Cell, out_dir: str) -> Row:
@@ -285,7 +257,7 @@ def _last_wall_time(out_dir: str, cell: Cell) -> float:
     """Seconds since the last attempt started, from the ``DIR/running/<id>.json`` its dead worker
     left (then removed); NaN where there is none (a worker lost before the cell started, or a
     ``DIR`` this machine does not share)."""
-    path = _running_path(out_dir, cell.id)
+    path = running_path(out_dir, cell.id)
     try:
         with open(path, encoding="utf-8") as f:
             started = datetime.datetime.fromisoformat(json.load(f)["started_at"])

@@ -33,7 +33,7 @@ P_SEPARATED_5_5 = 2 / math.comb(10, 5)
 
 
 def _row(cell_id, command, algorithm, env, params, seed, results=None, status="ok"):
-    """A row as a sweep writes it (SWEEP_SPEC.md: columns in this order)."""
+    """A row as a sweep writes it (columns in the order exactrl.sweep writes them)."""
     row = {"cell_id": cell_id, "command": command, "algorithm": algorithm, "env": env}
     row.update(params)
     row.update(
