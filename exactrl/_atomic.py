@@ -87,6 +87,8 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         with os.fdopen(handle, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as file:
             os.chmod(temporary, permissions)
             yield file
+            file.flush()
+            os.fsync(file.fileno())  # on disk before it replaces the old file: a crash keeps one
         os.replace(temporary, path)
     except BaseException as error:
         if os.path.exists(temporary):

@@ -17,9 +17,10 @@ status, the time and every scalar of the command's JSON record as ``result.PATH`
 The table. A row's columns, in this order: ``cell_id, command, algorithm, env``, each parameter
 (its key in the file, ``_`` form), ``seed, status`` (``ok`` or ``failed``), ``exit_code, error``
 (the command's last stderr line, or ``worker died: ...``), ``attempts, time_s`` (the last
-attempt's wall time), ``host, finished_at`` (ISO-8601 UTC), then ``result.PATH`` for every scalar
-leaf of the command's JSON record (nested keys joined by ``.``; lists left out). The columns that
-are neither :data:`RESERVED` nor ``result.*`` are the parameters.
+attempt's wall time), ``host, finished_at`` (ISO-8601 UTC), ``version`` (exactrl's), then
+``result.PATH`` for every scalar leaf of the command's JSON record (nested keys joined by ``.``;
+lists left out). The columns that are neither :data:`RESERVED` nor ``result.*`` are the
+parameters.
 
 A cell's id is ``c`` and the first 16 hex digits of the SHA-256 of its command, algorithm,
 environment, parameters and seed (:attr:`Cell.id`), so a rerun of the same sweep skips every cell
@@ -50,7 +51,7 @@ Decisions the design leaves open, and how they were taken:
   flight), and its exit signal is known. A worker that died is replaced.
 - A row of a cell whose worker died has ``exit_code`` 128 + the signal number (the shells'
   convention) or the worker's exit status.
-- ``--jobs`` defaults to :func:`os.cpu_count` divided by the largest ``ceil(cpus)`` of the
+- ``--jobs`` defaults to :func:`usable_cores` divided by the largest ``ceil(cpus)`` of the
   cells' ``[resources]`` (a cell of 4 threads on 16 cores: 4 at once), not to the core count,
   which would oversubscribe the cores; ``gpus`` is for Ray only (the local engine runs what it
   is given).
@@ -85,7 +86,7 @@ from typing import Any, TextIO
 
 from exactrl._atomic import atomic_open
 from exactrl.errors import InvalidInputError
-from exactrl.sweep_table import Table, Value, drop_rows, parse_value, read_table
+from exactrl.sweep_table import Table, Value, drop_rows, holds, parse_value, read_table
 
 __all__ = [
     "COMMANDS",
@@ -122,6 +123,7 @@ RESERVED = frozenset(
         "time_s",
         "host",
         "finished_at",
+        "version",
     }
 )
 #: Prefix of the columns that hold the command's JSON record.
@@ -391,6 +393,8 @@ def _values(source: str, key: str, value: Any) -> list[Scalar]:
                 f"{type(item).__name__} {item!r} is not a TOML scalar",
                 "a string, an integer, a float, a bool, or a list of them",
             )
+        if isinstance(item, str) and ("\n" in item or "\r" in item):
+            _fail(source, key, f"the string {item!r} has a line break", "one line")
         if isinstance(item, str) and parse_value(item) != item:
             _fail(
                 source,
@@ -499,7 +503,6 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
     ... command = "solve"
     ... algorithm = ["cql", "iql"]
     ... env = "lineworld"
-    ... seeds = 3
     ... [grid]
     ... gamma = [0.9, 0.99]
     ... ''', name="demo")
@@ -590,6 +593,14 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
             params = tuple(sorted(zip(keys, values, strict=True)))
             cells.append(Cell(command, algorithm, env, params, seed, resources))
 
+    if "seeds" in data and all(cell.seed is None for cell in cells):
+        _fail(
+            source,
+            "seeds",
+            f"no cell takes --seed ({', '.join(sorted({c.command for c in cells}))} is exact)",
+            "leave seeds out, or sweep a command with --seed: "
+            + ", ".join(c for c in COMMANDS if "seed" in _command_options(c)),
+        )
     seen: dict[str, Cell] = {}
     for cell in cells:
         if cell.id in seen:
@@ -610,6 +621,15 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         parameters=tuple(parameters),
         report=report,
     )
+
+
+def _free_name(path: str) -> str:
+    """``path``, or ``path.1``, ``path.2``, ... : the first that does not exist."""
+    candidate, k = path, 0
+    while os.path.exists(candidate):
+        k += 1
+        candidate = f"{path}.{k}"
+    return candidate
 
 
 def _as_float(value: Scalar) -> Scalar:
@@ -644,13 +664,27 @@ def _flatten(record: Mapping[str, Any], prefix: str = RESULT) -> Row:
             row.update(_flatten(value, f"{prefix}{key}."))
         elif value is None or isinstance(value, bool | int | float):
             row[prefix + key] = value
-        elif isinstance(value, str) and parse_value(value) == value:
+        elif isinstance(value, str) and holds(value):  # a string the table can hold
             row[prefix + key] = value
     return row
 
 
 def _now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
+
+
+def _host() -> str:
+    """This machine's name, as the table can hold it (a name of digits would read back as a
+    number: it gets a ``host:`` prefix)."""
+    name = socket.gethostname()
+    return name if holds(name) else f"host:{' '.join(name.split())}"
+
+
+def _version() -> str:
+    """The exactrl version that made a row: a table filled over an upgrade says so."""
+    from exactrl import __version__
+
+    return __version__
 
 
 def _row(
@@ -676,11 +710,12 @@ def _row(
             "seed": cell.seed,
             "status": "ok" if ok else "failed",
             "exit_code": exit_code,
-            "error": error,
+            "error": None if error is None else " ".join(error.split()),  # one line
             "attempts": attempts,
             "time_s": time_s,
-            "host": socket.gethostname(),
+            "host": _host(),
             "finished_at": _now(),
+            "version": _version(),
         }
     )
     if record is not None:
@@ -823,6 +858,19 @@ def died_row(
     )
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a batch scheduler's or a
+    container's limit), else :func:`os.cpu_count`."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no sched_getaffinity (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
+
+
+#: The thread-count variables of the BLAS and OpenMP libraries numpy, scipy and torch use.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def worker_execute(cell: Cell, out_dir: str | os.PathLike) -> Row:
     """What an engine's worker runs for a cell: :func:`execute_cell`, with an exception of the
     sweep's own machinery (not of the command: a full disk) turned into the failed row ``sweep
@@ -842,9 +890,44 @@ def worker_execute(cell: Cell, out_dir: str | os.PathLike) -> Row:
 # ------------------------------------------------------------------------------ local engine
 
 
+@contextlib.contextmanager
+def _thread_variables(threads: int) -> Iterator[None]:
+    """:data:`THREAD_VARIABLES` set to ``threads`` for the block (those the user set are kept)."""
+    saved = {name: os.environ.get(name) for name in THREAD_VARIABLES}
+    for name, value in saved.items():
+        if value is None:
+            os.environ[name] = str(threads)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+
+
+def _exit_with_the_driver() -> None:
+    """End this worker the moment the driver's process ends (a SIGKILL or the OOM killer gives
+    the driver no time to stop its workers): an orphan would go on writing the run folder of a
+    cell that a rerun starts again."""
+    import multiprocessing
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _worker_main(conn: Any, out_dir: str) -> None:
     """A local worker: run the cells the driver sends until it sends None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
+    _exit_with_the_driver()
     while True:
         try:
             cell = conn.recv()
@@ -912,13 +995,14 @@ def run_local(
     out_dir : str or PathLike
         The sweep's folder (``running/``, ``attempts/``, ``runs/`` live there).
     retries : int
-        A cell whose worker died is run again until it has had ``retries + 1`` attempts, then
-        it is a failed row ``worker died: ...``. A failed command is never retried (its row is
-        its result).
+        A cell whose worker died is run again until its worker has died ``retries + 1`` times in
+        this run (attempts of earlier, interrupted runs do not count, as for Ray's
+        ``max_retries``), then it is a failed row ``worker died: ...``. A failed command is never
+        retried (its row is its result).
     on_row : callable
         Called in this process with each row as it arrives.
     jobs : int, optional
-        Worker processes (default :func:`os.cpu_count` divided by the largest ``ceil(cpus)``
+        Worker processes (default :func:`usable_cores` divided by the largest ``ceil(cpus)``
         of the cells, at least 1).
     address : None
         Only for the Ray engine; must be None.
@@ -929,9 +1013,9 @@ def run_local(
     if address is not None:
         raise InvalidInputError("--address is for --engine ray; the local engine takes none")
     out_dir = os.fspath(out_dir)
+    widest = max((math.ceil(cell.resources.cpus) for cell in cells), default=1)
     if jobs is None:  # as many cells at once as their declared cpus fit in the cores
-        widest = max((math.ceil(cell.resources.cpus) for cell in cells), default=1)
-        jobs = max(1, (os.cpu_count() or 1) // widest)
+        jobs = max(1, usable_cores() // widest)
     context = multiprocessing.get_context("spawn")
     queue: deque[Cell] = deque(cells)
     deaths: dict[str, int] = {}
@@ -940,7 +1024,9 @@ def run_local(
     def start_worker() -> _Worker:
         parent, child = context.Pipe()
         process = context.Process(target=_worker_main, args=(child, out_dir), daemon=True)
-        with _sigint_ignored():  # inherited through exec: a worker ignores Ctrl-C from birth
+        # inherited through exec: a worker ignores Ctrl-C from birth, and its BLAS/OpenMP
+        # libraries start with the threads its widest cell declares
+        with _sigint_ignored(), _thread_variables(widest):
             process.start()
         child.close()
         worker = _Worker(process, parent)
@@ -957,8 +1043,7 @@ def run_local(
         with contextlib.suppress(FileNotFoundError):
             os.remove(running_path(out_dir, cell.id))
         deaths[cell.id] = deaths.get(cell.id, 0) + 1
-        used = max(attempts_of(out_dir, cell.id), deaths[cell.id])
-        if used < retries + 1:
+        if deaths[cell.id] < retries + 1:  # per run, as Ray's max_retries
             queue.appendleft(cell)
             return
         cause, code = _death(worker.process.exitcode)
@@ -1127,7 +1212,7 @@ def run_sweep(
         ``runs/<id>`` (train cells), ``running/`` and ``attempts/``.
     engine : {"local", "ray"}
     jobs : int, optional
-        Local worker processes (default :func:`os.cpu_count` over the cells' ``ceil(cpus)``);
+        Local worker processes (default :func:`usable_cores` over the cells' ``ceil(cpus)``);
         for Ray, at most this many cells at once.
     address : str, optional
         The Ray cluster (None: a local instance).
@@ -1243,6 +1328,10 @@ def _run_sweep(
             for row in read_table(table_path)
             if row.get("cell_id") in ids and row.get("status") != "ok"
         }
+        for cell_id in failed:  # a retried train cell starts afresh, not from the failed run
+            run = os.path.join(out_dir, "runs", cell_id)
+            if os.path.isdir(run):
+                os.replace(run, _free_name(run + ".failed"))
         drop_rows(table_path, failed)
     status = {row["cell_id"]: row.get("status") for row in read_table(table_path)}
     todo = [cell for cell in sweep.cells if cell.id not in status]

@@ -8,7 +8,8 @@ columns are the union of the rows' keys in the order they first appeared. Values
 that :func:`read_table` gives them back: ``None`` as an empty field, ``True`` / ``False`` as
 ``true`` / ``false``, an int as its decimal digits, a float as its ``repr`` (shortest round-trip:
 the same float comes back, ``nan`` and ``inf`` included) and a string as itself (a string that
-would read back as another type, e.g. ``"1.5"`` or ``"true"``, is refused).
+would read back as another type, e.g. ``"1.5"`` or ``"true"``, is refused, and so is one with a
+line break: a row is one line, so that an interrupted append can only cut the last line).
 
 Writes
 ------
@@ -52,6 +53,11 @@ def format_value(value: Value) -> str:
     if isinstance(value, float):
         return repr(value)
     if isinstance(value, str):
+        if "\n" in value or "\r" in value:
+            raise InvalidInputError(
+                f"the table holds one line per row: the string {value!r} has a line break; "
+                "join its lines first"
+            )
         if parse_value(value) != value:
             raise InvalidInputError(
                 f"the table cannot hold the string {value!r}: it would read back as "
@@ -62,6 +68,19 @@ def format_value(value: Value) -> str:
         f"a table value must be a number, a bool, a string or None; got {type(value).__name__} "
         f"{value!r}"
     )
+
+
+def holds(value: Value) -> bool:
+    r"""Whether the table can hold ``value`` (:func:`format_value` would accept it).
+
+    >>> [holds(v) for v in (1.5, "nchain", "1.5", "two\nlines", [1])]
+    [True, True, False, False, False]
+    """
+    try:
+        format_value(value)
+    except InvalidInputError:
+        return False
+    return True
 
 
 def parse_value(text: str) -> Value:
@@ -87,21 +106,22 @@ def parse_value(text: str) -> Value:
 
 
 def _line(values: Iterable[str]) -> str:
-    """One CSV line. A field with a carriage return is quoted (all of the line's are then):
-    :mod:`csv` quotes only the characters of its line terminator, ``\n`` here, and its reader
-    ends a record at an unquoted ``\r``."""
-    values = list(values)
-    quoting = csv.QUOTE_ALL if any("\r" in v for v in values) else csv.QUOTE_MINIMAL
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n", quoting=quoting).writerow(values)
+    csv.writer(buffer, lineterminator="\n").writerow(list(values))
     return buffer.getvalue()
 
 
+def _complete_bytes(path: str) -> bytes:
+    """The file's bytes up to its last newline (an interrupted append's tail dropped, even one
+    cut inside a multi-byte character)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    return data[: data.rfind(b"\n") + 1]
+
+
 def _complete_text(path: str) -> str:
-    """The file's text up to its last newline (an interrupted append's tail dropped)."""
-    with open(path, encoding="utf-8", newline="") as f:
-        text = f.read()
-    return text[: text.rfind("\n") + 1]
+    """The file's text up to its last newline."""
+    return _complete_bytes(path).decode("utf-8")
 
 
 def read_table(path: str | os.PathLike) -> list[dict[str, Value]]:
@@ -171,8 +191,10 @@ class Table:
             size = os.fstat(fd).st_size
             if size and os.pread(fd, 1, size - 1) != b"\n":
                 # an interrupted append's tail (rare): cut it off first
-                os.ftruncate(fd, len(_complete_text(self.path).encode("utf-8")))
-            os.write(fd, data)
+                os.ftruncate(fd, len(_complete_bytes(self.path)))
+            view = memoryview(data)
+            while view:  # a write may take fewer bytes than given (a full disk, a signal)
+                view = view[os.write(fd, view) :]
             os.fsync(fd)
         finally:
             os.close(fd)

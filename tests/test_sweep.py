@@ -25,7 +25,7 @@ import pytest
 from exactrl import cli
 from exactrl.errors import InvalidInputError
 from exactrl.sweep import Cell, execute_cell, load_sweep, parse_sweep, run_sweep
-from exactrl.sweep_table import read_table
+from exactrl.sweep_table import Table, drop_rows, read_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,6 +80,7 @@ BAD_FILES = [
     (BASE + "seeds = [0, 1.5]\n", r"seeds: 1\.5 is not an integer >= 0"),
     (BASE + "seeds = [0, true]\n", r"seeds: True is not an integer >= 0"),
     (BASE + "seeds = [2, 2]\n", r"seeds: \[2, 2\] repeats a seed"),
+    (BASE + "seeds = 5\n", r"seeds: no cell takes --seed \(solve is exact\); allowed: leave"),
     (BASE + "[resources]\ncpus = 0\n", r"resources\.cpus: got 0; allowed: a number > 0"),
     (BASE + "[resources]\ngpus = -1\n", r"resources\.gpus: got -1; allowed: a number >= 0"),
     (BASE + "[resources]\ncpus = 'two'\n", r"resources\.cpus: got 'two'"),
@@ -266,7 +267,7 @@ def test_a_row_is_what_the_cli_gives_by_hand(tmp_path: Path) -> None:
     assert json.loads(stdout0)["distance_to_exact"] != row["result.distance_to_exact"]
     head = ["cell_id", "command", "algorithm", "env", "gamma", "steps", "seed", "status"]
     assert list(row)[: len(head)] == head
-    tail = ["exit_code", "error", "attempts", "time_s", "host", "finished_at"]
+    tail = ["exit_code", "error", "attempts", "time_s", "host", "finished_at", "version"]
     assert list(row)[len(head) : len(head) + len(tail)] == tail
     assert (row["seed"], row["gamma"], row["steps"], row["attempts"]) == (3, 0.9, 200, 1)
     assert not os.listdir(tmp_path / "running")  # removed at the end
@@ -399,6 +400,22 @@ def test_train_cells_get_their_own_run_folder_and_resume(tmp_path: Path) -> None
     assert again["status"] == "ok", again["error"]
     assert again["result.resumed_from"] == 20 and again["attempts"] == 2
     assert again["result.policy_value"] == rows[cells[0].id]["result.policy_value"]
+
+
+def test_retry_failed_starts_a_failed_train_cell_afresh(tmp_path: Path) -> None:
+    """Its old run folder is moved aside, not resumed (the failure may have been the code's)."""
+    pytest.importorskip("torch")
+    path, out = write(tmp_path, TRAIN.replace("seeds = [0, 1]", "seeds = [0]")), tmp_path / "out"
+    (cell,) = load_sweep(path).cells
+    assert run_sweep(path, out, jobs=1, progress=False)["ok"] == 1
+    (row,) = read_table(out / "results.csv")
+    drop_rows(out / "results.csv", {cell.id})
+    Table(out / "results.csv").append({**row, "status": "failed", "error": "it broke"})
+    assert run_sweep(path, out, retry_failed=True, jobs=1, progress=False)["ok"] == 1
+    (again,) = read_table(out / "results.csv")
+    assert again["status"] == "ok" and again["result.resumed_from"] == 0
+    assert (out / "runs" / (cell.id + ".failed") / "config.json").exists()
+    assert again["result.policy_value"] == row["result.policy_value"]
 
 
 # ------------------------------------------------------------------------------------ CLI

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from exactrl import cli
-from exactrl.sweep import load_sweep, run_sweep
+from exactrl.sweep import execute_cell, load_sweep, run_sweep
 from exactrl.sweep_table import read_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,6 +117,9 @@ def test_a_killed_worker_is_retried_and_its_train_cell_resumes(tmp_path, monkeyp
     path, out = write(tmp_path, KILLED_TRAIN), tmp_path / "out"
     (train,) = [cell for cell in load_sweep(path).cells if cell.command == "train"]
     checkpoint = out / "runs" / train.id / "checkpoints" / "last.pt"
+    # an attempt of an earlier, interrupted run: retries count this run's deaths only
+    (out / "attempts").mkdir(parents=True)
+    (out / "attempts" / train.id).write_text('{"pid": 1}\n')
     reader = Reader(out / "results.csv")
     reader.start()
     killed: list[int] = []
@@ -125,7 +128,7 @@ def test_a_killed_worker_is_retried_and_its_train_cell_resumes(tmp_path, monkeyp
     )
     killer.start()
     try:
-        counts = run_sweep(path, out, jobs=2, retries=2, progress=False)
+        counts = run_sweep(path, out, jobs=2, retries=1, progress=False)
     finally:
         reader.stop.set()
         reader.join()
@@ -136,10 +139,14 @@ def test_a_killed_worker_is_retried_and_its_train_cell_resumes(tmp_path, monkeyp
     rows = {row["cell_id"]: row for row in read_table(out / "results.csv")}
     assert len(rows) == 3
     row = rows[train.id]
-    assert row["status"] == "ok" and row["attempts"] == 2 and row["error"] is None
-    assert (out / "attempts" / train.id).read_text().count("\n") == 2
+    assert row["status"] == "ok" and row["attempts"] == 3 and row["error"] is None
+    assert (out / "attempts" / train.id).read_text().count("\n") == 3
     assert row["result.steps"] == 40
     assert row["result.resumed_from"] > 0 and row["result.resumed_from"] % 5 == 0  # --resume
+    # the resumed run ends where an uninterrupted one does, to the last bit
+    clean = execute_cell(train, tmp_path / "clean")
+    assert clean["status"] == "ok" and clean["result.resumed_from"] == 0
+    assert row["result.policy_value"] == clean["result.policy_value"]
     assert not os.listdir(out / "running")
     for other in rows.values():  # the other rows, against the CLI by hand
         if other["command"] == "solve":

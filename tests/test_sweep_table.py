@@ -10,16 +10,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from exactrl.errors import InvalidInputError
-from exactrl.sweep_table import Table, format_value, parse_value, read_table
+from exactrl.sweep_table import Table, format_value, holds, parse_value, read_table
 
 values = st.one_of(
     st.none(),
     st.booleans(),
     st.integers(-(10**18), 10**18),
     st.floats(allow_nan=True, allow_infinity=True),
-    st.text(alphabet=st.characters(exclude_categories=("Cs",)), min_size=1).filter(
-        lambda s: parse_value(s) == s
-    ),
+    st.text(alphabet=st.characters(exclude_categories=("Cs",)), min_size=1).filter(holds),
 )
 
 
@@ -62,13 +60,22 @@ def test_an_interrupted_append_is_skipped_then_cut_off(tmp_path) -> None:
     assert path.read_text() == "cell_id,x\na,1\nb,2\nc,30\n"
 
 
-def test_strings_with_line_breaks_come_back_whole(tmp_path) -> None:
-    """Hypothesis found it: csv leaves a lone carriage return unquoted; its reader splits there."""
+def test_strings_with_line_breaks_are_refused(tmp_path) -> None:
+    """A row is one line: csv would quote a newline but leave a lone carriage return bare (its
+    reader then splits the row), and a cut inside a quoted newline would break resume."""
+    for text in ("0\r0", "a\nb", "x\r\ny"):
+        with pytest.raises(InvalidInputError, match="line break"):
+            format_value(text)
+
+
+def test_a_last_line_cut_inside_a_character_is_skipped(tmp_path) -> None:
     path = tmp_path / "results.csv"
-    table = Table(path)
-    for i, text in enumerate(["0\r0", "a\nb", "x\r\ny", "plain"]):
-        table.append({"cell_id": f"c{i}", "s": text})
-    assert [r["s"] for r in read_table(path)] == ["0\r0", "a\nb", "x\r\ny", "plain"]
+    Table(path).append({"cell_id": "a", "env": "é"})
+    with open(path, "ab") as f:
+        f.write("b,é".encode()[:-1])  # half of the two bytes of é
+    assert read_table(path) == [{"cell_id": "a", "env": "é"}]
+    Table(path).append({"cell_id": "b", "env": "ü"})
+    assert [r["env"] for r in read_table(path)] == ["é", "ü"]
 
 
 def test_a_new_column_rewrites_the_header_and_keeps_the_rows(tmp_path) -> None:
