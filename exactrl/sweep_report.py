@@ -2,7 +2,9 @@ r"""The report of a sweep: its results table grouped over seeds, the figures, th
 
 ``exactrl sweep report DIR`` reads ``DIR/results.csv`` (:mod:`exactrl.sweep_table`, one row per
 finished cell) and the ``[report]`` table of ``DIR/sweep.toml`` (the sweep file, saved there by
-``exactrl sweep``).
+``exactrl sweep``; :func:`check_report_config` checks the table). Where that file parses as a
+sweep, the rows of cells it no longer has (a sweep file edited and rerun into the same ``DIR``)
+are left out, and counted in the report's first line.
 
 Groups
 ------
@@ -45,11 +47,13 @@ Mann-Whitney U
 --------------
 Between every pair of groups whose ``compare`` key (``[report] compare``, default ``algorithm``)
 holds two values :math:`a < b` and which are equal in every other key, per metric, over the
-seeds: the two-sided :func:`scipy.stats.mannwhitneyu` test of the two samples (exact
-distribution for small samples without ties, as scipy's ``method="auto"``), with :math:`U` the
-statistic of the :math:`a` sample. "Equal" skips a parameter that one of the two leaves unset
-(empty): in a sweep whose ``[[cases]]`` give each algorithm its own options (IQL ``tau``, CQL
-``alpha``), IQL and CQL on one dataset are compared. A pair is tested only where both samples
+seeds: the two-sided Mann-Whitney U test of the two samples (:func:`mann_whitney_u`), with
+:math:`U` the statistic of the :math:`a` sample: its exact permutation distribution, ties
+included, where the pooled sample has at most :data:`EXACT_SPLITS` splits (``method`` exact),
+else the normal approximation (``method`` asymptotic; each test records which). "Equal"
+skips a parameter that one of the two leaves unset (empty): in a sweep whose ``[[cases]]`` give
+each algorithm its own options (IQL ``tau``, CQL ``alpha``), IQL and CQL on one dataset are
+compared. A pair is tested only where both samples
 hold at least two values (a single value, e.g. an exact solve, has no distribution over seeds).
 With 5 against 5 seeds the smallest possible :math:`p` is
 :math:`2 / \binom{10}{5} = 2/252 \approx 0.0079`.
@@ -74,15 +78,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import json
 import math
 import os
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
 from exactrl.errors import InvalidInputError
+from exactrl.sweep import RESERVED, RESULT
 from exactrl.sweep_table import Value, is_number, read_table
 
 if TYPE_CHECKING:
@@ -96,31 +102,16 @@ __all__ = [
     "Line",
     "Report",
     "Summary",
+    "check_report_config",
     "draw_figure",
     "figure_lines",
     "format_report",
     "main_report",
+    "mann_whitney_u",
     "report",
     "report_json",
 ]
 
-#: The columns a sweep writes for every row besides its parameters and ``result.`` columns.
-RESERVED = frozenset(
-    {
-        "cell_id",
-        "command",
-        "algorithm",
-        "env",
-        "seed",
-        "status",
-        "exit_code",
-        "error",
-        "attempts",
-        "time_s",
-        "host",
-        "finished_at",
-    }
-)
 #: The columns of a group key that every row has, before its parameters.
 BASE_KEYS = ("command", "algorithm", "env")
 #: Each command's headline metrics (the keys of its ``--json`` record); for ``train`` only the
@@ -136,8 +127,10 @@ HEADLINE = {
 REPORT_KEYS = ("metrics", "compare", "log_x")
 #: Non-result columns that may be reported as a metric.
 EXTRA_METRICS = ("time_s",)
-RESULT = "result."
 EXACT = "result.exact."
+#: The most splits :math:`\binom{n_a + n_b}{n_a}` of the pooled sample for which a Mann-Whitney
+#: p-value is exact (:func:`mann_whitney_u`); beyond, the normal approximation.
+EXACT_SPLITS = 10**5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +170,9 @@ class Comparison:
     """A two-sided Mann-Whitney U test of ``metric`` between the groups ``key_a`` and ``key_b``,
     whose ``compare`` key is ``a`` and ``b`` (they agree in every other key both set);
     ``context`` holds the keys other than ``compare`` that both set to one value; ``n_a, n_b``
-    are the sample sizes and ``u`` is the statistic of the ``a`` sample."""
+    are the sample sizes and ``u`` is the statistic of the ``a`` sample; ``method`` says how ``p``
+    was computed (:func:`mann_whitney_u`: ``"exact"`` or ``"asymptotic"``; None where a sample
+    holds a NaN, and ``u, p`` are NaN)."""
 
     context: tuple[tuple[str, Value], ...]
     compare: str
@@ -190,12 +185,14 @@ class Comparison:
     p: float
     key_a: tuple[tuple[str, Value], ...] = ()
     key_b: tuple[tuple[str, Value], ...] = ()
+    method: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class Report:
     """The report of the sweep in ``out_dir`` (module docstring); ``figures`` maps each swept
-    parameter to the path of its figure."""
+    parameter to the path of its figure; ``left_out`` counts the rows of the table left out as
+    rows of cells that ``DIR/sweep.toml`` no longer has (``rows`` counts the others)."""
 
     out_dir: str
     rows: int
@@ -209,6 +206,7 @@ class Report:
     comparisons: tuple[Comparison, ...]
     log_x: tuple[str, ...]
     figures: dict[str, str]
+    left_out: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,33 +245,96 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def _read_config(out_dir: str) -> dict[str, Any]:
-    """The ``[report]`` table of ``DIR/sweep.toml`` (empty where there is none), checked."""
+    """The ``[report]`` table of ``DIR/sweep.toml`` as written (empty where there is none)."""
     path = os.path.join(out_dir, "sweep.toml")
     if not os.path.exists(path):
         return {}
     try:
         with open(path, "rb") as f:
-            config = tomllib.load(f).get("report", {})
+            return tomllib.load(f).get("report", {})
     except tomllib.TOMLDecodeError as error:
         raise InvalidInputError(f"{path}: not a TOML file: {error}") from None
+
+
+def _listed(names: Collection[str]) -> str:
+    """The keys of a sweep for a message: ``command, algorithm, env``, then the rest sorted."""
+    ordered = [k for k in BASE_KEYS if k in names] + sorted(k for k in names if k not in BASE_KEYS)
+    return ", ".join(ordered) or "(none: the sweep sets no option)"
+
+
+def check_report_config(config: dict, parameters: Collection[str], source: str) -> None:
+    """Check a sweep file's ``[report]`` table against the sweep's keys.
+
+    The table may hold ``metrics`` (a column name or a list of them, checked against the
+    results table only at report time), ``compare`` (one key of ``parameters``) and ``log_x``
+    (a parameter name or a list of them: keys of ``parameters`` other than ``command``,
+    ``algorithm`` and ``env``, which are not numbers).
+
+    Parameters
+    ----------
+    config : dict
+        The ``[report]`` table as TOML gives it.
+    parameters : collection of str
+        The sweep's keys: its parameter (option) names plus ``"command"``, ``"algorithm"`` and
+        ``"env"`` (a set; the message lists them in that order, then sorted).
+    source : str
+        The sweep file's name, which begins the message.
+
+    Raises
+    ------
+    InvalidInputError
+        One line ``SOURCE: report.KEY: what is wrong; allowed: ...``: an unknown key, a value of
+        the wrong type, an empty ``metrics`` list, a ``compare`` or ``log_x`` that names no key
+        of the sweep.
+
+    Examples
+    --------
+    >>> keys = {"command", "algorithm", "env", "alpha"}
+    >>> check_report_config({"compare": "alpha", "log_x": ["alpha"]}, keys, "s.toml")
+    >>> check_report_config({"log_x": "gamma"}, keys, "s.toml")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    exactrl.errors.InvalidInputError: s.toml: report.log_x: 'gamma' is not a ...; allowed: alpha
+    """
     if not isinstance(config, dict):
-        raise InvalidInputError(f"{path}: report: must be a table such as [report]")
+        raise InvalidInputError(
+            f"{source}: report: must be a table; allowed: [report] with {', '.join(REPORT_KEYS)}"
+        )
+    numeric = [k for k in parameters if k not in BASE_KEYS]
     for key, value in config.items():
+        where = f"{source}: report.{key}"
         if key not in REPORT_KEYS:
-            raise InvalidInputError(
-                f"{path}: report.{key}: unknown key; allowed: {', '.join(REPORT_KEYS)}"
-            )
+            raise InvalidInputError(f"{where}: unknown key; allowed: {', '.join(REPORT_KEYS)}")
         if key == "compare":
             if not isinstance(value, str):
-                raise InvalidInputError(f"{path}: report.compare: must be a string; got {value!r}")
-        else:
-            names = [value] if isinstance(value, str) else value
-            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
                 raise InvalidInputError(
-                    f"{path}: report.{key}: must be a list of column names; got {value!r}"
+                    f"{where}: got {value!r}, not a key name; allowed: {_listed(parameters)}"
                 )
-            config[key] = names
-    return config
+            if value not in parameters:
+                raise InvalidInputError(
+                    f"{where}: {value!r} is not a key of the sweep; allowed: {_listed(parameters)}"
+                )
+            continue
+        names = [value] if isinstance(value, str) else value
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            what = "column names" if key == "metrics" else "parameter names"
+            example = '["result.objective", "time_s"]' if key == "metrics" else '["alpha"]'
+            raise InvalidInputError(
+                f"{where}: got {value!r}, not a list of {what}; allowed: a list of strings "
+                f"such as {example}"
+            )
+        if key == "metrics" and not names:
+            raise InvalidInputError(
+                f"{where}: an empty list names no metric; allowed: result columns of the "
+                "table, or leave metrics out for each command's headline"
+            )
+        if key == "log_x":
+            for name in names:
+                if name not in numeric:
+                    raise InvalidInputError(
+                        f"{where}: {name!r} is not a parameter of the sweep; allowed: "
+                        f"{_listed(numeric)}"
+                    )
 
 
 def _metric_columns(columns: Sequence[str], rows: Sequence[Mapping[str, Value]]) -> list[str]:
@@ -362,11 +423,55 @@ def _agree(first: Group, second: Group, skip: Sequence[str]) -> bool:
     )
 
 
+def mann_whitney_u(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, str]:
+    r"""The two-sided Mann-Whitney U test of the samples ``x`` and ``y``: ``(u, p, method)``.
+
+    With the pooled sample's midranks :math:`r` (tied values share the mean of their ranks),
+    :math:`U = \sum_{i \in x} r_i - n_x (n_x + 1) / 2`, of mean :math:`\mu = n_x n_y / 2` under
+    the null hypothesis that every split of the pooled values into samples of :math:`n_x` and
+    :math:`n_y` is equally likely. Where there are at most :data:`EXACT_SPLITS` splits,
+    :math:`\binom{n_x + n_y}{n_x}`, ``p`` is exact (``method = "exact"``): the fraction of them
+    with :math:`|U - \mu| \ge |u - \mu|`, counted in integers by dynamic programming over the
+    (doubled, so integer) midranks, ties included; else the normal approximation with the tie and
+    continuity corrections, :func:`scipy.stats.mannwhitneyu` ``method="asymptotic"``
+    (``method = "asymptotic"``). (scipy's own ``"auto"`` switches to that approximation on any
+    tie, however small the samples: 5 against 5 values with ties.)
+
+    Examples
+    --------
+    >>> u, p, method = mann_whitney_u([1.0] * 5, [2.0] * 5)  # every split but 2 is less extreme
+    >>> (u, method, abs(p - 2 / 252) < 1e-15)
+    (0.0, 'exact', True)
+    >>> mann_whitney_u([3.0, 3.0], [3.0, 3.0, 3.0])
+    (3.0, 1.0, 'exact')
+    """
+    n_x, n_y = len(x), len(y)
+    n = n_x + n_y
+    from scipy.stats import mannwhitneyu, rankdata
+
+    if math.comb(n, n_x) > EXACT_SPLITS:
+        test = mannwhitneyu(x, y, alternative="two-sided", method="asymptotic")
+        return float(test.statistic), float(test.pvalue), "asymptotic"
+    doubled = np.rint(2 * rankdata(np.concatenate([np.asarray(x, float), np.asarray(y, float)])))
+    ranks = doubled.astype(np.int64)
+    k = min(n_x, n_y)  # the smaller side's rank sum has the same |U - mu| (U_x + U_y = n_x n_y)
+    top = int(np.sort(ranks)[n - k :].sum())
+    counts = np.zeros((k + 1, top + 1), dtype=np.int64)  # [j, s]: j of the ranks so far, sum s
+    counts[0, 0] = 1
+    for r in ranks:
+        counts[1:, r:] = counts[1:, r:] + counts[:-1, : top + 1 - r]
+    center = k * (n + 1)  # twice the mean rank sum of k values
+    mine = ranks[:n_x] if n_x == k else ranks[n_x:]
+    observed = abs(int(mine.sum()) - center)
+    extreme = np.abs(np.arange(top + 1) - center) >= observed
+    p = int(counts[k][extreme].sum()) / math.comb(n, n_x)
+    u = int(ranks[:n_x].sum()) / 2 - n_x * (n_x + 1) / 2
+    return float(u), p, "exact"
+
+
 def _comparisons(
     groups: Sequence[Group], compare: str, metrics: Sequence[str]
 ) -> tuple[Comparison, ...]:
-    from scipy.stats import mannwhitneyu
-
     found = []
     for first, second in itertools.combinations(groups, 2):
         a, b = first.get(compare), second.get(compare)
@@ -383,11 +488,11 @@ def _comparisons(
             x, y = first.values[metric], second.values[metric]
             if len(x) < 2 or len(y) < 2:
                 continue
+            method: str | None = None
             if any(math.isnan(v) for v in x + y):
                 u, p = math.nan, math.nan
             else:
-                test = mannwhitneyu(x, y, alternative="two-sided")
-                u, p = float(test.statistic), float(test.pvalue)
+                u, p, method = mann_whitney_u(x, y)
             found.append(
                 Comparison(
                     context=context,
@@ -401,6 +506,7 @@ def _comparisons(
                     p=p,
                     key_a=first.key,
                     key_b=second.key,
+                    method=method,
                 )
             )
 
@@ -564,12 +670,29 @@ def draw_figure(report: Report, param: str) -> Figure | None:
     return figure
 
 
+def _cell_ids(toml: str) -> set[str] | None:
+    """The ids of the cells of the sweep file ``toml`` (:attr:`exactrl.sweep.Cell.id`); None
+    where there is none or it does not parse as a sweep (a ``[report]`` table alone)."""
+    if not os.path.exists(toml):
+        return None
+    from exactrl.sweep import load_sweep
+
+    try:
+        return {cell.id for cell in load_sweep(toml).cells}
+    except InvalidInputError:
+        return None
+
+
 def report(
     out_dir: str | os.PathLike,
     metrics: Sequence[str] | None = None,
     figures: str | os.PathLike | None = None,
 ) -> Report:
     """The report of the sweep in ``out_dir`` (module docstring), its figures written.
+
+    Where ``out_dir/sweep.toml`` parses as a sweep (:func:`exactrl.sweep.load_sweep`), only
+    the rows of its cells are read: a sweep file edited and rerun into the same folder leaves
+    the rows of its old cells in the table; they are counted in :attr:`Report.left_out`.
 
     Parameters
     ----------
@@ -588,8 +711,9 @@ def report(
     Raises
     ------
     InvalidInputError
-        No table in ``out_dir``; an unknown or non-numeric metric; a bad ``[report]`` table;
-        no matplotlib where there is a figure to draw.
+        No table in ``out_dir`` (or no row of a cell of its ``sweep.toml``); an unknown or
+        non-numeric metric; a bad ``[report]`` table (:func:`check_report_config`, with the
+        table's keys); no matplotlib where there is a figure to draw.
     """
     out_dir = os.fspath(out_dir)
     path = os.path.join(out_dir, "results.csv")
@@ -601,29 +725,38 @@ def report(
             f"{out_dir}' first"
         )
     columns = list(rows[0])
-    config = _read_config(out_dir)
     toml = os.path.join(out_dir, "sweep.toml")
+    cell_ids = _cell_ids(toml)
+    left_out = 0
+    if cell_ids is not None:
+        kept = [row for row in rows if row.get("cell_id") in cell_ids]
+        left_out = len(rows) - len(kept)
+        if not kept:
+            raise InvalidInputError(
+                f"no row of a cell of {toml} in {path}: its {len(rows)} rows are of cells no "
+                f"longer in the sweep file; run 'exactrl sweep {toml} --out {out_dir}' first"
+            )
+        if left_out:  # a parameter column that only the left-out rows set is no parameter
+            columns = [
+                c
+                for c in columns
+                if c in RESERVED or c.startswith(RESULT) or any(r.get(c) is not None for r in kept)
+            ]
+        rows = kept
+    parameters = tuple(c for c in columns if c not in RESERVED and not c.startswith(RESULT))
+    group_keys = BASE_KEYS + parameters
+    config = _read_config(out_dir)
+    check_report_config(config, set(group_keys), toml)
+    config = {k: [v] if isinstance(v, str) and k != "compare" else v for k, v in config.items()}
     if metrics is not None:
         chosen = _choose_metrics(list(metrics), "--metric", columns, rows)
     elif "metrics" in config:
         chosen = _choose_metrics(config["metrics"], f"{toml}: report.metrics", columns, rows)
     else:
         chosen = _choose_metrics(None, "", columns, rows)
-    parameters = tuple(c for c in columns if c not in RESERVED and not c.startswith(RESULT))
-    group_keys = BASE_KEYS + parameters
     compare = config.get("compare", "algorithm")
-    if compare not in group_keys:
-        raise InvalidInputError(
-            f"{toml}: report.compare: {compare!r} is not a key of the table; allowed: "
-            f"{', '.join(group_keys)}"
-        )
     log_x = tuple(config.get("log_x", ()))
     for name in log_x:
-        if name not in parameters:
-            raise InvalidInputError(
-                f"{toml}: report.log_x: {name!r} is not a parameter of the sweep; parameters: "
-                f"{', '.join(parameters) or '(none)'}"
-            )
         bad = [v for r in rows if is_number(v := r.get(name)) and not v > 0]
         if bad:
             raise InvalidInputError(
@@ -644,6 +777,7 @@ def report(
         comparisons=_comparisons(groups, compare, chosen),
         log_x=log_x,
         figures={},
+        left_out=left_out,
     )
     folder = os.path.join(out_dir, "figures") if figures is None else os.fspath(figures)
     for param in _swept(groups, parameters):
@@ -704,7 +838,12 @@ def format_report(report: Report) -> str:
     ]
     lines = [
         f"sweep report: {report.out_dir}: {report.rows} rows ({report.ok} ok, {report.failed} "
-        f"failed) in {len(report.groups)} groups over seeds; mean ± std (ddof 0) over the ok rows",
+        f"failed) in {len(report.groups)} groups over seeds; mean ± std (ddof 0) over the ok rows"
+        + (
+            f"; {report.left_out} rows of cells not in sweep.toml left out"
+            if report.left_out
+            else ""
+        ),
     ]
     if fixed:
         lines.append("fixed: " + ", ".join(fixed))
@@ -749,9 +888,11 @@ def format_report(report: Report) -> str:
             f"Mann-Whitney U p-values (two-sided, over seeds) between values of {report.compare}:",
             "",
             "| "
-            + " | ".join([*context_keys, "a", "b", "n"] + [m.removeprefix(RESULT) for m in tested])
+            + " | ".join(
+                [*context_keys, "a", "b", "n", "method"] + [m.removeprefix(RESULT) for m in tested]
+            )
             + " |",
-            "|" + "---|" * (len(context_keys) + 2) + "---:|" * (1 + len(tested)),
+            "|" + "---|" * (len(context_keys) + 2) + "---:|" + "---|" + "---:|" * len(tested),
         ]
         for tests in pairs.values():
             first = next(iter(tests.values()))
@@ -759,13 +900,39 @@ def format_report(report: Report) -> str:
             cells = [_cell(context.get(name)) for name in context_keys]
             cells += [_side(report, first, first.key_a), _side(report, first, first.key_b)]
             cells.append(f"{first.n_a} vs {first.n_b}")
+            method = next((c.method for c in tests.values() if c.method is not None), None)
+            cells.append(_cell(method))
             for metric in tested:
                 c = tests.get(metric)
                 text = "—" if c is None else _number(c.p, 3)
+                notes = []
                 if c is not None and (c.n_a, c.n_b) != (first.n_a, first.n_b):
-                    text += f" ({c.n_a} vs {c.n_b})"
-                cells.append(text)
+                    notes.append(f"{c.n_a} vs {c.n_b}")
+                if c is not None and c.method not in (None, method):
+                    notes.append(c.method)
+                cells.append(text + (f" ({', '.join(notes)})" if notes else ""))
             lines.append("| " + " | ".join(cells) + " |")
+        used = {c.method for c in report.comparisons}
+        lines += [
+            "",
+            "method: "
+            + "; ".join(
+                text
+                for name, text in (
+                    (
+                        "exact",
+                        "exact: the permutation distribution of U over all C(n_a + n_b, n_a) "
+                        "splits of the pooled values (ties at midranks)",
+                    ),
+                    (
+                        "asymptotic",
+                        f"asymptotic: over {EXACT_SPLITS} splits, the normal approximation "
+                        "(tie and continuity corrected)",
+                    ),
+                )
+                if name in used
+            ),
+        ]
     elif report.metrics:
         values = {_order(g.get(report.compare)) for g in report.groups}
         why = (
@@ -782,53 +949,65 @@ def format_report(report: Report) -> str:
 def report_json(report: Report) -> dict[str, Any]:
     """The report as one JSON-ready object (``--json``; non-finite numbers become null).
 
-    Keys: ``dir, rows, ok, failed, metrics, group_keys, parameters, compare, log_x``; ``groups``,
+    Keys: ``dir, rows, left_out, ok, failed, metrics, group_keys, parameters, compare, log_x``;
+    ``groups``,
     each ``{key: {name: value}, seeds, ok, failed, metrics: {M: {mean, std, count, failed,
-    exact}}}``; ``comparisons``, each ``{context, compare, a, b, metric, n_a, n_b, U, p, key_a,
-    key_b}``; ``figures`` ``{param: path}``.
+    exact}}}``; ``comparisons``, each ``{context, compare, a, b, metric, n_a, n_b, U, p, method,
+    key_a, key_b}`` (``method``: :attr:`Comparison.method`); ``figures`` ``{param: path}``.
     """
 
     def summary(s: Summary) -> dict[str, Any]:
         return dataclasses.asdict(s)
 
-    return {
-        "dir": report.out_dir,
-        "rows": report.rows,
-        "ok": report.ok,
-        "failed": report.failed,
-        "metrics": list(report.metrics),
-        "group_keys": list(report.group_keys),
-        "parameters": list(report.parameters),
-        "compare": report.compare,
-        "log_x": list(report.log_x),
-        "groups": [
-            {
-                "key": dict(g.key),
-                "seeds": list(g.seeds),
-                "ok": g.ok,
-                "failed": g.failed,
-                "metrics": {m: summary(s) for m, s in g.metrics.items()},
-            }
-            for g in report.groups
-        ],
-        "comparisons": [
-            {
-                "context": dict(c.context),
-                "compare": c.compare,
-                "a": c.a,
-                "b": c.b,
-                "metric": c.metric,
-                "n_a": c.n_a,
-                "n_b": c.n_b,
-                "U": c.u,
-                "p": c.p,
-                "key_a": dict(c.key_a),
-                "key_b": dict(c.key_b),
-            }
-            for c in report.comparisons
-        ],
-        "figures": dict(report.figures),
-    }
+    def finite(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: finite(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [finite(v) for v in value]
+        return None if isinstance(value, float) and not math.isfinite(value) else value
+
+    return finite(
+        {
+            "dir": report.out_dir,
+            "rows": report.rows,
+            "left_out": report.left_out,
+            "ok": report.ok,
+            "failed": report.failed,
+            "metrics": list(report.metrics),
+            "group_keys": list(report.group_keys),
+            "parameters": list(report.parameters),
+            "compare": report.compare,
+            "log_x": list(report.log_x),
+            "groups": [
+                {
+                    "key": dict(g.key),
+                    "seeds": list(g.seeds),
+                    "ok": g.ok,
+                    "failed": g.failed,
+                    "metrics": {m: summary(s) for m, s in g.metrics.items()},
+                }
+                for g in report.groups
+            ],
+            "comparisons": [
+                {
+                    "context": dict(c.context),
+                    "compare": c.compare,
+                    "a": c.a,
+                    "b": c.b,
+                    "metric": c.metric,
+                    "n_a": c.n_a,
+                    "n_b": c.n_b,
+                    "U": c.u,
+                    "p": c.p,
+                    "method": c.method,
+                    "key_a": dict(c.key_a),
+                    "key_b": dict(c.key_b),
+                }
+                for c in report.comparisons
+            ],
+            "figures": dict(report.figures),
+        }
+    )
 
 
 def main_report(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int:
@@ -837,12 +1016,11 @@ def main_report(args: argparse.Namespace, stdout: TextIO, stderr: TextIO) -> int
 
     ``args`` holds ``dir``, ``metric`` (a list or None), ``figures`` (None: ``DIR/figures``) and
     ``json``. Bad input raises :class:`InvalidInputError` (the CLI prints its one line)."""
-    from exactrl.cli import _json_line
-
     if not os.path.isdir(args.dir):
         raise InvalidInputError(
             f"no sweep folder {args.dir!r}: give the --out folder of an 'exactrl sweep' run"
         )
     result = report(args.dir, metrics=args.metric, figures=args.figures)
-    stdout.write((_json_line(report_json(result)) if args.json else format_report(result)) + "\n")
+    text = json.dumps(report_json(result), allow_nan=False) if args.json else format_report(result)
+    stdout.write(text + "\n")
     return 0

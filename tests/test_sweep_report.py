@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import itertools
 import json
 import math
 import os
@@ -18,11 +19,14 @@ from scipy.stats import mannwhitneyu
 
 from exactrl.errors import InvalidInputError
 from exactrl.sweep_report import (
+    EXACT_SPLITS,
     HEADLINE,
+    check_report_config,
     draw_figure,
     figure_lines,
     format_report,
     main_report,
+    mann_whitney_u,
     report,
     report_json,
 )
@@ -179,7 +183,10 @@ def test_mann_whitney_u_against_scipy_separated_and_identical(tmp_path):
         c = tests[f"cartpole:{dataset}"]
         assert (c.compare, c.a, c.b, c.metric) == ("algorithm", "cql", "iql", "result.return")
         assert (c.n_a, c.n_b) == (len(samples["cql"]), len(samples["iql"]))
-        expected = mannwhitneyu(samples["cql"], samples["iql"], alternative="two-sided")
+        expected = mannwhitneyu(
+            samples["cql"], samples["iql"], alternative="two-sided", method="exact"
+        )
+        assert c.method == "exact"
         assert c.u == pytest.approx(float(expected.statistic), abs=1e-12)
         assert c.p == pytest.approx(float(expected.pvalue), abs=1e-12)
     assert tests["cartpole:separated"].p == pytest.approx(P_SEPARATED_5_5, abs=1e-12)
@@ -353,10 +360,13 @@ def test_one_line_errors(tmp_path, sampled):
     for text, match in (
         ('[report]\nmetric = ["x"]\n', r"sweep.toml: report.metric: unknown key; allowed: metrics"),
         ('[report]\nmetrics = ["x"]\n', r"report.metrics: 'x' is not a column"),
-        ('[report]\ncompare = "seed"\n', r"report.compare: 'seed' is not a key .* algorithm, env"),
+        (
+            '[report]\ncompare = "seed"\n',
+            r"report.compare: 'seed' is not a key .* algorithm, env, eta, transitions$",
+        ),
         (
             '[report]\nlog_x = ["gamma"]\n',
-            r"log_x: 'gamma' is not a parameter .*: transitions, eta",
+            r"log_x: 'gamma' is not a parameter of the sweep; allowed: eta, transitions$",
         ),
         ("[report\n", r"sweep.toml: not a TOML file"),
     ):
@@ -443,8 +453,9 @@ def test_json_nan_is_null_and_p_nan(tmp_path):
     record = json.loads(stdout.getvalue())
     (c,) = record["comparisons"]
     assert (c["a"], c["b"], c["p"]) == ("qreps", "reps", None)
-    assert set(c) == {"context", "compare", "a", "b", "metric", "n_a", "n_b", "U", "p", "key_a",
-                      "key_b"}  # fmt: skip
+    assert set(c) == {"context", "compare", "a", "b", "metric", "n_a", "n_b", "U", "p", "method",
+                      "key_a", "key_b"}  # fmt: skip
+    assert c["method"] is None  # no test of a sample with a NaN
     assert c["key_a"]["algorithm"] == "qreps" and c["context"] == {"command": "sample",
                                                                    "env": "nchain"}  # fmt: skip
     assert record["groups"][0]["metrics"]["result.distance_to_exact"]["mean"] is None  # NaN
@@ -515,14 +526,15 @@ def test_mann_whitney_u_across_cases_with_their_own_options(tmp_path):
         steps = dict(c.context)["steps"]
         x = samples[(c.a, dict(c.key_a)["tau"], steps)]
         y = samples[(c.b, dict(c.key_b)["tau"], steps)]
-        assert c.p == pytest.approx(mannwhitneyu(x, y, alternative="two-sided").pvalue, abs=1e-12)
+        expected = mannwhitneyu(x, y, alternative="two-sided", method="exact").pvalue
+        assert c.p == pytest.approx(expected, abs=1e-12) and c.method == "exact"
         assert dict(c.context).get("tau") is None and "alpha" not in dict(c.context)
     text = format_report(result)  # a row per pair of groups, a p column per metric
-    assert "| steps | a | b | n | normalized_return |" in text  # no test shares a tau
+    assert "| steps | a | b | n | method | normalized_return |" in text  # no test shares a tau
     for c in result.comparisons:
         tau = dict(c.key_b)["tau"]
         b = c.b if tau is None else f"{c.b} (tau={tau})"
-        assert f"| {dict(c.context)['steps']} | {c.a} | {b} | 4 vs 4 | {c.p:.3g} |" in text
+        assert f"| {dict(c.context)['steps']} | {c.a} | {b} | 4 vs 4 | exact | {c.p:.3g} |" in text
     rows = [line for line in text.splitlines() if line.startswith(("| 100 |", "| 200 |"))]
     assert len(rows) == 10 and rows[0].startswith("| 100 | bc | cql |")  # by context
 
@@ -584,11 +596,12 @@ def test_p_value_table_names_the_context_even_where_one_context_is_tested(tmp_pa
     ]
     result = report(_write(tmp_path, rows))
     (c,) = result.comparisons
-    expected = mannwhitneyu([2.0, 12.0], [3.0, 13.0], alternative="two-sided")
+    expected = mannwhitneyu([2.0, 12.0], [3.0, 13.0], alternative="two-sided", method="exact")
     assert (dict(c.context)["dataset"], c.p) == ("cartpole:medium", pytest.approx(expected.pvalue))
     text = format_report(result)
-    assert "| dataset | a | b | n | return |" in text
-    assert f"| cartpole:medium | bc | iql | 2 vs 2 | {expected.pvalue:.3g} |" in text
+    assert "| dataset | a | b | n | method | return |" in text
+    assert f"| cartpole:medium | bc | iql | 2 vs 2 | exact | {expected.pvalue:.3g} |" in text
+    assert "\nmethod: exact: the permutation distribution of U over all C(n_a + n_b, n_a)" in text
 
 
 EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
@@ -638,3 +651,193 @@ def test_cli_sweep_report_exit_statuses(sampled, tmp_path, capsys):
     assert main(["sweep", "report", directory, "--metric", "result.nope"]) == 2
     err = capsys.readouterr().err
     assert "'result.nope' is not a column of the table; valid: time_s, result.objective," in err
+
+
+def _brute_force_mann_whitney(x, y):
+    """U of x and the two-sided p by enumerating every split of the pooled sample into |x| and
+    |y| values: p = P(|U - mean| >= |u_obs - mean|), U from the pooled midranks."""
+    pooled = np.array(list(x) + list(y), dtype=float)
+    ranks = np.array([np.mean(np.flatnonzero(np.sort(pooled) == v)) + 1 for v in pooled])
+    n_x = len(x)
+    mean = n_x * len(y) / 2
+    u = ranks[:n_x].sum() - n_x * (n_x + 1) / 2
+    splits = list(itertools.combinations(range(len(pooled)), n_x))
+    us = np.array([ranks[list(split)].sum() - n_x * (n_x + 1) / 2 for split in splits])
+    return float(u), float(np.mean(np.abs(us - mean) >= abs(u - mean))), len(splits)
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "count"),
+    [
+        ([1.0] * 5, [2.0] * 5, 2),  # 2 of the 252 splits are as extreme: p = 2/252
+        ([1.0, 1.0, 2.0, 3.0, 4.0], [2.0, 5.0, 6.0, 7.0, 8.0], 10),
+        ([500.0, 500.0, 500.0, 3.0], [500.0, 500.0, 1.0, 1.0, 2.0], None),  # capped returns
+    ],
+)
+def test_mann_whitney_u_with_ties_is_the_exact_permutation_p(tmp_path, x, y, count):
+    """Ties over seeds (a capped return): p over all splits of the pooled sample, by brute force
+    here; scipy's method="auto" would give the normal approximation (5 x [1] vs 5 x [2]: 0.0040,
+    below the smallest possible exact p 2/252)."""
+    u, p, splits = _brute_force_mann_whitney(x, y)
+    if count is not None:
+        assert p * splits == pytest.approx(count, abs=1e-9)
+    rows = [
+        _row(f"{a}{s}", "train", a, "cartpole", {}, s, {"return": v})
+        for a, sample in (("cql", x), ("iql", y))
+        for s, v in enumerate(sample)
+    ]
+    result = report(_write(tmp_path, rows))
+    (c,) = result.comparisons
+    assert (c.method, c.n_a, c.n_b) == ("exact", len(x), len(y))
+    assert c.u == u and c.p == pytest.approx(p, rel=1e-12)
+    assert mann_whitney_u(x, y) == (c.u, c.p, "exact")
+    auto = mannwhitneyu(x, y, alternative="two-sided").pvalue  # the approximation on ties
+    assert abs(auto - p) > 1e-3
+    assert mann_whitney_u(y, x)[1] == pytest.approx(p, rel=1e-12)  # two-sided: symmetric
+
+
+def test_mann_whitney_u_exact_without_ties_asymptotic_beyond_the_splits_bound():
+    rng = np.random.default_rng(11)
+    for n_x, n_y in ((2, 2), (3, 7), (6, 5), (9, 10)):  # C(19, 9) = 92378 splits at most
+        x, y = rng.normal(0, 1, n_x), rng.normal(0.7, 1, n_y)
+        assert math.comb(n_x + n_y, n_x) <= EXACT_SPLITS
+        expected = mannwhitneyu(x, y, alternative="two-sided", method="exact")
+        u, p, method = mann_whitney_u(list(x), list(y))
+        assert method == "exact" and u == float(expected.statistic)
+        assert p == pytest.approx(float(expected.pvalue), rel=1e-12)
+    assert mann_whitney_u([4.0] * 4, [4.0] * 6) == (12.0, 1.0, "exact")  # identical samples
+    x, y = [round(v, 1) for v in rng.normal(0, 1, 10)], [round(v, 1) for v in rng.normal(1, 1, 10)]
+    assert math.comb(20, 10) > EXACT_SPLITS
+    expected = mannwhitneyu(x, y, alternative="two-sided", method="asymptotic")
+    assert mann_whitney_u(x, y) == (float(expected.statistic), float(expected.pvalue), "asymptotic")
+
+
+def test_p_value_method_in_the_table_and_the_json(tmp_path):
+    rows = [
+        _row(f"{a}{d}{s}", "train", a, "cartpole", {"dataset": d}, s, {"return": float(s % 3)})
+        for d, seeds in (("small", 5), ("large", 11))
+        for a in ("bc", "iql")
+        for s in range(seeds)
+    ]
+    directory = _write(tmp_path, rows)
+    result = report(directory)
+    methods = {dict(c.context)["dataset"]: c.method for c in result.comparisons}
+    assert methods == {"small": "exact", "large": "asymptotic"}  # C(22, 11) = 705432 splits
+    text = format_report(result)
+    assert "| dataset | a | b | n | method | return |" in text
+    assert "| large | bc | iql | 11 vs 11 | asymptotic | 1 |" in text
+    assert "| small | bc | iql | 5 vs 5 | exact | 1 |" in text
+    assert "asymptotic: over 100000 splits, the normal approximation" in text
+    record = report_json(result)
+    assert [c["method"] for c in record["comparisons"]] == ["asymptotic", "exact"]
+
+
+SWEEP = """command = "solve"
+algorithm = "cql"
+env = "lineworld"
+[grid]
+gamma = [0.9, 0.99]
+[report]
+compare = "gamma"
+"""
+
+
+def test_rows_of_cells_not_in_sweep_toml_are_left_out(tmp_path):
+    """A sweep file edited and rerun into the same folder: the old cells' rows stay in the table,
+    the report reads only the rows of the file's cells and says how many it left out."""
+    from exactrl.sweep import parse_sweep
+
+    sweep = parse_sweep(SWEEP)
+    rows = [
+        _row(cell.id, cell.command, cell.algorithm, cell.env, dict(cell.params), None,
+             {"objective": 1.0 + dict(cell.params)["gamma"]})
+        for cell in sweep.cells
+    ]  # fmt: skip
+    old = [  # cells of the file before the edit: another gamma, an option it no longer sets
+        _row("c0123456789abcdef", "solve", "cql", "lineworld", {"gamma": 0.5}, None,
+             {"objective": 9.0}),
+        _row("cfedcba9876543210", "solve", "cql", "lineworld", {"gamma": 0.9, "alpha": 0.1}, None,
+             {"objective": 7.0}),
+    ]  # fmt: skip
+    directory = _write(tmp_path, rows[:1] + old + rows[1:], SWEEP)
+    result = report(directory)
+    assert (result.rows, result.left_out) == (2, 2)
+    assert result.parameters == ("gamma",)  # alpha: set by a left-out row only
+    assert [g.get("gamma") for g in result.groups] == [0.9, 0.99]
+    assert [g.metrics["result.objective"].mean for g in result.groups] == [1.9, 1.99]
+    first = format_report(result).splitlines()[0]
+    assert first.endswith("; 2 rows of cells not in sweep.toml left out")
+    assert "2 rows (2 ok, 0 failed)" in first
+    assert report_json(result)["left_out"] == 2
+    with open(os.path.join(directory, "sweep.toml"), "w") as f:
+        f.write("[report]\n")  # not a sweep: every row is read
+    again = report(directory)
+    assert (again.rows, again.left_out) == (4, 0)
+    assert "left out" not in format_report(again)
+    with open(os.path.join(directory, "sweep.toml"), "w") as f:
+        f.write(SWEEP.replace("0.9, 0.99", "0.8"))  # none of its cells has a row
+    with pytest.raises(InvalidInputError, match=r"no row of a cell of .*sweep.toml in .*: its 4 "):
+        report(directory)
+
+
+KEYS = {"command", "algorithm", "env", "alpha", "transitions"}
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        ({"metric": ["x"]}, "report.metric: unknown key; allowed: metrics, compare, log_x"),
+        ({"metrics": 3}, "report.metrics: got 3, not a list of column names; allowed: a list of "
+                         'strings such as ["result.objective", "time_s"]'),
+        ({"metrics": ["a", 1]}, "report.metrics: got ['a', 1], not a list of column names;"),
+        ({"metrics": []}, "report.metrics: an empty list names no metric; allowed: "),
+        ({"compare": ["alpha"]}, "report.compare: got ['alpha'], not a key name; allowed: "
+                                 "command, algorithm, env, alpha, transitions"),
+        ({"compare": "seed"}, "report.compare: 'seed' is not a key of the sweep; allowed: "
+                              "command, algorithm, env, alpha, transitions"),
+        ({"log_x": "gamma"}, "report.log_x: 'gamma' is not a parameter of the sweep; allowed: "
+                             "alpha, transitions"),
+        ({"log_x": ["alpha", "env"]}, "report.log_x: 'env' is not a parameter of the sweep;"),
+        ({"log_x": {"alpha": 1}}, "report.log_x: got {'alpha': 1}, not a list of parameter names"),
+    ],
+)  # fmt: skip
+def test_check_report_config_one_line_per_error(config, message):
+    with pytest.raises(InvalidInputError) as error:
+        check_report_config(config, KEYS, "s.toml")
+    text = str(error.value)
+    assert text.startswith("s.toml: " + message) and "\n" not in text and "; allowed: " in text
+
+
+def test_check_report_config_accepts_the_documented_forms():
+    for config in (
+        {},
+        {"metrics": "objective", "compare": "algorithm", "log_x": "alpha"},
+        {"metrics": ["result.objective", "time_s"], "compare": "transitions",
+         "log_x": ["alpha", "transitions"]},
+    ):  # fmt: skip
+        assert check_report_config(config, KEYS, "s.toml") is None
+    with pytest.raises(InvalidInputError, match=r"^s.toml: report: must be a table; allowed: "):
+        check_report_config(["metrics"], KEYS, "s.toml")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match=r"allowed: \(none: the sweep sets no option\)$"):
+        check_report_config({"log_x": "alpha"}, {"command", "algorithm", "env"}, "s.toml")
+
+
+def test_module_imports_no_scipy_or_matplotlib_at_its_top_level():
+    """scipy and matplotlib are imported inside the functions that use them (exactrl itself
+    imports scipy, so sys.modules cannot tell); the constants come from exactrl.sweep."""
+    import ast
+
+    import exactrl.sweep
+    import exactrl.sweep_report
+
+    with open(exactrl.sweep_report.__file__) as f:
+        tree = ast.parse(f.read())
+    top = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            top.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            top.add((node.module or "").split(".")[0])
+    assert top.isdisjoint({"scipy", "matplotlib", "torch"}) and "numpy" in top
+    assert exactrl.sweep_report.RESERVED is exactrl.sweep.RESERVED
+    assert exactrl.sweep_report.RESULT is exactrl.sweep.RESULT
