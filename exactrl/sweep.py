@@ -613,6 +613,10 @@ def parse_sweep(text: str, source: str = "sweep.toml", name: str | None = None) 
         seen[cell.id] = cell
     for cell in cells:
         _check_argv(source, cell)
+    # imported here: exactrl.sweep_report imports this module
+    from exactrl.sweep_report import check_report_config
+
+    check_report_config(report, {"command", "algorithm", "env", *parameters}, source)
     return Sweep(
         name=sweep_name,
         description=data.get("description", ""),

@@ -81,6 +81,8 @@ BAD_FILES = [
     (BASE + "seeds = [0, true]\n", r"seeds: True is not an integer >= 0"),
     (BASE + "seeds = [2, 2]\n", r"seeds: \[2, 2\] repeats a seed"),
     (BASE + "seeds = 5\n", r"seeds: no cell takes --seed \(solve is exact\); allowed: leave"),
+    (BASE + "[grid]\nalpha = 1.0\n[report]\nlog_x = ['alhpa']\n", r"report\.log_x: 'alhpa' is"),
+    (BASE + "[report]\nmetric = 'x'\n", r"s\.toml: report\.metric: "),
     (BASE + "[resources]\ncpus = 0\n", r"resources\.cpus: got 0; allowed: a number > 0"),
     (BASE + "[resources]\ngpus = -1\n", r"resources\.gpus: got -1; allowed: a number >= 0"),
     (BASE + "[resources]\ncpus = 'two'\n", r"resources\.cpus: got 'two'"),
