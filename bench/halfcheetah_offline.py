@@ -18,10 +18,12 @@ and their returns. They are not in git (about 30 MB each) and not rebuilt here: 
 script stops with the command that makes them. ``--data-episodes`` has no effect (the datasets
 are files, used whole).
 
-Compute budget. This machine (2 cores, one torch thread a run, ``--estimate`` prints it for
-another): see the table's "time / run" column; the defaults (5 seeds × IQL, CQL, BC on
-``medium``) are about 4 h of one core, so run two processes with disjoint ``--algos`` and
-``--out`` and merge, or use a GPU. It resumes per cell.
+Compute budget, measured here (2 shared cores, one torch thread a run; ``--estimate`` prints it
+for another machine): an IQL run of 6·10^4 steps ~10 min (~110 steps/s), BC ~3 min (~400
+steps/s), CQL(H) ~35 min (~30 steps/s with 3 sampled actions per proposal): the defaults (5 seeds
+× IQL, CQL, BC on ``medium``) are about 4 h of one core; run two processes with disjoint
+``--algos`` and their own ``--out``, then ``--merge`` (``bench/_offline_table.py``), or use a
+GPU. It resumes per cell.
 
 Settings (:data:`COMMON`, :data:`OBJECTIVE`): the MuJoCo defaults of
 :data:`function_approx.config.TASK_DEFAULTS` (minibatch 256, Adam at 3e-4, cosine decay,
@@ -29,10 +31,10 @@ Settings (:data:`COMMON`, :data:`OBJECTIVE`): the MuJoCo defaults of
 InvertedPendulum table, ``bench/mujoco_offline.py``: the value needs far fewer steps), and 6·10^4
 steps instead of the papers' 10^6 (the CPU budget; IQL, one seed: normalized 20.6 / 42.7 / 46.5
 at 2 / 4 / 6·10^4 steps). IQL τ 0.7, β 3 (the IQL paper's locomotion values); CQL(H) α 5 (the CQL
-paper's MuJoCo value) with CQL_NUM_SAMPLES sampled actions per proposal (module constants; see
-the CQL row's note in the README), entropy weight 0.2; BC a Gaussian. γ 0.99. D4RL's published
-HalfCheetah numbers are not comparable: other data (another SAC run, 10^6 transitions), another
-environment version (v2), 10^6 training steps.
+paper's MuJoCo value) with :data:`CQL_NUM_SAMPLES` = 3 sampled actions per proposal (the paper's
+10 cost 2.6x per step here: 11.5 against 29.6 steps/s), entropy weight 0.2; BC a Gaussian.
+γ 0.99. D4RL's published HalfCheetah numbers are not comparable: other data (another SAC run,
+10^6 transitions), another environment version (v2), 10^6 training steps.
 """
 
 from __future__ import annotations
