@@ -77,7 +77,10 @@ def add_parser(commands: Any, argv: list[str]) -> None:
         "--engine", default="local", help="local (processes on this machine, default) or ray"
     )
     parser.add_argument(
-        "--jobs", type=int, metavar="N", help="cells at once (default: the number of cores)"
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="cells at once (default: local, the usable cores over the cells' cpus; ray, no cap)",
     )
     parser.add_argument(
         "--address", metavar="ADDR", help="ray: the cluster's address (default a local one)"
