@@ -271,8 +271,10 @@ def qreps_step_cvxpy(
     >>> from exactrl import TabularMDP
     >>> mdp = TabularMDP(P=np.ones((1, 2, 1)), r=[[0.0, 1.0]], gamma=0.0)
     >>> step = qreps_step_cvxpy(mdp, eta=2 * np.log(3.0), alpha=2 * np.log(3.0))
-    >>> step.policy.round(6), step.certificate["duality_gap"] < 1e-9
-    (array([[0.25, 0.75]]), True)
+    >>> bool(np.allclose(step.policy, [[0.25, 0.75]], atol=1e-6))
+    True
+    >>> step.certificate["duality_gap"] < 1e-9
+    True
     """
     del theta0, tol  # signature compatibility only (see Parameters)
     import cvxpy as cp
