@@ -91,9 +91,8 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
-import scipy.sparse as sp
 
-from exactrl.dp import _row_max, certify, finish_solution
+from exactrl.dp import _row_max, certify_with_backup, finish_solution
 from exactrl.errors import InvalidInputError, SolverError
 from exactrl.mdp import TabularMDP, require_discounted
 from exactrl.solution import Solution
@@ -104,11 +103,19 @@ __all__ = ["gauss_seidel_mpi", "sweep_order"]
 #: Bellman sweep A rows; on a 10^6-cell maze 8 was fastest of 0, 2, 4, 8, 16 (bench/bench_dp.py).
 POLICY_SWEEPS = 8
 
-#: Most Jacobi policy applications after each Jacobi Bellman application (shallow MDPs, see
-#: :func:`gauss_seidel_mpi`); the evaluation stops earlier once span(T_pi V - V) meets the target.
-#: On random 10^4- and 10^5-state MDPs 10 was fastest of 10, 20, 30, 50 (also with a stop at
-#: 10^-3 times the Bellman span); one application costs about a fifth of a Bellman step there.
-JACOBI_POLICY_SWEEPS = 10
+#: Most Jacobi policy applications after each Jacobi Bellman step (shallow MDPs, see
+#: :func:`gauss_seidel_mpi`); the evaluation usually stops earlier, at its adaptive goal.
+JACOBI_POLICY_SWEEPS = 50
+
+#: While the greedy policy still changes, its evaluation stops once span(T_pi V - V) is below
+#: this fraction of the Bellman step's span(TV - V): evaluating a policy that the next step
+#: replaces to the final accuracy is wasted. On random sparse MDPs (10^4-10^5 states, γ 0.9 to
+#: 0.999) 0.1 gave the fewest products of 0.01, 0.03, 0.1, 0.3 (bench/dp_profile.md).
+_EVALUATION_KAPPA = 0.1
+
+#: The relative rounding allowed in an action-elimination test (a gap must exceed the bound by
+#: this much of the values' scale): far above the rounding of one row's product.
+_ELIMINATION_ROUNDOFF = 1e-12
 
 #: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
 PROBE_LEVELS = 12
@@ -195,7 +202,7 @@ def _shallow_depth(mdp: TabularMDP, is_source: np.ndarray) -> int | None:
     bottom-up probe; None when the MDP may be deep (then the full BFS decides)."""
     levels = min(PROBE_LEVELS, math.ceil(1.0 / (1.0 - mdp.gamma)))
     P = mdp.P
-    state_ptr = P.indptr[:: mdp.num_actions]
+    state_ptr = np.ascontiguousarray(P.indptr[:: mdp.num_actions])
     depth = int(_probe_depth(state_ptr, P.indices, P.data, is_source, levels))
     if depth < 0 or depth * (1.0 - mdp.gamma) >= 1.0:
         return None
@@ -305,18 +312,43 @@ def _relabel(indptr, indices, data, r_flat, order, gamma, A, split):  # pragma: 
     return new_indptr, new_indices, new_data, new_r
 
 
+# The kernels index with unsigned integers (``_u``): numba compiles a negative-index wraparound
+# check into every access through a signed index, which makes these memory-bound loops 1.5-3x
+# slower (bench/dp_profile.md). Unsigned and signed integers must not be mixed in arithmetic
+# (numba types the result as float64), so every index below is converted with ``_u``.
+_u = np.uint64
+
+
+@numba.njit(cache=True, inline="always")
+def _row_dot(indptr, indices, data, row, V):  # pragma: no cover - compiled
+    """``sum_j data[j] * V[indices[j]]`` over the CSR row ``row`` (unsigned)."""
+    acc = 0.0
+    for j in range(_u(indptr[row]), _u(indptr[row + _u(1)])):
+        acc += data[j] * V[_u(indices[j])]
+    return acc
+
+
+@numba.njit(cache=True, inline="always")
+def _copy_row(indptr, indices, data, row, scale, idx, dat, fill):  # pragma: no cover - compiled
+    """Append the CSR row ``row``, probabilities times ``scale``, at ``fill``; the new fill."""
+    for j in range(_u(indptr[row]), _u(indptr[row + _u(1)])):
+        idx[fill] = indices[j]
+        dat[fill] = scale * data[j]
+        fill += _u(1)
+    return fill
+
+
 @numba.njit(cache=True)
 def _bellman_sweep(indptr, indices, data, r, A, V, policy):  # pragma: no cover - compiled
     """One in-place Gauss-Seidel Bellman sweep; returns max |change| and records the argmax."""
     change = 0.0
-    for k in range(V.size):
+    A_ = _u(A)
+    for k in range(_u(V.size)):
         best = -np.inf
         best_a = 0
-        for a in range(A):
-            row = k * A + a
-            acc = r[row]
-            for j in range(indptr[row], indptr[row + 1]):
-                acc += data[j] * V[indices[j]]
+        for a in range(A_):
+            row = k * A_ + a
+            acc = r[row] + _row_dot(indptr, indices, data, row, V)
             if acc > best:
                 best = acc
                 best_a = a
@@ -331,22 +363,20 @@ def _policy_rows(indptr, indices, data, r, A, policy, scale):  # pragma: no cove
     """The rows ``k*A + policy[k]`` as a compact CSR (one row per state), so that the policy
     sweeps stream through memory instead of skipping over the other actions' rows; the
     probabilities are multiplied by ``scale``. The row pointer has the dtype of ``indptr``."""
-    S = policy.size
-    ptr = np.zeros(S + 1, dtype=indptr.dtype)
+    S = _u(policy.size)
+    A_ = _u(A)
+    ptr = np.zeros(S + _u(1), dtype=indptr.dtype)
     for k in range(S):
-        row = k * A + policy[k]
-        ptr[k + 1] = ptr[k] + indptr[row + 1] - indptr[row]
+        row = k * A_ + _u(policy[k])
+        ptr[k + _u(1)] = ptr[k] + indptr[row + _u(1)] - indptr[row]
     idx = np.empty(ptr[S], dtype=indices.dtype)
     dat = np.empty(ptr[S], dtype=np.float64)
     rew = np.empty(S, dtype=np.float64)
+    fill = _u(0)
     for k in range(S):
-        row = k * A + policy[k]
+        row = k * A_ + _u(policy[k])
         rew[k] = r[row]
-        out = ptr[k]
-        for j in range(indptr[row], indptr[row + 1]):
-            idx[out] = indices[j]
-            dat[out] = scale * data[j]
-            out += 1
+        fill = _copy_row(indptr, indices, data, row, scale, idx, dat, fill)
     return ptr, idx, dat, rew
 
 
@@ -354,35 +384,83 @@ def _policy_rows(indptr, indices, data, r, A, policy, scale):  # pragma: no cove
 def _policy_sweeps(ptr, idx, dat, rew, V, sweeps):  # pragma: no cover - compiled
     """``sweeps`` in-place Gauss-Seidel evaluation sweeps of a policy given by its compact rows."""
     for _ in range(sweeps):
-        for k in range(V.size):
-            acc = rew[k]
-            for j in range(ptr[k], ptr[k + 1]):
-                acc += dat[j] * V[idx[j]]
-            V[k] = acc
+        for k in range(_u(V.size)):
+            V[k] = rew[k] + _row_dot(ptr, idx, dat, k, V)
 
 
 @numba.njit(cache=True)
-def _greedy_step(PV, r, A, gamma, V, out, policy):  # pragma: no cover - compiled
-    """From ``PV = P @ V``: ``out = TV``, the greedy ``policy`` (updated in place), min and max
-    of ``TV - V``, and the number of states whose greedy action changed."""
+def _policy_step(start, count, idx, dat, rew, V, out):  # pragma: no cover - compiled
+    """One Jacobi application ``out = rew + P_pi V`` of a policy whose row of state k holds
+    ``count[k]`` entries from ``start[k]`` (probabilities already multiplied by gamma, see
+    :func:`_jacobi_bellman`); returns min and max of ``out - V``."""
+    lo = np.inf
+    hi = -np.inf
+    for k in range(_u(V.size)):
+        value = rew[k]
+        first = _u(start[k])
+        for j in range(first, first + _u(count[k])):
+            value += dat[j] * V[_u(idx[j])]
+        out[k] = value
+        lo = min(lo, value - V[k])
+        hi = max(hi, value - V[k])
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _jacobi_bellman(
+    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, rows
+):  # pragma: no cover - compiled
+    """One Jacobi Bellman step over the active pairs, with the previous step's elimination.
+
+    For each state, first the pairs whose gap ``best[k] - q[row]`` at the previous step exceeds
+    ``threshold`` are deactivated (action elimination, see :func:`gauss_seidel_mpi`), then
+    ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
+    ``PV = P @ V`` where that is given (a non-empty array: scipy's product, faster while every
+    pair is active) and computed here otherwise; ``q`` keeps each active pair's value and
+    ``best`` the maximum, for the next step's test. Updates the greedy ``policy`` in place and
+    keeps its rows in ``rows = (start, count, idx, dat, rew)``: state k's slot starts at
+    ``start[k]`` and holds its longest row, so that only the rows of the states whose action
+    changed are copied (probabilities times gamma). Returns min and max of ``out - V``, the
+    number of states whose action changed and the number of pairs deactivated.
+    """
+    start, count, idx, dat, rew = rows
+    use_PV = PV.size > 0
+    A_ = _u(A)
     lo = np.inf
     hi = -np.inf
     changed = 0
-    for k in range(V.size):
-        best = -np.inf
-        best_a = 0
-        for a in range(A):
-            q = r[k * A + a] + gamma * PV[k * A + a]
-            if q > best:
-                best = q
-                best_a = a
-        out[k] = best
-        if policy[k] != best_a:
-            policy[k] = best_a
+    dropped = 0
+    for k in range(_u(V.size)):
+        top = -np.inf
+        top_a = 0
+        for a in range(A_):
+            row = k * A_ + a
+            if not active[row]:
+                continue
+            if best[k] - q[row] > threshold:
+                active[row] = False
+                dropped += 1
+                continue
+            if use_PV:
+                value = r[row] + gamma * PV[row]
+            else:
+                value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
+            q[row] = value
+            if value > top:
+                top = value
+                top_a = a
+        out[k] = top
+        best[k] = top
+        if policy[k] != top_a:
+            policy[k] = top_a
             changed += 1
-        lo = min(lo, best - V[k])
-        hi = max(hi, best - V[k])
-    return lo, hi, changed
+            row = k * A_ + _u(top_a)
+            rew[k] = r[row]
+            first = _u(start[k])
+            count[k] = _copy_row(indptr, indices, data, row, gamma, idx, dat, first) - first
+        lo = min(lo, top - V[k])
+        hi = max(hi, top - V[k])
+    return lo, hi, changed, dropped
 
 
 @numba.njit(cache=True)
@@ -411,10 +489,10 @@ def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no
             return ell - 1
         kept = 0
         for i in range(n):
-            s = pending[i]
+            s = _u(pending[i])
             found = False
-            for j in range(state_ptr[s], state_ptr[s + 1]):
-                if level[indices[j]] == ell - 1 and data[j] > 0.0:
+            for j in range(_u(state_ptr[s]), _u(state_ptr[s + _u(1)])):
+                if level[_u(indices[j])] == ell - 1 and data[j] > 0.0:
                     found = True
                     break
             if found:
@@ -545,17 +623,19 @@ def gauss_seidel_mpi(
     return _solve(mdp, tol, max_iter, progress)
 
 
-def _verify(mdp: TabularMDP, V: np.ndarray) -> tuple[np.ndarray, dict[str, float], float]:
-    """The midpoint-shifted V and its certificate, or V itself where that certifies better."""
-    delta = mdp.backup(V).max(axis=1) - V
+def _verify(
+    mdp: TabularMDP, V: np.ndarray
+) -> tuple[np.ndarray, dict[str, float], float, np.ndarray]:
+    """The midpoint-shifted V, its certificate and its backup Q, or V's where V certifies better."""
+    delta = _row_max(mdp.backup(V)) - V
     lo, hi = float(delta.min()), float(delta.max())
     shift = (lo + hi) / (2.0 * (1.0 - mdp.gamma))
     candidate = V + shift
-    bound = certify(mdp, candidate)
+    bound, Q = certify_with_backup(mdp, candidate)
     if bound["bellman_residual"] > max(abs(lo), abs(hi)):  # only by rounding; keep the plain V
         candidate, shift = V, 0.0
-        bound = certify(mdp, V)
-    return candidate, bound, shift
+        bound, Q = certify_with_backup(mdp, V)
+    return candidate, bound, shift, Q
 
 
 class _Stall:
@@ -600,7 +680,7 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
     else:
         sweeps = JACOBI_POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
         state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps)
-    candidate, bound, shift, estimate, iteration, total_sweeps, certifications = state
+    candidate, bound, shift, estimate, iteration, total_sweeps, certifications, Q = state
     return finish_solution(
         "mpi",
         mdp,
@@ -610,6 +690,7 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
         start=start,
         solver="numba-gauss-seidel",
         certificate=bound,  # certify() of `candidate` itself, done by the verification step
+        Q=Q,  # the backup of `candidate` that the certificate was computed from
         extra_certificate={"sweep_estimate": estimate},
         extras={
             "sweep": method,
@@ -654,9 +735,9 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         V_natural = np.empty(S)
         V_natural[order] = V
         certifications += 1
-        candidate, bound, shift = _verify(mdp, V_natural)
+        candidate, bound, shift, Q = _verify(mdp, V_natural)
         if bound["error_bound"] <= tol:
-            return candidate, bound, shift, estimate, iteration, sweeps, certifications
+            return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q
         # Schedule the next check from the observed rate of decrease.
         back = min(5, len(history) - 1)
         rate = (history[-1] / history[-1 - back]) ** (1.0 / back) if back else 0.5
@@ -666,51 +747,75 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
 
 
 def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
-    """Jacobi MPI with early-stopped policy evaluation (see :func:`gauss_seidel_mpi`)."""
+    """Jacobi MPI with action elimination and adaptive evaluation depth (see
+    :func:`gauss_seidel_mpi`)."""
     S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
     P = mdp.P
     r = mdp.r.ravel()
     V = np.full(S, _lowest_reward(mdp) / (1.0 - gamma))
-    TV = np.empty(S)
+    TV, W = np.empty(S), np.empty(S)
     policy = np.full(S, -1, dtype=np.int64)  # no action yet: the first step counts as a change
+    active = np.ones(S * A, dtype=np.bool_)
+    q, best = np.empty(S * A), np.empty(S)
+    n_active = S * A
+    # The greedy policy's rows: state k's slot holds its longest row (see _jacobi_bellman).
+    slot = np.diff(P.indptr).reshape(S, A).max(axis=1)
+    start = np.zeros(S + 1, dtype=np.int64)
+    np.cumsum(slot, out=start[1:])
+    rows = (start, np.zeros(S, dtype=np.int64), np.empty(start[-1], dtype=P.indices.dtype),
+            np.empty(start[-1]), np.empty(S))  # fmt: skip
+    no_product = np.empty(0)
+    threshold = np.inf  # nothing to eliminate before the first step
+    # Rounding in q and best: a gap must exceed the elimination bound by this much.
+    r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
     stall = _Stall(tol)
     certifications = sweeps = iteration = 0
     estimate = np.inf
-    P_pi = rew = None
     while True:
         if iteration >= max_iter:
             raise _limit(tol, max_iter, estimate)
         iteration += 1
-        # The Bellman step by scipy's compiled CSR product, then the compiled max over actions.
-        lo, hi, changed = _greedy_step(P @ V, r, A, gamma, V, TV, policy)
+        # scipy's product while most pairs are active; the compiled rows of the active ones after.
+        PV = P @ V if 2 * n_active > S * A else no_product
+        lo, hi, changed, dropped = _jacobi_bellman(
+            P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
+            threshold, rows,
+        )  # fmt: skip
+        n_active -= dropped
         estimate = hi - lo
         sweeps += 1
         if progress is not None:
             progress(iteration, estimate)
         stall(iteration, estimate, V)
         if estimate <= _SAFETY * target:
-            # TW - W = (TV - V) - (lo + hi)/2 for the shifted W = V + shift: certify W itself.
+            # TW - W = (TV - V) - (lo + hi)/2 for the shifted W = V + shift: certify W itself,
+            # with the full Bellman operator (all actions, scipy's product).
             shift = (lo + hi) / (2.0 * (1.0 - gamma))
             candidate = V + shift
             certifications += 1
-            bound = certify(mdp, candidate)
+            bound, Q = certify_with_backup(mdp, candidate)
             if bound["error_bound"] <= tol:
-                return candidate, bound, shift, estimate, iteration, sweeps, certifications
-            target *= 0.5  # a rounding difference between the two residuals: ask for a margin
-        # Policy evaluation from TV = T_pi V, stopped early once span(T_pi V - V) is below the
-        # target (then so is span(TV - V) while pi stays greedy). The kernel of pi is extracted
-        # again only when the greedy policy changed.
-        if changed or P_pi is None:
-            ptr, idx, dat, rew = _policy_rows(P.indptr, P.indices, P.data, r, A, policy, gamma)
-            P_pi = sp.csr_matrix((dat, idx, ptr), shape=(S, S))
-        V = TV
+                return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q
+            # A rounding difference between the two residuals: ask for a margin, and bring
+            # back every action in case an elimination was wrong by rounding.
+            target *= 0.5
+            active[:] = True
+            n_active = S * A
+        # The next step's elimination: V* <= V + hi/(1-γ) and V* >= TV + γ lo/(1-γ) make
+        # an action whose gap exceeds γ (hi - lo)/(1-γ) suboptimal for good.
+        scale = r_scale + float(np.max(np.abs(TV)))
+        threshold = gamma * estimate / (1.0 - gamma) + _ELIMINATION_ROUNDOFF * scale
+        # Policy evaluation from TV = T_pi V. While the greedy policy still changes it stops at
+        # span(T_pi V - V) <= _EVALUATION_KAPPA * span(TV - V); once it is unchanged, at the
+        # target.
+        V, TV = TV, V
         goal = _SAFETY * target
+        if changed:
+            goal = max(goal, _EVALUATION_KAPPA * estimate)
         for _ in range(policy_sweeps):
-            W = rew + P_pi @ V
+            plo, phi = _policy_step(*rows, V, W)
             sweeps += 1
-            d = W - V
-            V = W
-            if float(d.max() - d.min()) <= goal:
+            V, W = W, V
+            if phi - plo <= goal:
                 break
-        TV = np.empty(S)

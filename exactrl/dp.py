@@ -158,6 +158,7 @@ __all__ = [
     "POLICY_ATOL",
     "backward_induction",
     "certify",
+    "certify_with_backup",
     "check_stochastic_rows",
     "finish_solution",
     "finite_horizon_evaluation",
@@ -224,9 +225,16 @@ def certify(mdp: TabularMDP, V: np.ndarray) -> dict[str, float]:
     >>> certify(mdp, np.array([1.5]))
     {'bellman_residual': 0.25, 'error_bound': 0.5}
     """
+    return certify_with_backup(mdp, V)[0]
+
+
+def certify_with_backup(mdp: TabularMDP, V: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
+    """:func:`certify` of ``V`` and the backup ``Q = r + γPV`` it was computed from, which a
+    solver returns as its Q (one product with P instead of two)."""
     V = np.asarray(V, dtype=np.float64)
-    residual = float(np.max(np.abs(_row_max(mdp.backup(V)) - V)))
-    return {"bellman_residual": residual, "error_bound": residual / (1.0 - mdp.gamma)}
+    Q = mdp.backup(V)
+    residual = float(np.max(np.abs(_row_max(Q) - V)))
+    return {"bellman_residual": residual, "error_bound": residual / (1.0 - mdp.gamma)}, Q
 
 
 def _row_max(Q: np.ndarray) -> np.ndarray:
@@ -431,13 +439,15 @@ def finish_solution(
     certificate: dict[str, float] | None = None,
     extra_certificate: dict[str, float] | None = None,
     extras: dict | None = None,
+    Q: np.ndarray | None = None,
 ) -> Solution:
     """The :class:`Solution` of a DP solver that returns ``V``: Q, the greedy policy, ⟨ν0, V⟩.
 
     ``certificate`` is :func:`certify` of ``V``, computed here unless the solver already did it
-    (on the very vector it returns); ``extra_certificate`` adds the solver's own entries.
+    (on the very vector it returns); ``extra_certificate`` adds the solver's own entries. ``Q``
+    is ``mdp.backup(V)``, computed here unless given (:func:`certify_with_backup` returns it).
     """
-    Q = mdp.backup(V)
+    Q = mdp.backup(V) if Q is None else Q
     certificate = dict(certify(mdp, V) if certificate is None else certificate)
     certificate["tol"] = tol
     certificate.update(extra_certificate or {})
