@@ -101,6 +101,8 @@ __all__ = ["gauss_seidel_mpi", "sweep_order"]
 
 #: Gauss-Seidel policy sweeps after each Bellman sweep. A policy sweep reads one row per state, a
 #: Bellman sweep A rows; on a 10^6-cell maze 8 was fastest of 0, 2, 4, 8, 16 (bench/bench_dp.py).
+#: Stopping the sweeps once a sweep's largest change is above 0.3, 0.5 or 0.8 times the one
+#: before (adaptive depth) needed more Bellman sweeps and was slower on the mazes at γ 0.99.
 POLICY_SWEEPS = 8
 
 #: Most Jacobi policy applications after each Jacobi Bellman step (shallow MDPs, see
@@ -116,6 +118,11 @@ _EVALUATION_KAPPA = 0.1
 #: The relative rounding allowed in an action-elimination test (a gap must exceed the bound by
 #: this much of the values' scale): far above the rounding of one row's product.
 _ELIMINATION_ROUNDOFF = 1e-12
+
+#: A Jacobi Bellman step keeps the pairs' values for the next elimination test once the last
+#: test's bound is below this many times the largest possible gap (the bounds shrink by about
+#: this factor per step on fast-mixing MDPs; earlier steps could not eliminate anything).
+_TRACK_FACTOR = 10.0
 
 #: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
 PROBE_LEVELS = 12
@@ -137,6 +144,13 @@ _FIRST_CHECK_FACTOR = 100.0
 #: Outer iterations without a decrease of the estimate after which the sweeps are declared stalled
 #: (the tolerance lies below what float64 rounding allows for this MDP).
 _STALL_ITERATIONS = 50
+
+
+# The kernels index with unsigned integers (``_u``): numba compiles a negative-index wraparound
+# check into every access through a signed index, which makes these memory-bound loops 1.5-3x
+# slower (bench/dp_profile.md). Unsigned and signed integers must not be mixed in arithmetic
+# (numba types the result as float64), so every index below is converted with ``_u``.
+_u = np.uint64
 
 
 # --------------------------------------------------------------------------------------------
@@ -213,10 +227,11 @@ def _shallow_depth(mdp: TabularMDP, is_source: np.ndarray) -> int | None:
 def _absorbing(indptr, indices, data, A):  # pragma: no cover - compiled
     """States with P(s | s, a) = 1 for every action (up to 1e-12)."""
     S = (indptr.size - 1) // A
+    A_ = _u(A)
     out = np.zeros(S, dtype=np.bool_)
-    for s in range(S):
+    for s in range(_u(S)):
         total = 0.0
-        for j in range(indptr[s * A], indptr[(s + 1) * A]):
+        for j in range(_u(indptr[s * A_]), _u(indptr[(s + _u(1)) * A_])):
             if indices[j] == s:
                 total += data[j]
         out[s] = total >= A * (1.0 - 1e-12)
@@ -312,13 +327,6 @@ def _relabel(indptr, indices, data, r_flat, order, gamma, A, split):  # pragma: 
     return new_indptr, new_indices, new_data, new_r
 
 
-# The kernels index with unsigned integers (``_u``): numba compiles a negative-index wraparound
-# check into every access through a signed index, which makes these memory-bound loops 1.5-3x
-# slower (bench/dp_profile.md). Unsigned and signed integers must not be mixed in arithmetic
-# (numba types the result as float64), so every index below is converted with ``_u``.
-_u = np.uint64
-
-
 @numba.njit(cache=True, inline="always")
 def _row_dot(indptr, indices, data, row, V):  # pragma: no cover - compiled
     """``sum_j data[j] * V[indices[j]]`` over the CSR row ``row`` (unsigned)."""
@@ -339,8 +347,11 @@ def _copy_row(indptr, indices, data, row, scale, idx, dat, fill):  # pragma: no 
 
 
 @numba.njit(cache=True)
-def _bellman_sweep(indptr, indices, data, r, A, V, policy):  # pragma: no cover - compiled
-    """One in-place Gauss-Seidel Bellman sweep; returns max |change| and records the argmax."""
+def _bellman_sweep(indptr, indices, data, r, A, V, policy, rows):  # pragma: no cover - compiled
+    """One in-place Gauss-Seidel Bellman sweep; returns max |change|. Records the argmax in
+    ``policy`` and, where it changed, copies its row into the slotted ``rows`` (see
+    :func:`_slotted_rows`)."""
+    start, count, idx, dat, rew = rows
     change = 0.0
     A_ = _u(A)
     for k in range(_u(V.size)):
@@ -354,38 +365,39 @@ def _bellman_sweep(indptr, indices, data, r, A, V, policy):  # pragma: no cover 
                 best_a = a
         change = max(change, abs(best - V[k]))
         V[k] = best
-        policy[k] = best_a
+        if policy[k] != best_a:
+            policy[k] = best_a
+            row = k * A_ + _u(best_a)
+            rew[k] = r[row]
+            first = _u(start[k])
+            count[k] = _copy_row(indptr, indices, data, row, 1.0, idx, dat, first) - first
     return change
 
 
-@numba.njit(cache=True)
-def _policy_rows(indptr, indices, data, r, A, policy, scale):  # pragma: no cover - compiled
-    """The rows ``k*A + policy[k]`` as a compact CSR (one row per state), so that the policy
-    sweeps stream through memory instead of skipping over the other actions' rows; the
-    probabilities are multiplied by ``scale``. The row pointer has the dtype of ``indptr``."""
-    S = _u(policy.size)
-    A_ = _u(A)
-    ptr = np.zeros(S + _u(1), dtype=indptr.dtype)
-    for k in range(S):
-        row = k * A_ + _u(policy[k])
-        ptr[k + _u(1)] = ptr[k] + indptr[row + _u(1)] - indptr[row]
-    idx = np.empty(ptr[S], dtype=indices.dtype)
-    dat = np.empty(ptr[S], dtype=np.float64)
-    rew = np.empty(S, dtype=np.float64)
-    fill = _u(0)
-    for k in range(S):
-        row = k * A_ + _u(policy[k])
-        rew[k] = r[row]
-        fill = _copy_row(indptr, indices, data, row, scale, idx, dat, fill)
-    return ptr, idx, dat, rew
+def _slotted_rows(indptr: np.ndarray, indices: np.ndarray, S: int, A: int) -> tuple:
+    """Empty storage ``(start, count, idx, dat, rew)`` for one row per state, the greedy
+    action's: state k's slot starts at ``start[k]`` and holds its longest row, so that a
+    Bellman step copies only the rows of the states whose action changed (``count[k]`` entries;
+    ``rew[k]`` the reward)."""
+    slot = np.diff(indptr).reshape(S, A).max(axis=1)
+    start = np.zeros(S + 1, dtype=np.int64)
+    np.cumsum(slot, out=start[1:])
+    size = int(start[-1])
+    return (start, np.zeros(S, dtype=np.int64), np.empty(size, dtype=indices.dtype),
+            np.empty(size), np.empty(S))  # fmt: skip
 
 
 @numba.njit(cache=True)
-def _policy_sweeps(ptr, idx, dat, rew, V, sweeps):  # pragma: no cover - compiled
-    """``sweeps`` in-place Gauss-Seidel evaluation sweeps of a policy given by its compact rows."""
+def _policy_sweeps(start, count, idx, dat, rew, V, sweeps):  # pragma: no cover - compiled
+    """``sweeps`` in-place Gauss-Seidel evaluation sweeps of a policy given by its slotted rows
+    (:func:`_slotted_rows`)."""
     for _ in range(sweeps):
         for k in range(_u(V.size)):
-            V[k] = rew[k] + _row_dot(ptr, idx, dat, k, V)
+            value = rew[k]
+            first = _u(start[k])
+            for j in range(first, first + _u(count[k])):
+                value += dat[j] * V[_u(idx[j])]
+            V[k] = value
 
 
 @numba.njit(cache=True)
@@ -408,7 +420,7 @@ def _policy_step(start, count, idx, dat, rew, V, out):  # pragma: no cover - com
 
 @numba.njit(cache=True)
 def _jacobi_bellman(
-    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, rows
+    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, track, rows
 ):  # pragma: no cover - compiled
     """One Jacobi Bellman step over the active pairs, with the previous step's elimination.
 
@@ -417,10 +429,10 @@ def _jacobi_bellman(
     ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
     ``PV = P @ V`` where that is given (a non-empty array: scipy's product, faster while every
     pair is active) and computed here otherwise; ``q`` keeps each active pair's value and
-    ``best`` the maximum, for the next step's test. Updates the greedy ``policy`` in place and
-    keeps its rows in ``rows = (start, count, idx, dat, rew)``: state k's slot starts at
-    ``start[k]`` and holds its longest row, so that only the rows of the states whose action
-    changed are copied (probabilities times gamma). Returns min and max of ``out - V``, the
+    ``best`` the maximum, for the next step's test (only with ``track``: while the elimination
+    bound exceeds every possible gap, the test is skipped). Updates the greedy ``policy`` in
+    place and, where it changed, copies its row, probabilities times gamma, into the slotted
+    ``rows`` (:func:`_slotted_rows`). Returns min and max of ``out - V``, the
     number of states whose action changed and the number of pairs deactivated.
     """
     start, count, idx, dat, rew = rows
@@ -437,7 +449,7 @@ def _jacobi_bellman(
             row = k * A_ + a
             if not active[row]:
                 continue
-            if best[k] - q[row] > threshold:
+            if best[k] - q[row] > threshold:  # threshold = inf where the last step did not track
                 active[row] = False
                 dropped += 1
                 continue
@@ -445,12 +457,14 @@ def _jacobi_bellman(
                 value = r[row] + gamma * PV[row]
             else:
                 value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
-            q[row] = value
+            if track:
+                q[row] = value
             if value > top:
                 top = value
                 top_a = a
         out[k] = top
-        best[k] = top
+        if track:
+            best[k] = top
         if policy[k] != top_a:
             policy[k] = top_a
             changed += 1
@@ -712,7 +726,8 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
     )
     # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
     V = np.full(S, _lowest_reward(mdp) / (1.0 - gamma))
-    policy = np.zeros(S, dtype=np.int64)
+    policy = np.full(S, -1, dtype=np.int64)  # no action yet: the first sweep copies every row
+    rows = _slotted_rows(indptr, indices, S, A)
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
     stall = _Stall(tol)
     certifications = sweeps = iteration = 0
@@ -721,8 +736,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         if iteration >= max_iter:
             raise _limit(tol, max_iter, history[-1] if history else np.inf)
         iteration += 1
-        estimate = _bellman_sweep(indptr, indices, data, r, A, V, policy)
-        rows = _policy_rows(indptr, indices, data, r, A, policy, 1.0)
+        estimate = _bellman_sweep(indptr, indices, data, r, A, V, policy, rows)
         _policy_sweeps(*rows, V, policy_sweeps)
         sweeps += 1 + policy_sweeps
         history.append(estimate)
@@ -758,14 +772,11 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     active = np.ones(S * A, dtype=np.bool_)
     q, best = np.empty(S * A), np.empty(S)
     n_active = S * A
-    # The greedy policy's rows: state k's slot holds its longest row (see _jacobi_bellman).
-    slot = np.diff(P.indptr).reshape(S, A).max(axis=1)
-    start = np.zeros(S + 1, dtype=np.int64)
-    np.cumsum(slot, out=start[1:])
-    rows = (start, np.zeros(S, dtype=np.int64), np.empty(start[-1], dtype=P.indices.dtype),
-            np.empty(start[-1]), np.empty(S))  # fmt: skip
+    rows = _slotted_rows(P.indptr, P.indices, S, A)  # the greedy rows, times gamma
     no_product = np.empty(0)
     threshold = np.inf  # nothing to eliminate before the first step
+    tracked = False  # whether the last step kept q and best for the elimination test
+    r_span = float(np.max(mdp.finite_r, initial=0.0) - _lowest_reward(mdp))
     # Rounding in q and best: a gap must exceed the elimination bound by this much.
     r_scale = float(np.max(np.abs(mdp.finite_r), initial=0.0))
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
@@ -776,12 +787,21 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         if iteration >= max_iter:
             raise _limit(tol, max_iter, estimate)
         iteration += 1
-        # scipy's product while most pairs are active; the compiled rows of the active ones after.
-        PV = P @ V if 2 * n_active > S * A else no_product
+        # scipy's product while most pairs are active, the compiled rows of the active ones
+        # after; none at the start, where V is constant and P V = V (rows sum to one).
+        if iteration == 1:
+            PV = np.full(S * A, V[0])
+        else:
+            PV = P @ V if 2 * n_active > S * A else no_product
+        # Track the values for the next elimination test only once its bound, predicted from
+        # the last one, may come near the largest possible gap, span(r) + γ span(V).
+        gaps = r_span + gamma * float(V.max() - V.min())
+        track = threshold < _TRACK_FACTOR * gaps
         lo, hi, changed, dropped = _jacobi_bellman(
             P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
-            threshold, rows,
+            threshold if tracked else np.inf, track, rows,
         )  # fmt: skip
+        tracked = track
         n_active -= dropped
         estimate = hi - lo
         sweeps += 1
@@ -802,6 +822,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
             target *= 0.5
             active[:] = True
             n_active = S * A
+            tracked = False  # the values kept are stale for the pairs brought back
         # The next step's elimination: V* <= V + hi/(1-γ) and V* >= TV + γ lo/(1-γ) make
         # an action whose gap exceeds γ (hi - lo)/(1-γ) suboptimal for good.
         scale = r_scale + float(np.max(np.abs(TV)))

@@ -243,13 +243,60 @@ def test_probe_depth_matches_the_bfs_or_defers(gamma):
         check(mdp, sol)
 
 
-def test_jacobi_reuses_the_policy_kernel_when_the_policy_is_stable(monkeypatch):
+def test_jacobi_eliminates_only_suboptimal_actions_and_still_certifies(monkeypatch):
+    """Action elimination deactivates pairs, never an optimal one, and the answer is exact."""
     import exactrl._gauss_seidel as gs
 
     mdp = random_sparse(S=3000, A=4, k=3, gamma=0.99, seed=4)
-    calls = []
-    real = gs._policy_rows
-    monkeypatch.setattr(gs, "_policy_rows", lambda *a: calls.append(1) or real(*a))
+    seen = []
+    real = gs._jacobi_bellman
+    monkeypatch.setattr(gs, "_jacobi_bellman", lambda *a: seen.append(a[10]) or real(*a))
     sol = gs._solve(mdp, TOL, 100_000, None, "jacobi")
     check(mdp, sol)
-    assert len(calls) < sol.iterations  # at least one step kept the previous greedy policy
+    assert sol.extras["certifications"] == 1  # a wrong elimination fails it and restores all
+    active = seen[-1].reshape(mdp.num_states, mdp.num_actions)  # after the last step's test
+    Q = mdp.backup(oracle_values(mdp))
+    optimal = Q >= Q.max(axis=1, keepdims=True) - 1e-9
+    assert active.sum() < 0.5 * active.size  # most suboptimal pairs were dropped
+    assert active[optimal].all()  # no optimal pair was
+
+
+def test_jacobi_elimination_with_tied_and_nearly_tied_actions():
+    """Duplicated actions (exact ties) and copies shifted by 1e-10 in reward: elimination must
+    keep a best action in every state; the certified answer is checked against the oracle."""
+    base = random_sparse(S=2000, A=3, k=4, gamma=0.999, seed=7)
+    S, A = base.num_states, base.num_actions
+    P = base.P.toarray().reshape(S, A, S)
+    P = np.concatenate([P, P, P], axis=1)  # actions a, a + A (tie), a + 2A (nearly tied)
+    r = np.concatenate([base.r, base.r, base.r - 1e-10], axis=1)
+    mdp = TabularMDP(P=P, r=r, gamma=base.gamma)
+    sol = _solve(mdp, TOL, 100_000, None, "jacobi")
+    check(mdp, sol)
+    assert sol.extras["certifications"] == 1  # no optimal action was lost on the way
+
+
+def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
+    """After a Bellman sweep each state's slot holds the row of its greedy action; a second
+    sweep with the same actions copies nothing (a marker written into the slots survives)."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=200, A=3, k=4, gamma=0.9, seed=2)
+    S, A = mdp.num_states, mdp.num_actions
+    P = mdp.P
+    rows = gs._slotted_rows(P.indptr, P.indices, S, A)
+    start, count, idx, dat, rew = rows
+    V = np.zeros(S)
+    policy = np.full(S, -1, dtype=np.int64)
+    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows)
+    for k in range(S):
+        row = P[k * A + policy[k]]
+        seg = slice(start[k], start[k] + count[k])
+        assert idx[seg].tolist() == row.indices.tolist() and dat[seg].tolist() == row.data.tolist()
+        assert rew[k] == mdp.r[k, policy[k]]
+    before = policy.copy()
+    dat[start[:-1]] = -1.0  # a marker in every slot
+    V_same = V.copy()
+    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows)
+    kept = policy == before
+    assert kept.any() and (dat[start[:-1]][kept] == -1.0).all()
+    assert not np.array_equal(V, V_same)  # the sweep did run
