@@ -129,23 +129,58 @@ def bandwidth() -> float:
     return 2 * a.nbytes / best
 
 
-def sweep_bound(mdp, bw: float) -> tuple[float, float, float]:
-    """(bytes of one Bellman sweep, its streaming time at ``bw``, the measured GS sweep time)."""
+def _best_time(call, repeat: int = 5) -> float:
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
+    """Each kernel of one MPI step against the bandwidth bound: ``(kernel, bytes it reads and
+    writes, their streaming time at bw, its measured time)``, best of 5.
+
+    Kernels: the Gauss-Seidel Bellman sweep (relabelled, self-loops divided out, as the maze
+    route runs it); the Jacobi Bellman step over all pairs (the shallow route's first steps);
+    the Jacobi policy step (one row per state). Bytes: P's data and indices, the row pointer, r,
+    V read and written, the policy; the Jacobi policy step reads the slotted rows.
+    """
     S, A = mdp.num_states, mdp.num_actions
-    order, _ = gs._order_and_depth(mdp)
     P = mdp.P
+    order, _ = gs._order_and_depth(mdp)
     ip, ix, data, r = gs._relabel(
         P.indptr, P.indices, P.data, mdp.r.ravel(), order, mdp.gamma, A, True
     )
     V = np.zeros(S)
     policy = np.zeros(S, dtype=np.int64)
+    rows = gs._slotted_rows(ip, ix, S, A)
+    gs._bellman_sweep(ip, ix, data, r, A, V, np.full(S, -1, dtype=np.int64), rows)
+    out = []
     nbytes = data.nbytes + ix.nbytes + ip.nbytes + r.nbytes + 2 * V.nbytes + policy.nbytes
-    best = np.inf
-    for _ in range(5):
-        t = time.perf_counter()
-        gs._bellman_sweep(ip, ix, data, r, A, V, policy)
-        best = min(best, time.perf_counter() - t)
-    return nbytes, nbytes / bw, best
+    t = _best_time(lambda: gs._bellman_sweep(ip, ix, data, r, A, V, policy, rows))
+    out.append(("Gauss-Seidel Bellman sweep", nbytes, nbytes / bw, t))
+    # Jacobi steps on the natural order (as the shallow route runs them, one thread).
+    rows = gs._slotted_rows(P.indptr, P.indices, S, A)
+    r_flat = mdp.r.ravel()
+    TV, W = np.empty(S), np.empty(S)
+    active = np.ones(S * A, dtype=np.bool_)
+    q, best = np.empty(S * A), np.empty(S)
+    step = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, np.empty(0), TV,
+            np.full(S, -1, dtype=np.int64), active, q, best, np.inf, False, rows)  # fmt: skip
+    gs._bellman_range(*step, 0, S)  # fills the greedy rows
+    nbytes = (P.data.nbytes + P.indices.nbytes + P.indptr.nbytes + r_flat.nbytes + active.nbytes
+              + 2 * V.nbytes + policy.nbytes)  # fmt: skip
+    t = _best_time(lambda: gs._bellman_range(*step, 0, S))
+    out.append(("Jacobi Bellman step (all pairs)", nbytes, nbytes / bw, t))
+    start, count, idx, dat, rew = rows
+    used = int(count.sum())
+    nbytes = used * (idx.itemsize + dat.itemsize) + start.nbytes + count.nbytes + rew.nbytes
+    nbytes += 2 * V.nbytes
+    t = _best_time(lambda: gs._policy_range(*rows, V, W, 0, S))
+    out.append(("Jacobi policy step", nbytes, nbytes / bw, t))
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -156,13 +191,23 @@ def sweep_bound(mdp, bw: float) -> tuple[float, float, float]:
 def problem_list(quick: bool):
     if quick:
         return [("random", 1000), ("random", 10_000), ("gridmaze", 100)]
-    return [("random", 1000), ("random", 10_000), ("random", 100_000), ("gridmaze", 350),
+    return [("random", 10_000), ("random", 100_000), ("random", 1_000_000), ("gridmaze", 350),
             ("gridmaze", 1000)]  # fmt: skip
+
+
+#: Discounts per problem kind: issue 12's random family at 0.9, 0.99, 0.999; mazes at 0.9, 0.99.
+GAMMAS = {"random": (0.9, 0.99, 0.999), "gridmaze": (0.9, 0.99)}
+
+#: The random family: 5 actions, 8 uniformly drawn successors per pair (issue 12).
+RANDOM_ACTIONS, RANDOM_SUCCESSORS = 5, 8
 
 
 def build(kind: str, size: int, gamma: float):
     if kind == "random":
-        return problems.random_sparse_mdp(size, A=5, k=5, gamma=gamma, seed=0), "random"
+        mdp = problems.random_sparse_mdp(
+            size, A=RANDOM_ACTIONS, k=RANDOM_SUCCESSORS, gamma=gamma, seed=0
+        )
+        return mdp, "random"
     mdp, source = problems.gridmaze(size, slip=0.2, seed=0, gamma=gamma)
     return mdp, source
 
@@ -174,6 +219,7 @@ def warm_up() -> None:
         gs.gauss_seidel_mpi(small)
         gs._solve(small, 1e-8, 10_000, None, "jacobi")
         gs._solve(problems.random_sparse_mdp(50, gamma=gamma), 1e-8, 10_000, None, "gauss-seidel")
+        gs._solve(problems.random_sparse_mdp(50, gamma=gamma), 1e-8, 10_000, None, "jacobi")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -203,16 +249,16 @@ def main(argv: list[str] | None = None) -> int:
     second = problem_list(args.quick)[-2]
     capped = set()  # (kind, gamma, solver) that hit the cap: skipped at larger sizes
     for kind, size in problem_list(args.quick):
-        for gamma in (0.9, 0.99):
+        for gamma in GAMMAS[kind]:
             mdp, source = build(kind, size, gamma)
             _MDP = mdp
             S, A = mdp.num_states, mdp.num_actions
             label = f"{kind}({size})" + ("" if kind == "random" else f" [{source}]")
-            ref = gs.gauss_seidel_mpi(mdp, tol=1e-10)
+            ref = gs.gauss_seidel_mpi(mdp, tol=1e-10 if gamma < 0.999 else 1e-9)
             V_ref = np.asarray(ref.V)
             if gamma == 0.99:
-                nbytes, t_bw, t_sweep = sweep_bound(mdp, bw)
-                sweep_rows.append((label, S, nbytes, t_bw, t_sweep))
+                for kernel, nbytes, t_bw, t_sweep in sweep_bound(mdp, bw):
+                    sweep_rows.append((label, S, kernel, nbytes, t_bw, t_sweep))
             results = {}
             accuracies = [acc] + ([1e-6] if (kind, size) == second and gamma == 0.99 else [])
             for target in accuracies:
@@ -280,15 +326,16 @@ def main(argv: list[str] | None = None) -> int:
         )
     lines += [
         "",
-        "One Gauss-Seidel Bellman sweep against the memory-bandwidth bound (γ = 0.99 problems):",
+        "Each kernel of an MPI step against the memory-bandwidth bound (γ = 0.99 problems, one "
+        "thread; bytes read and written once):",
         "",
-        "| problem | S | bytes per sweep | streaming time at copy bandwidth (ms) | measured sweep (ms) | ratio |",  # noqa: E501
-        "|---|---:|---:|---:|---:|---:|",
+        "| problem | S | kernel | bytes | streaming time at copy bandwidth (ms) | measured (ms) | ratio |",  # noqa: E501
+        "|---|---:|---|---:|---:|---:|---:|",
     ]
-    for label, S, nbytes, t_bw, t_sweep in sweep_rows:
+    for label, S, kernel, nbytes, t_bw, t_sweep in sweep_rows:
         lines.append(
-            f"| {label} | {S} | {nbytes / 1e6:.1f} MB | {1e3 * t_bw:.2f} | {1e3 * t_sweep:.2f} | "
-            f"{t_sweep / t_bw:.1f}x |"
+            f"| {label} | {S} | {kernel} | {nbytes / 1e6:.1f} MB | {1e3 * t_bw:.2f} | "
+            f"{1e3 * t_sweep:.2f} | {t_sweep / t_bw:.1f}x |"
         )
     lines += [
         "",

@@ -124,6 +124,10 @@ _ELIMINATION_ROUNDOFF = 1e-12
 #: this factor per step on fast-mixing MDPs; earlier steps could not eliminate anything).
 _TRACK_FACTOR = 10.0
 
+#: The Jacobi kernels (shallow MDPs) run on numba's threads from this many states on
+#: (``NUMBA_NUM_THREADS`` sets their number). Below it they run in the calling thread.
+PARALLEL_MIN_STATES = 20_000
+
 #: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
 PROBE_LEVELS = 12
 
@@ -400,14 +404,28 @@ def _policy_sweeps(start, count, idx, dat, rew, V, sweeps):  # pragma: no cover 
             V[k] = value
 
 
+@numba.njit(cache=True, parallel=True)
+def _policy_step(start, count, idx, dat, rew, V, out, chunks):  # pragma: no cover - compiled
+    """One Jacobi application ``out = rew + P_pi V`` of a policy given by its slotted rows
+    (probabilities already multiplied by gamma, see :func:`_jacobi_bellman`), in ``chunks``
+    parallel ranges of states; returns min and max of ``out - V``."""
+    S = V.size
+    lo = np.empty(chunks)
+    hi = np.empty(chunks)
+    size = (S + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        lo[c], hi[c] = _policy_range(
+            start, count, idx, dat, rew, V, out, min(S, c * size), min(S, (c + 1) * size)
+        )
+    return lo.min(), hi.max()
+
+
 @numba.njit(cache=True)
-def _policy_step(start, count, idx, dat, rew, V, out):  # pragma: no cover - compiled
-    """One Jacobi application ``out = rew + P_pi V`` of a policy whose row of state k holds
-    ``count[k]`` entries from ``start[k]`` (probabilities already multiplied by gamma, see
-    :func:`_jacobi_bellman`); returns min and max of ``out - V``."""
+def _policy_range(start, count, idx, dat, rew, V, out, k0, k1):  # pragma: no cover - compiled
+    """:func:`_policy_step` on the states ``k0 .. k1 - 1``."""
     lo = np.inf
     hi = -np.inf
-    for k in range(_u(V.size)):
+    for k in range(_u(k0), _u(k1)):
         value = rew[k]
         first = _u(start[k])
         for j in range(first, first + _u(count[k])):
@@ -418,9 +436,25 @@ def _policy_step(start, count, idx, dat, rew, V, out):  # pragma: no cover - com
     return lo, hi
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _jacobi_bellman(
-    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, track, rows
+    indptr,
+    indices,
+    data,
+    r,
+    A,
+    gamma,
+    V,
+    PV,
+    out,
+    policy,
+    active,
+    q,
+    best,
+    threshold,
+    track,
+    rows,
+    chunks,
 ):  # pragma: no cover - compiled
     """One Jacobi Bellman step over the active pairs, with the previous step's elimination.
 
@@ -434,7 +468,46 @@ def _jacobi_bellman(
     place and, where it changed, copies its row, probabilities times gamma, into the slotted
     ``rows`` (:func:`_slotted_rows`). Returns min and max of ``out - V``, the
     number of states whose action changed and the number of pairs deactivated.
+
+    The states are split into ``chunks`` contiguous ranges run in parallel (numba's threads);
+    each state's arithmetic is the same in any split, so the result does not depend on it.
     """
+    S = V.size
+    lo = np.empty(chunks)
+    hi = np.empty(chunks)
+    changed = np.empty(chunks, dtype=np.int64)
+    dropped = np.empty(chunks, dtype=np.int64)
+    size = (S + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        lo[c], hi[c], changed[c], dropped[c] = _bellman_range(
+            indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold,
+            track, rows, min(S, c * size), min(S, (c + 1) * size),
+        )  # fmt: skip
+    return lo.min(), hi.max(), changed.sum(), dropped.sum()
+
+
+@numba.njit(cache=True)
+def _bellman_range(
+    indptr,
+    indices,
+    data,
+    r,
+    A,
+    gamma,
+    V,
+    PV,
+    out,
+    policy,
+    active,
+    q,
+    best,
+    threshold,
+    track,
+    rows,
+    k0,
+    k1,
+):  # pragma: no cover - compiled
+    """:func:`_jacobi_bellman` on the states ``k0 .. k1 - 1``."""
     start, count, idx, dat, rew = rows
     use_PV = PV.size > 0
     A_ = _u(A)
@@ -442,7 +515,7 @@ def _jacobi_bellman(
     hi = -np.inf
     changed = 0
     dropped = 0
-    for k in range(_u(V.size)):
+    for k in range(_u(k0), _u(k1)):
         top = -np.inf
         top_a = 0
         for a in range(A_):
@@ -527,6 +600,12 @@ def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no
 # --------------------------------------------------------------------------------------------
 # The solver
 # --------------------------------------------------------------------------------------------
+
+
+def _chunks(S: int) -> int:
+    """Parallel ranges for the Jacobi kernels: one per numba thread, one below
+    :data:`PARALLEL_MIN_STATES` states (where starting the threads costs more than they save)."""
+    return 1 if S < PARALLEL_MIN_STATES else int(numba.get_num_threads())
 
 
 def _lowest_reward(mdp: TabularMDP) -> float:
@@ -774,6 +853,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     n_active = S * A
     rows = _slotted_rows(P.indptr, P.indices, S, A)  # the greedy rows, times gamma
     no_product = np.empty(0)
+    chunks = _chunks(S)
     threshold = np.inf  # nothing to eliminate before the first step
     tracked = False  # whether the last step kept q and best for the elimination test
     r_span = float(np.max(mdp.finite_r, initial=0.0) - _lowest_reward(mdp))
@@ -791,16 +871,18 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         # after; none at the start, where V is constant and P V = V (rows sum to one).
         if iteration == 1:
             PV = np.full(S * A, V[0])
-        else:
-            PV = P @ V if 2 * n_active > S * A else no_product
+        else:  # (scipy's product is single-threaded: with threads the compiled rows are faster)
+            PV = P @ V if chunks == 1 and 2 * n_active > S * A else no_product
         # Track the values for the next elimination test only once its bound, predicted from
         # the last one, may come near the largest possible gap, span(r) + γ span(V).
         gaps = r_span + gamma * float(V.max() - V.min())
         track = threshold < _TRACK_FACTOR * gaps
-        lo, hi, changed, dropped = _jacobi_bellman(
-            P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
-            threshold if tracked else np.inf, track, rows,
-        )  # fmt: skip
+        step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
+                threshold if tracked else np.inf, track, rows)  # fmt: skip
+        if chunks == 1:  # in this thread, without starting numba's threads
+            lo, hi, changed, dropped = _bellman_range(*step, 0, S)
+        else:
+            lo, hi, changed, dropped = _jacobi_bellman(*step, chunks)
         tracked = track
         n_active -= dropped
         estimate = hi - lo
@@ -835,7 +917,10 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         if changed:
             goal = max(goal, _EVALUATION_KAPPA * estimate)
         for _ in range(policy_sweeps):
-            plo, phi = _policy_step(*rows, V, W)
+            if chunks == 1:
+                plo, phi = _policy_range(*rows, V, W, 0, S)
+            else:
+                plo, phi = _policy_step(*rows, V, W, chunks)
             sweeps += 1
             V, W = W, V
             if phi - plo <= goal:

@@ -249,8 +249,8 @@ def test_jacobi_eliminates_only_suboptimal_actions_and_still_certifies(monkeypat
 
     mdp = random_sparse(S=3000, A=4, k=3, gamma=0.99, seed=4)
     seen = []
-    real = gs._jacobi_bellman
-    monkeypatch.setattr(gs, "_jacobi_bellman", lambda *a: seen.append(a[10]) or real(*a))
+    real = gs._bellman_range
+    monkeypatch.setattr(gs, "_bellman_range", lambda *a: seen.append(a[10]) or real(*a))
     sol = gs._solve(mdp, TOL, 100_000, None, "jacobi")
     check(mdp, sol)
     assert sol.extras["certifications"] == 1  # a wrong elimination fails it and restores all
