@@ -38,12 +38,30 @@ Where the largest BFS distance (the *depth*) is below :math:`1/(1-\gamma)`, Jaco
 instead (see :func:`gauss_seidel_mpi`). A bottom-up BFS probe on the forward graph (level l: the
 unvisited states with a successor at level l - 1) finds the depth of such fast-mixing MDPs in a few
 streaming passes, without building the reverse graph; it gives up when the frontier grows slowly
-(a maze) or after :data:`PROBE_LEVELS` levels, and then the full BFS decides. The Jacobi Bellman
-step is scipy's CSR product :math:`PV` followed by a compiled max over actions; the greedy
-policy's rows :math:`P[sA + \pi(s)]` are extracted (again only when :math:`\pi` changed) and
-applied by scipy's CSR product at most :data:`JACOBI_POLICY_SWEEPS` times, stopping early once
-:math:`\operatorname{span}(T_\pi V - V)` meets the target, which is then
-:math:`\operatorname{span}(TV - V)` too while :math:`\pi` stays greedy.
+(a maze) or after :data:`PROBE_LEVELS` levels, and then the full BFS decides.
+
+A Jacobi iteration is one Bellman step :math:`TV` followed by an evaluation of its greedy policy
+by Jacobi applications :math:`V \leftarrow r_\pi + \gamma P_\pi V`, each computing
+:math:`\operatorname{span}(T_\pi V - V)` on the way. Three things keep the work small:
+
+- *Action elimination* (Puterman §6.7.2). With :math:`\delta = TV - V`, the bounds
+  :math:`V^* \le V + \max\delta/(1-\gamma)` and :math:`V^* \ge TV + \gamma\min\delta/(1-\gamma)`
+  give :math:`Q^*(s,a) < V^*(s)` for every pair whose gap :math:`TV(s) - Q_V(s,a)` exceeds
+  :math:`\gamma\operatorname{span}\delta/(1-\gamma)`: such a pair is optimal for no V* and is
+  skipped by every later Bellman step (the restricted MDP has the same V*, so the argument
+  repeats). The certificate is always computed with every action; if it fails where the span
+  test passed (only by rounding), every action is brought back.
+- *Adaptive evaluation depth*: while the greedy policy still changes, its evaluation stops once
+  :math:`\operatorname{span}(T_\pi V - V) \le` :data:`_EVALUATION_KAPPA` times
+  :math:`\operatorname{span}(TV - V)` (evaluating a policy that the next step replaces to the
+  final accuracy is wasted); once the policy is unchanged, at the target, which
+  :math:`\operatorname{span}(TV - V)` then also meets while π stays greedy. At most
+  :data:`JACOBI_POLICY_SWEEPS` applications.
+- *Cheap steps*: the greedy policy's rows are kept in per-state slots and copied only where the
+  action changed; the kernels read indices as unsigned integers; from
+  :data:`PARALLEL_MIN_STATES` states on they run in :func:`threads` threads over contiguous
+  ranges of states (each state's arithmetic is the same in any split, so the answer does not
+  depend on the number of threads).
 
 Stopping and the certificate
 ----------------------------
@@ -86,8 +104,10 @@ M. L. Puterman, *Markov Decision Processes*, Wiley 1994, §6.3.3 (Gauss-Seidel v
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -124,8 +144,8 @@ _ELIMINATION_ROUNDOFF = 1e-12
 #: this factor per step on fast-mixing MDPs; earlier steps could not eliminate anything).
 _TRACK_FACTOR = 10.0
 
-#: The Jacobi kernels (shallow MDPs) run on numba's threads from this many states on
-#: (``NUMBA_NUM_THREADS`` sets their number). Below it they run in the calling thread.
+#: The Jacobi kernels (shallow MDPs) run in :func:`threads` threads from this many states on;
+#: below it in the calling thread (handing work to a thread costs tens of microseconds).
 PARALLEL_MIN_STATES = 20_000
 
 #: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
@@ -404,25 +424,11 @@ def _policy_sweeps(start, count, idx, dat, rew, V, sweeps):  # pragma: no cover 
             V[k] = value
 
 
-@numba.njit(cache=True, parallel=True)
-def _policy_step(start, count, idx, dat, rew, V, out, chunks):  # pragma: no cover - compiled
-    """One Jacobi application ``out = rew + P_pi V`` of a policy given by its slotted rows
-    (probabilities already multiplied by gamma, see :func:`_jacobi_bellman`), in ``chunks``
-    parallel ranges of states; returns min and max of ``out - V``."""
-    S = V.size
-    lo = np.empty(chunks)
-    hi = np.empty(chunks)
-    size = (S + chunks - 1) // chunks
-    for c in numba.prange(chunks):
-        lo[c], hi[c] = _policy_range(
-            start, count, idx, dat, rew, V, out, min(S, c * size), min(S, (c + 1) * size)
-        )
-    return lo.min(), hi.max()
-
-
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _policy_range(start, count, idx, dat, rew, V, out, k0, k1):  # pragma: no cover - compiled
-    """:func:`_policy_step` on the states ``k0 .. k1 - 1``."""
+    """One Jacobi application ``out = rew + P_pi V`` on the states ``k0 .. k1 - 1`` of a policy
+    given by its slotted rows (probabilities already multiplied by gamma, see
+    :func:`_bellman_range`); returns min and max of ``out - V`` there."""
     lo = np.inf
     hi = -np.inf
     for k in range(_u(k0), _u(k1)):
@@ -436,78 +442,43 @@ def _policy_range(start, count, idx, dat, rew, V, out, k0, k1):  # pragma: no co
     return lo, hi
 
 
-@numba.njit(cache=True, parallel=True)
-def _jacobi_bellman(
-    indptr,
-    indices,
-    data,
-    r,
-    A,
-    gamma,
-    V,
-    PV,
-    out,
-    policy,
-    active,
-    q,
-    best,
-    threshold,
-    track,
-    rows,
-    chunks,
-):  # pragma: no cover - compiled
-    """One Jacobi Bellman step over the active pairs, with the previous step's elimination.
+@numba.njit(cache=True)
+def _evaluation(start, count, idx, dat, rew, V, W, goal, steps):  # pragma: no cover - compiled
+    """Up to ``steps`` applications of :func:`_policy_range` to all states, alternately from V
+    into W and back, stopped once span(T_pi V - V) <= ``goal``; returns the number done (odd:
+    the last values are in W)."""
+    S = V.size
+    for done in range(1, steps + 1):
+        if done % 2:
+            lo, hi = _policy_range(start, count, idx, dat, rew, V, W, 0, S)
+        else:
+            lo, hi = _policy_range(start, count, idx, dat, rew, W, V, 0, S)
+        if hi - lo <= goal:
+            return done
+    return steps
+
+
+@numba.njit(cache=True, nogil=True)
+def _bellman_range(
+    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, track, rows,
+    k0, k1,
+):  # pragma: no cover - compiled  # fmt: skip
+    """One Jacobi Bellman step over the active pairs of the states ``k0 .. k1 - 1``, with the
+    previous step's action elimination.
 
     For each state, first the pairs whose gap ``best[k] - q[row]`` at the previous step exceeds
     ``threshold`` are deactivated (action elimination, see :func:`gauss_seidel_mpi`), then
     ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
     ``PV = P @ V`` where that is given (a non-empty array: scipy's product, faster while every
-    pair is active) and computed here otherwise; ``q`` keeps each active pair's value and
-    ``best`` the maximum, for the next step's test (only with ``track``: while the elimination
-    bound exceeds every possible gap, the test is skipped). Updates the greedy ``policy`` in
-    place and, where it changed, copies its row, probabilities times gamma, into the slotted
-    ``rows`` (:func:`_slotted_rows`). Returns min and max of ``out - V``, the
-    number of states whose action changed and the number of pairs deactivated.
-
-    The states are split into ``chunks`` contiguous ranges run in parallel (numba's threads);
-    each state's arithmetic is the same in any split, so the result does not depend on it.
+    pair is active and one thread runs) and computed here otherwise; ``q`` keeps each active
+    pair's value and ``best`` the maximum, for the next step's test (only with ``track``: while
+    the elimination bound exceeds every possible gap, the test is skipped). Updates the greedy
+    ``policy`` in place and, where it changed, copies its row, probabilities times gamma, into
+    the slotted ``rows`` (:func:`_slotted_rows`). Returns min and max of ``out - V``, the number
+    of states whose action changed and the number of pairs deactivated, over the range.
+    :func:`_in_ranges` runs ranges in threads: each state's arithmetic is the same in any
+    split, so the result does not depend on it.
     """
-    S = V.size
-    lo = np.empty(chunks)
-    hi = np.empty(chunks)
-    changed = np.empty(chunks, dtype=np.int64)
-    dropped = np.empty(chunks, dtype=np.int64)
-    size = (S + chunks - 1) // chunks
-    for c in numba.prange(chunks):
-        lo[c], hi[c], changed[c], dropped[c] = _bellman_range(
-            indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold,
-            track, rows, min(S, c * size), min(S, (c + 1) * size),
-        )  # fmt: skip
-    return lo.min(), hi.max(), changed.sum(), dropped.sum()
-
-
-@numba.njit(cache=True)
-def _bellman_range(
-    indptr,
-    indices,
-    data,
-    r,
-    A,
-    gamma,
-    V,
-    PV,
-    out,
-    policy,
-    active,
-    q,
-    best,
-    threshold,
-    track,
-    rows,
-    k0,
-    k1,
-):  # pragma: no cover - compiled
-    """:func:`_jacobi_bellman` on the states ``k0 .. k1 - 1``."""
     start, count, idx, dat, rew = rows
     use_PV = PV.size > 0
     A_ = _u(A)
@@ -602,10 +573,38 @@ def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no
 # --------------------------------------------------------------------------------------------
 
 
-def _chunks(S: int) -> int:
-    """Parallel ranges for the Jacobi kernels: one per numba thread, one below
-    :data:`PARALLEL_MIN_STATES` states (where starting the threads costs more than they save)."""
-    return 1 if S < PARALLEL_MIN_STATES else int(numba.get_num_threads())
+def threads() -> int:
+    """Threads of the Jacobi kernels: ``EXACTRL_NUM_THREADS`` if set, else the cores this process
+    may run on (:func:`os.sched_getaffinity` where the system has it)."""
+    value = os.environ.get("EXACTRL_NUM_THREADS", "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise InvalidInputError(
+                f"EXACTRL_NUM_THREADS must be a positive integer; got {value!r} (unset it to use "
+                "every core this process may run on)"
+            )
+        return int(value)
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+
+
+_POOL: dict[int, ThreadPoolExecutor] = {}
+
+
+def _in_ranges(kernel, args: tuple, S: int, n: int) -> list:
+    """``kernel(*args, k0, k1)`` on ``n`` contiguous ranges of ``range(S)``, the first in this
+    thread and the others in a pool of ``n - 1`` threads (the kernels release the GIL); the
+    results in range order. Waiting threads sleep, so a loaded machine slows the step down by
+    at most its share of the cores (numba's own OpenMP threads spin, and were 6x slower than
+    one thread on this 2-core machine with one core busy)."""
+    if n == 1:
+        return [kernel(*args, 0, S)]
+    pool = _POOL.get(n)
+    if pool is None:
+        pool = _POOL[n] = ThreadPoolExecutor(n - 1, thread_name_prefix="exactrl-dp")
+    bounds = [S * i // n for i in range(n + 1)]
+    futures = [pool.submit(kernel, *args, bounds[i], bounds[i + 1]) for i in range(1, n)]
+    return [kernel(*args, bounds[0], bounds[1])] + [f.result() for f in futures]
 
 
 def _lowest_reward(mdp: TabularMDP) -> float:
@@ -655,13 +654,14 @@ def gauss_seidel_mpi(
     source of :func:`sweep_order` (fast-mixing MDPs such as random ones), there is no order to
     exploit and the slowest error is the constant vector, which Jacobi sweeps keep constant and
     the midpoint shift removes for free, while Gauss-Seidel sweeps bend it and must wait for it to
-    decay like :math:`\gamma^n`. There the same loop runs with Jacobi applications (up to
-    :data:`JACOBI_POLICY_SWEEPS` policy applications per iteration, fewer once
-    :math:`\operatorname{span}(T_\pi V - V)` meets the target) and stops on the exact span test
+    decay like :math:`\gamma^n`. There Jacobi iterations run instead (a Bellman step, then an
+    evaluation of its greedy policy by Jacobi applications, with action elimination and an
+    adaptive evaluation depth, module docstring) and stop on the exact span test
     :math:`\operatorname{span}(TV - V) \le 2(1-\gamma)\,\mathrm{tol}`, certifying the shifted
     :math:`V + (\min + \max)(TV - V)/(2(1-\gamma))` (``extras["sweep"]`` says which ran). Such
     MDPs are recognized by a cheap bottom-up BFS probe before the full ordering is built (module
-    docstring).
+    docstring). From :data:`PARALLEL_MIN_STATES` states on the Jacobi kernels run in
+    :func:`threads` threads (``EXACTRL_NUM_THREADS``; the answer is the same for any number).
 
     Parameters
     ----------
@@ -684,8 +684,9 @@ def gauss_seidel_mpi(
         ``bellman_residual`` and ``error_bound`` from :func:`exactrl.dp.certify`, ``tol``, and
         ``sweep_estimate`` (the last stopping estimate); ``extras`` hold ``sweep``
         (``"gauss-seidel"`` or ``"jacobi"``), ``sweeps`` (Bellman and policy sweeps in all),
-        ``depth`` (of the BFS order), ``shift`` (the midpoint shift applied) and
-        ``certifications`` (Jacobi verifications computed).
+        ``depth`` (of the BFS order), ``shift`` (the midpoint shift applied),
+        ``certifications`` (Jacobi verifications computed) and, for Jacobi sweeps,
+        ``eliminated`` (state-action pairs dropped by action elimination) and ``threads``.
 
     Raises
     ------
@@ -773,7 +774,7 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
     else:
         sweeps = JACOBI_POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
         state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps)
-    candidate, bound, shift, estimate, iteration, total_sweeps, certifications, Q = state
+    candidate, bound, shift, estimate, iteration, total_sweeps, certifications, Q, more = state
     return finish_solution(
         "mpi",
         mdp,
@@ -792,6 +793,7 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
             "depth": depth,
             "shift": shift,
             "certifications": certifications,
+            **more,
         },
     )
 
@@ -830,7 +832,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         certifications += 1
         candidate, bound, shift, Q = _verify(mdp, V_natural)
         if bound["error_bound"] <= tol:
-            return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q
+            return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q, {}
         # Schedule the next check from the observed rate of decrease.
         back = min(5, len(history) - 1)
         rate = (history[-1] / history[-1 - back]) ** (1.0 / back) if back else 0.5
@@ -853,7 +855,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     n_active = S * A
     rows = _slotted_rows(P.indptr, P.indices, S, A)  # the greedy rows, times gamma
     no_product = np.empty(0)
-    chunks = _chunks(S)
+    n = 1 if S < PARALLEL_MIN_STATES else threads()
     threshold = np.inf  # nothing to eliminate before the first step
     tracked = False  # whether the last step kept q and best for the elimination test
     r_span = float(np.max(mdp.finite_r, initial=0.0) - _lowest_reward(mdp))
@@ -872,17 +874,16 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         if iteration == 1:
             PV = np.full(S * A, V[0])
         else:  # (scipy's product is single-threaded: with threads the compiled rows are faster)
-            PV = P @ V if chunks == 1 and 2 * n_active > S * A else no_product
+            PV = P @ V if n == 1 and 2 * n_active > S * A else no_product
         # Track the values for the next elimination test only once its bound, predicted from
         # the last one, may come near the largest possible gap, span(r) + γ span(V).
         gaps = r_span + gamma * float(V.max() - V.min())
         track = threshold < _TRACK_FACTOR * gaps
         step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
                 threshold if tracked else np.inf, track, rows)  # fmt: skip
-        if chunks == 1:  # in this thread, without starting numba's threads
-            lo, hi, changed, dropped = _bellman_range(*step, 0, S)
-        else:
-            lo, hi, changed, dropped = _jacobi_bellman(*step, chunks)
+        parts = _in_ranges(_bellman_range, step, S, n)
+        lo, hi = min(p[0] for p in parts), max(p[1] for p in parts)
+        changed, dropped = sum(p[2] for p in parts), sum(p[3] for p in parts)
         tracked = track
         n_active -= dropped
         estimate = hi - lo
@@ -898,7 +899,8 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
             certifications += 1
             bound, Q = certify_with_backup(mdp, candidate)
             if bound["error_bound"] <= tol:
-                return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q
+                more = {"eliminated": S * A - n_active, "threads": n}
+                return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q, more
             # A rounding difference between the two residuals: ask for a margin, and bring
             # back every action in case an elimination was wrong by rounding.
             target *= 0.5
@@ -916,11 +918,15 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         goal = _SAFETY * target
         if changed:
             goal = max(goal, _EVALUATION_KAPPA * estimate)
+        if n == 1:  # the whole evaluation in one compiled call
+            done = _evaluation(*rows, V, W, goal, policy_sweeps)
+            sweeps += done
+            if done % 2:
+                V, W = W, V
+            continue
         for _ in range(policy_sweeps):
-            if chunks == 1:
-                plo, phi = _policy_range(*rows, V, W, 0, S)
-            else:
-                plo, phi = _policy_step(*rows, V, W, chunks)
+            parts = _in_ranges(_policy_range, (*rows, V, W), S, n)
+            plo, phi = min(p[0] for p in parts), max(p[1] for p in parts)
             sweeps += 1
             V, W = W, V
             if phi - plo <= goal:

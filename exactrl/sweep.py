@@ -871,8 +871,14 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-#: The thread-count variables of the BLAS and OpenMP libraries numpy, scipy and torch use.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: The thread-count variables of the BLAS and OpenMP libraries numpy, scipy and torch use, and
+#: of exactrl's own DP kernels (:func:`exactrl._gauss_seidel.threads`).
+THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "EXACTRL_NUM_THREADS",
+)
 
 
 def worker_execute(cell: Cell, out_dir: str | os.PathLike) -> Row:

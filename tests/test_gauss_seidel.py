@@ -300,3 +300,36 @@ def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
     kept = policy == before
     assert kept.any() and (dat[start[:-1]][kept] == -1.0).all()
     assert not np.array_equal(V, V_same)  # the sweep did run
+
+
+def test_threads_give_the_same_answer_bit_for_bit(monkeypatch):
+    """The Jacobi kernels split the states into ranges, one per thread: V, Q and the counts
+    are identical for 1, 2 and 3 threads (each state's arithmetic does not depend on the split)."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=gs.PARALLEL_MIN_STATES + 1, A=3, k=3, gamma=0.99, seed=11)
+    solutions = []
+    for n in ("1", "2", "3"):
+        monkeypatch.setenv("EXACTRL_NUM_THREADS", n)
+        solutions.append(gauss_seidel_mpi(mdp, tol=TOL))
+        assert solutions[-1].extras["threads"] == int(n)
+    first = solutions[0]
+    # The second route (a sparse LU of the oracle fills in on this graph): forced Gauss-Seidel.
+    reference = _solve(mdp, 1e-10, 100_000, None, "gauss-seidel")
+    assert np.max(np.abs(first.V - reference.V)) <= first.certificate["error_bound"] + 1e-10
+    assert first.certificate["error_bound"] <= TOL
+    assert first.extras["sweep"] == "jacobi" and first.extras["eliminated"] > 0
+    for other in solutions[1:]:
+        assert np.array_equal(other.V, first.V) and np.array_equal(other.Q, first.Q)
+        assert other.extras["sweeps"] == first.extras["sweeps"]
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1", "1.5"])
+def test_a_bad_thread_count_is_one_clear_error(monkeypatch, value):
+    import exactrl._gauss_seidel as gs
+
+    monkeypatch.setenv("EXACTRL_NUM_THREADS", value)
+    with pytest.raises(InvalidInputError, match="EXACTRL_NUM_THREADS must be a positive integer"):
+        gs.threads()
+    monkeypatch.delenv("EXACTRL_NUM_THREADS")
+    assert gs.threads() >= 1
