@@ -132,8 +132,10 @@ References
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -148,6 +150,8 @@ __all__ = [
     "CLARABEL_TOLERANCES",
     "DEFAULT_MAX_PAIRS",
     "GAIN_TIE_RTOL",
+    "HIGHS_MAX_PAIRS",
+    "HIGHS_ROUTES",
     "MULTIPLIER_MASS_TOL",
     "POLISH_MAX_STEPS",
     "SUPPORT_TOL",
@@ -181,17 +185,43 @@ MULTIPLIER_MASS_TOL = 1e-3
 SUPPORT_TOL = 1e-8
 
 
+#: The direct HiGHS routes (no CVXPY; module docstring, "Direct HiGHS routes"), by solver name
+#: (case-insensitive): the HiGHS options of the primal solve and of the dual solve. ``highs-ipm``:
+#: HiGHS's interior point (IPX) with crossover, so both answers are vertices; ``highs-simplex``:
+#: the primal simplex on the occupancy primal and the dual simplex on the Bellman dual (both the
+#: pivots of a policy-iteration-like walk over vertices; the other pairing is 2-5x slower here).
+HIGHS_ROUTES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
+    "highs-ipm": (
+        {"solver": "ipm", "run_crossover": "on"},
+        {"solver": "ipm", "run_crossover": "on"},
+    ),
+    "highs-simplex": (
+        {"solver": "simplex", "simplex_strategy": 4},  # primal simplex
+        {"solver": "simplex", "simplex_strategy": 1},  # dual simplex
+    ),
+}
+
+#: Largest S·A the direct HiGHS routes accept by default: 10^6 pairs. The 10^5-state maze
+#: (4·10^5 pairs) takes under a minute with ``highs-simplex``; random MDPs fill in far earlier
+#: (module docstring, "Size").
+HIGHS_MAX_PAIRS = 1_000_000
+
+
 def _resolve_solver(solver: str) -> str:
+    """The canonical name: a key of :data:`HIGHS_ROUTES` or an installed CVXPY solver."""
     import cvxpy as cp
 
     if not isinstance(solver, str):
         raise InvalidInputError(f"solver must be a CVXPY solver name (a string); got {solver!r}")
+    if solver.lower() in HIGHS_ROUTES:
+        return solver.lower()
     installed = cp.installed_solvers()
     name = solver.upper()
     if name not in installed:
         raise InvalidInputError(
             f"unknown or uninstalled CVXPY solver {solver!r}; installed: {', '.join(installed)} "
-            "(case-insensitive); pass one of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
+            f"(case-insensitive), or a direct HiGHS route: {', '.join(HIGHS_ROUTES)}; pass one "
+            "of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
         )
     return name
 
@@ -326,7 +356,7 @@ def solve_occupancy_lp(
     mdp: TabularMDP,
     *,
     solver: str = "CLARABEL",
-    max_pairs: int = DEFAULT_MAX_PAIRS,
+    max_pairs: int | None = None,
     **solver_options: Any,
 ) -> Solution:
     r"""Solve the occupancy-measure LP and, separately, its dual; certify both; polish.
@@ -430,15 +460,39 @@ def solve_occupancy_lp(
     (1.5, [1.0, 2.0])
     """
     name = _resolve_solver(solver)
+    direct = name in HIGHS_ROUTES
+    if max_pairs is None:
+        max_pairs = HIGHS_MAX_PAIRS if direct else DEFAULT_MAX_PAIRS
     if isinstance(max_pairs, bool) or not isinstance(max_pairs, int | np.integer) or max_pairs < 1:
         raise InvalidInputError(f"max_pairs must be a positive integer; got {max_pairs!r}")
+    if direct and mdp.gamma >= 1.0:
+        raise InvalidInputError(
+            f"solver {name!r} (the direct HiGHS route) solves gamma < 1 only; got gamma = "
+            f"{mdp.gamma}; for the multichain average-reward LP (gamma = 1) use the CVXPY "
+            "route, solver='CLARABEL' (--solver CLARABEL)"
+        )
     S, A = mdp.num_states, mdp.num_actions
     SA = S * A
     if SA > max_pairs:
+        if direct:
+            why = (
+                "the direct HiGHS route takes ~50 s for the 1e5-state maze (4e5 pairs) and "
+                "minutes from 1e4 states on random MDPs. Use "
+            )
+        else:
+            why = (
+                "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes "
+                "~2 s at 1e3 states and ~13 min at 1e4 states with 5 actions). Use "
+                + (
+                    ""
+                    if mdp.gamma >= 1.0
+                    else f"the direct HiGHS route (--solver highs-simplex, up to {HIGHS_MAX_PAIRS} "
+                    "pairs by default; ~50 s for a 1e5-state maze), "
+                )
+            )
         raise InvalidInputError(
             f"the LP has S*A = {S}*{A} = {SA} state-action pairs, above max_pairs = {max_pairs}; "
-            "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes ~2 s "
-            "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use "
+            + why
             + (
                 MULTICHAIN_POLICY_ITERATION
                 if mdp.gamma >= 1.0
@@ -447,17 +501,28 @@ def solve_occupancy_lp(
             )
             + ", or pass a larger max_pairs (--max-pairs)"
         )
-    options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
-    options.update(solver_options)
     start = time.perf_counter()
     pairs = _Pairs.of(mdp)
     # The strictly positive weight that makes the dual's solution unique (module docstring).
     weight = 0.5 * (mdp.nu0 + 1.0 / S)
-    solve = _discounted if mdp.gamma < 1.0 else _average
-    fields = solve(mdp, pairs, weight, name, options)
+    if direct:
+        fields = _discounted(
+            mdp, pairs, weight, functools.partial(_highs_pair, route=name, options=solver_options)
+        )
+        label = "highs/" + name.removeprefix("highs-")
+    else:
+        options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
+        options.update(solver_options)
+        if mdp.gamma < 1.0:
+            fields = _discounted(
+                mdp, pairs, weight, functools.partial(_cvxpy_pair, solver=name, options=options)
+            )
+        else:
+            fields = _average(mdp, pairs, weight, name, options)
+        label = f"cvxpy/{name}"
     return Solution(
         algorithm="lp",
-        solver=f"cvxpy/{name}",
+        solver=label,
         status="optimal",
         time_s=time.perf_counter() - start,
         **fields,
@@ -465,33 +530,24 @@ def solve_occupancy_lp(
 
 
 def _discounted(
-    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solver: str, options: dict[str, Any]
+    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solve_pair: Callable[..., _LPPair]
 ) -> dict[str, Any]:
-    """The γ < 1 LP pair, its certificate and the polish: the fields of the Solution."""
-    import cvxpy as cp
+    """The γ < 1 LP pair, its certificate and the polish: the fields of the Solution.
 
+    ``solve_pair(pairs, bellman, flow, rhs, weight)`` solves the primal and, separately, the dual
+    (the CVXPY route :func:`_cvxpy_pair` or the direct HiGHS route :func:`_highs_pair`); the
+    certificate and the polish are the same for both.
+    """
     from exactrl import dp
 
-    S, gamma = mdp.num_states, mdp.gamma
+    gamma = mdp.gamma
     bellman = (pairs.E - gamma * pairs.P).tocsr()  # rows V(s) - γ Σ P V of the feasible pairs
     flow = bellman.T.tocsr()  # (E - γP)ᵀ p = Σ_a p(s',a) - γ Σ P p
     rhs = (1.0 - gamma) * mdp.nu0
-
-    # --- Primal: the occupancy measure. ---
-    p_var = cp.Variable(pairs.index.size)
-    flow_constraint = flow @ p_var == rhs
-    primal = cp.Problem(cp.Maximize(pairs.r @ p_var), [flow_constraint, p_var >= 0])
-    iterations = _solve_lp(primal, solver, options, "occupancy LP (primal)")
-    x = np.asarray(p_var.value, dtype=np.float64)
-    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
+    lp = solve_pair(pairs, bellman, flow, rhs, weight)
+    x, multipliers, V_conic = lp.x, lp.multipliers, lp.V
     p = pairs.scatter(mdp, x)
     primal_value = float(pairs.r @ x)
-
-    # --- Dual: the Bellman inequalities, a separate problem. ---
-    V_var = cp.Variable(S)
-    dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= pairs.r])
-    iterations += _solve_lp(dual, solver, options, "occupancy LP (dual)")
-    V_conic = np.asarray(V_var.value, dtype=np.float64)
     dual_value = float((1.0 - gamma) * (mdp.nu0 @ V_conic))
     Q_conic = mdp.backup(V_conic)
     heavy = p.sum(axis=1) >= MULTIPLIER_MASS_TOL
@@ -507,9 +563,11 @@ def _discounted(
     conic_policy, _ = _policy_from_occupancy(mdp, p)
 
     # --- Polish: exact policy iteration from the LP's policy. ---
+    start = time.perf_counter()
     V, policy, steps = _polish_discounted(mdp, conic_policy)
     Q = mdp.backup(V)
     polished = certify(mdp, V)
+    polish_time = time.perf_counter() - start
     certificate.update(
         polished_bellman_residual=polished["bellman_residual"],
         polished_error_bound=polished["error_bound"],
@@ -526,16 +584,122 @@ def _discounted(
         "conic_objective": primal_value,
         "polished_objective": float((1.0 - gamma) * (mdp.nu0 @ V)),
         "polish_steps": steps,
+        "times_s": {**lp.times_s, "polish": polish_time},
     }
+    if lp.vertex is not None:
+        extras["vertex"] = lp.vertex
     return {
         "V": V,
         "Q": Q,
         "policy": policy,
         "objective": primal_value,
         "certificate": certificate,
-        "iterations": iterations,
+        "iterations": lp.iterations,
         "extras": extras,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class _LPPair:
+    """The solved γ < 1 pair: the primal's x (on the feasible pairs) and its flow multipliers
+    (the dependent route to V), the separately solved dual's V, the iterations summed, the
+    times of the two solves (``times_s["primal"]``, ``["dual"]``) and, for HiGHS, whether both
+    solutions are vertices (None where the solver does not say)."""
+
+    x: np.ndarray
+    multipliers: np.ndarray
+    V: np.ndarray
+    iterations: int
+    times_s: dict[str, float]
+    vertex: bool | None = None
+
+
+def _cvxpy_pair(
+    pairs: _Pairs,
+    bellman: sp.csr_matrix,
+    flow: sp.csr_matrix,
+    rhs: np.ndarray,
+    weight: np.ndarray,
+    *,
+    solver: str,
+    options: dict[str, Any],
+) -> _LPPair:
+    """The γ < 1 primal and dual as two CVXPY problems (module docstring)."""
+    import cvxpy as cp
+
+    S = flow.shape[0]
+    # --- Primal: the occupancy measure. ---
+    start = time.perf_counter()
+    p_var = cp.Variable(pairs.index.size)
+    flow_constraint = flow @ p_var == rhs
+    primal = cp.Problem(cp.Maximize(pairs.r @ p_var), [flow_constraint, p_var >= 0])
+    iterations = _solve_lp(primal, solver, options, "occupancy LP (primal)")
+    x = np.asarray(p_var.value, dtype=np.float64)
+    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
+    primal_time = time.perf_counter() - start
+
+    # --- Dual: the Bellman inequalities, a separate problem. ---
+    start = time.perf_counter()
+    V_var = cp.Variable(S)
+    dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= pairs.r])
+    iterations += _solve_lp(dual, solver, options, "occupancy LP (dual)")
+    V = np.asarray(V_var.value, dtype=np.float64)
+    times = {"primal": primal_time, "dual": time.perf_counter() - start}
+    return _LPPair(x, multipliers, V, iterations, times)
+
+
+def _highs_pair(
+    pairs: _Pairs,
+    bellman: sp.csr_matrix,
+    flow: sp.csr_matrix,
+    rhs: np.ndarray,
+    weight: np.ndarray,
+    *,
+    route: str,
+    options: dict[str, Any],
+) -> _LPPair:
+    r"""The γ < 1 primal and dual as two LPs handed to HiGHS directly (module docstring,
+    "Direct HiGHS routes").
+
+    The primal is :math:`\min -\langle r, p\rangle` s.t. :math:`(E-\gamma P)^\top p =
+    (1-\gamma)\nu_0`, p ≥ 0; HiGHS's row duals y of it satisfy :math:`-r - (E-\gamma P) y \ge
+    0`, so the multipliers on V's scale are :math:`-y`. The dual is :math:`\min \langle c,
+    V\rangle` s.t. :math:`(E-\gamma P) V \ge r`, V free.
+    """
+    from lp_models.highs import solve_highs_lp
+
+    S, n = flow.shape
+    primal_options, dual_options = HIGHS_ROUTES[route]
+    primal = solve_highs_lp(
+        -pairs.r,
+        flow,
+        rhs,
+        rhs,
+        np.zeros(n),
+        np.full(n, np.inf),
+        {**primal_options, **options},
+        "occupancy LP (primal)",
+        POLICY_ITERATION,
+    )
+    dual = solve_highs_lp(
+        weight,
+        bellman,
+        pairs.r,
+        np.full(n, np.inf),
+        np.full(S, -np.inf),
+        np.full(S, np.inf),
+        {**dual_options, **options},
+        "occupancy LP (dual)",
+        POLICY_ITERATION,
+    )
+    return _LPPair(
+        x=primal.x,
+        multipliers=-primal.row_dual,
+        V=dual.x,
+        iterations=primal.iterations + dual.iterations,
+        times_s={"primal": primal.time_s, "dual": dual.time_s},
+        vertex=primal.vertex and dual.vertex,
+    )
 
 
 def _polish_discounted(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
