@@ -106,7 +106,11 @@ interior-point policy that split the mass between tied optimal actions are kept 
 with any mass on a worse action (an interior point leaves about 1e-10 there) and the uniform row of
 a state without mass become the greedy action, so the polish takes two to four evaluations on the
 built-in environments (the whole LP: 0.04 s at 104 states); V then agrees with policy iteration to
-about 1e-14 up to γ = 0.999. Both certificates are reported: the conic one of the solver's
+about 1e-14 up to γ = 0.999. For γ < 1 the polish starts, on the states without mass, from the
+action greedy for the separately solved dual's V (which is :math:`V^*` on every state: the weight
+c > 0), not from the uniform row that ``conic_policy`` reports there: from the uniform row, policy
+iteration needs about one step per cell of the longest path on a maze the start state does not
+explore (10^4 states: 3.7 s of polish against 0.7 s for both LPs). Both certificates are reported: the conic one of the solver's
 (V, p) under the original keys, the polished one under ``polished_*`` keys.
 
 **Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
@@ -560,11 +564,13 @@ def _discounted(
         "multiplier_gap": float(np.max(gap[heavy])) if heavy.any() else 0.0,
         **certify(mdp, V_conic),
     }
-    conic_policy, _ = _policy_from_occupancy(mdp, p)
+    conic_policy, supported = _policy_from_occupancy(mdp, p)
 
-    # --- Polish: exact policy iteration from the LP's policy. ---
+    # --- Polish: exact policy iteration from the LP's policy, greedy for the dual's V where the
+    # primal has no mass (module docstring, "Polish"). ---
     start = time.perf_counter()
-    V, policy, steps = _polish_discounted(mdp, conic_policy)
+    start_policy = np.where(supported[:, None], conic_policy, dp.greedy_policy(Q_conic))
+    V, policy, steps = _polish_discounted(mdp, start_policy)
     Q = mdp.backup(V)
     polished = certify(mdp, V)
     polish_time = time.perf_counter() - start
