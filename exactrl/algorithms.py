@@ -258,15 +258,22 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         ),
         AlgorithmSpec(
             "lp",
-            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs), V polished by exact "
-            "policy iteration; Puterman's multichain LP at gamma = 1",
+            "occupancy-measure LP, primal and dual, in CVXPY (small MDPs) or handed to HiGHS "
+            "directly (--solver highs-simplex / highs-ipm: a 1e5-state maze), V polished by exact "
+            "policy iteration; Puterman's multichain LP at gamma = 1 (CVXPY)",
             "lp_models:solve_occupancy_lp",
             (
-                Option("solver", str, "CLARABEL", "any installed CVXPY solver"),
+                Option(
+                    "solver",
+                    str,
+                    "CLARABEL",
+                    "any installed CVXPY solver (HIGHS is CVXPY's), or a direct HiGHS route: "
+                    "highs-simplex, highs-ipm (gamma < 1)",
+                ),
                 Option(
                     "max_pairs",
                     int,
-                    FROM_SIGNATURE,
+                    "50000 for CVXPY solvers, 1000000 for highs-simplex and highs-ipm",
                     "refuse MDPs with more state-action pairs (Clarabel's time grows fast)",
                 ),
             ),

@@ -1,4 +1,5 @@
-r"""The linear program over occupancy measures, and its dual, as two CVXPY problems.
+r"""The linear program over occupancy measures, and its dual: as two CVXPY problems, or (γ < 1) as
+two sparse LPs handed to HiGHS directly.
 
 **Discounted (γ < 1).** With :math:`E \in \{0,1\}^{SA \times S}`, :math:`E_{(s,a), s} = 1`, the
 normalized discounted occupancy measures :math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t
@@ -110,12 +111,35 @@ about 1e-14 up to γ = 0.999. For γ < 1 the polish starts, on the states withou
 action greedy for the separately solved dual's V (which is :math:`V^*` on every state: the weight
 c > 0), not from the uniform row that ``conic_policy`` reports there: from the uniform row, policy
 iteration needs about one step per cell of the longest path on a maze the start state does not
-explore (10^4 states: 3.7 s of polish against 0.7 s for both LPs). Both certificates are reported: the conic one of the solver's
-(V, p) under the original keys, the polished one under ``polished_*`` keys.
+explore (10^4 states: 3.7 s of polish against 0.7 s for both LPs). Both certificates are
+reported: the conic one of the solver's (V, p) under the original keys, the polished one under
+``polished_*`` keys.
 
 **Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
 their inequalities enter the dual; Q is ``-inf`` on infeasible pairs, and a state with no mass
 gets the uniform policy over its feasible actions (``mdp.uniform_policy()``).
+
+**Direct HiGHS routes** (``solver="highs-simplex"`` or ``"highs-ipm"``, γ < 1). The same two
+LPs, the primal :math:`\min -\langle r, p\rangle` s.t. :math:`(E-\gamma P)^\top p =
+(1-\gamma)\nu_0`, p ≥ 0 and, separately, the dual :math:`\min\langle c, V\rangle` s.t.
+:math:`(E-\gamma P)V \ge r`, assembled as scipy.sparse matrices on the feasible pairs and passed
+to HiGHS's C API through ``highspy`` (:func:`lp_models.highs.solve_highs_lp`), with no CVXPY
+canonicalization. The primal's row duals y give the multipliers :math:`-y` (HiGHS's sign
+convention for a minimization), compared with the dual's V as above. ``highs-simplex`` runs the
+primal simplex on the primal and the dual simplex on the dual (the other pairing was 2-5x
+slower on the mazes and random MDPs measured); ``highs-ipm`` runs HiGHS's interior point (IPX)
+with crossover. Either way both answers are vertices (``extras["vertex"]``), so the conic
+certificate is at roundoff (duality gap 1e-17, ``error_bound`` 0 on the mazes below) instead of
+at an interior-point tolerance, and the polish takes one evaluation. The certificate and the
+polish are those of the CVXPY route (one shared function). γ = 1 is refused with an error that
+names the CVXPY route (``solver="CLARABEL"``).
+
+Why ``highspy`` and not ``scipy.optimize.linprog(method="highs-ipm")``: on the 10^5-state maze
+(``gridmaze:size=360``) both run the same interior point with crossover to the same vertex
+(identical certificates: gap 2e-19, all residuals 0), linprog in 103 s + 119 s (primal + dual),
+highspy in 101 s + 115 s; but only highspy selects the *primal* simplex (linprog's
+``highs-ds`` is the dual simplex only), which is what makes the maze fast (below), and it reports
+whether the solution is basic.
 
 **Size.** The CVXPY LP is the reference for small problems, up to about 10^4 state-action pairs.
 Measured with Clarabel on random sparse MDPs (5 actions, 5 successors per pair, γ = 0.95, 2 CPU
@@ -374,17 +398,24 @@ def solve_occupancy_lp(
         The MDP; γ = 1 selects the (multichain) average-reward LP. Infeasible actions
         (``mdp.actions``) are not LP variables.
     solver : str
-        An installed CVXPY solver (case-insensitive). Clarabel gets :data:`CLARABEL_TOLERANCES`.
-    max_pairs : int
-        Refuse MDPs with more than this many state-action pairs (see "Size" in the module text).
+        An installed CVXPY solver (case-insensitive; Clarabel gets :data:`CLARABEL_TOLERANCES`),
+        or a direct HiGHS route of :data:`HIGHS_ROUTES`, ``"highs-simplex"`` or ``"highs-ipm"``
+        (γ < 1 only; module docstring, "Direct HiGHS routes"). ``"HIGHS"`` is CVXPY's HiGHS.
+    max_pairs : int or None
+        Refuse MDPs with more than this many state-action pairs (see "Size" in the module text);
+        None: :data:`DEFAULT_MAX_PAIRS` for a CVXPY solver, :data:`HIGHS_MAX_PAIRS` for a direct
+        HiGHS route.
     **solver_options
-        Passed to ``Problem.solve`` (override the tolerances, e.g. ``max_iter=500``).
+        Passed to ``Problem.solve`` (override the tolerances, e.g. ``max_iter=500``); for a direct
+        HiGHS route, HiGHS options (``Highs.setOptionValue``, e.g. ``time_limit=60.0``) set for
+        both solves over the route's own.
 
     Returns
     -------
     Solution
-        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``, ``iterations`` the solver's iterations
-        summed over the problems solved; ``-inf`` in Q on infeasible pairs.
+        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"`` (direct HiGHS: ``"highs/simplex"``,
+        ``"highs/ipm"``), ``iterations`` the solver's iterations summed over the problems solved
+        (HiGHS: simplex + interior point + crossover); ``-inf`` in Q on infeasible pairs.
 
         - ``V``, ``Q``, ``policy``: the *polished* ones (module docstring, "Polish"): the policy
           after exact policy iteration from the LP's policy and its exact value,
@@ -422,7 +453,10 @@ def solve_occupancy_lp(
           ``conic_V``, ``conic_Q``, ``conic_policy`` (:math:`p^*/\sum_a p^*`; γ = 1 Thm 9.3.8,
           entries at most :data:`SUPPORT_TOL` of their row dropped), ``conic_objective``
           (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
-          ``polished_objective``, ``polish_steps`` (policy evaluations). γ = 1 also: ``gain``
+          ``polished_objective``, ``polish_steps`` (policy evaluations). γ < 1 also:
+          ``times_s`` (seconds of the ``primal`` and the ``dual`` solve, CVXPY's
+          canonicalization included, and of the ``polish``); direct HiGHS also ``vertex``
+          (both solutions basic). γ = 1 also: ``gain``
           (the scalar :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)),
           ``conic_gain_vector``, ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``,
           ``recurrent_class`` (the returned policy's class of each state, -1 if transient) and
@@ -431,10 +465,11 @@ def solve_occupancy_lp(
     Raises
     ------
     InvalidInputError
-        Unknown or uninstalled solver, options the solver rejects, or more than ``max_pairs``
-        state-action pairs.
+        Unknown or uninstalled solver, options the solver rejects, more than ``max_pairs``
+        state-action pairs, or γ = 1 with a direct HiGHS route.
     SolverError
-        A CVXPY status other than ``"optimal"`` (the message names it and the solver).
+        A CVXPY status other than ``"optimal"``, or a HiGHS model status other than "Optimal"
+        (the message names it and the solver).
 
     Examples
     --------
@@ -452,6 +487,14 @@ def solve_occupancy_lp(
     True
     >>> sol.certificate["duality_gap"] < 1e-7, bool(abs(sol.V[0] + 60 / 7) < 1e-12)
     (True, True)
+
+    The same LP handed to HiGHS directly: a vertex, so V is exact before the polish too.
+
+    >>> direct = solve_occupancy_lp(mdp, solver="highs-simplex")
+    >>> direct.solver, direct.extras["vertex"], int(direct.policy[0].argmax())
+    ('highs/simplex', True, 0)
+    >>> bool(np.allclose(direct.extras["conic_V"], [-60 / 7, -20.0], rtol=0.0, atol=1e-12))
+    True
 
     Two absorbing states paying 1 and 2, started half in each (γ = 1): the optimal average
     reward from ν0 is 1.5, the gain vector (1, 2).

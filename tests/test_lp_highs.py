@@ -188,3 +188,16 @@ def test_cli_errors_are_one_line(capsys, argv, needle):
     assert status == 2 and out == ""
     assert needle in err and "highs" in err.lower()
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_cli_help_states_the_defaults():
+    """exactrl/algorithms.py cannot import lp_models: its help text repeats the defaults."""
+    from exactrl.algorithms import get_algorithm
+    from lp_models.occupancy import HIGHS_MAX_PAIRS
+
+    spec = get_algorithm("lp")
+    option = next(o for o in spec.options if o.name == "max_pairs")
+    assert f"{DEFAULT_MAX_PAIRS} for CVXPY" in str(option.default)
+    assert f"{HIGHS_MAX_PAIRS} for highs-simplex" in str(option.default)
+    solver_help = next(o.help for o in spec.options if o.name == "solver")
+    assert all(route in solver_help for route in ROUTES)
