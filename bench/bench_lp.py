@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *machine("scipy", "highspy", "cvxpy", "clarabel"),
         f"- cap {args.cap:.0f} s per route and problem (half that for the 1e5 random MDP); "
-        f"CLARABEL only up to its default max_pairs; γ = 0.99; V* from MPI certified to "
+        f"CLARABEL on random MDPs only up to its default max_pairs; γ = 0.99; V* from MPI to "
         f"{REFERENCE_TOL:g}",
         "",
         "| problem | S | pairs | route | total s | primal / dual / polish / other s | "
@@ -130,9 +130,11 @@ def main(argv: list[str] | None = None) -> int:
     for label, make in problem_list(args.quick):
         mdp = make()
         pairs = int(mdp.actions.sum())
-        # Clarabel only where it accepts the MDP by default; the 1e5 random MDP gets half the cap
-        # (it fills in: both HiGHS routes are far over it).
-        routes = ROUTES if pairs <= DEFAULT_MAX_PAIRS else ROUTES[:2]
+        # Clarabel on every maze (a near-planar graph: its KKT factorization does not fill in, so
+        # it scales there, past its default max_pairs) and on random MDPs up to that default; the
+        # 1e5 random MDP gets half the cap (it fills in: both HiGHS routes are far over it).
+        maze = label.startswith("gridmaze")
+        routes = ROUTES if maze or pairs <= DEFAULT_MAX_PAIRS else ROUTES[:2]
         cap = args.cap / 2 if mdp.num_states >= 100_000 and "random" in label else args.cap
         for row in solve_lp_routes(mdp, cap, routes):
             line = f"| {label} | {mdp.num_states} | {pairs} | {row['route']} " + _cells(row)

@@ -1,4 +1,5 @@
-"""CVXPY models of exactrl's objectives (Clarabel by default).
+"""CVXPY models of exactrl's objectives (Clarabel by default); the occupancy LP also directly in
+HiGHS (:mod:`lp_models.highs`).
 
 This package imports :mod:`exactrl`; :mod:`exactrl` never imports it (nor cvxpy), so the core stays
 numpy/scipy only. Each model solves its problem *and* its dual as separate CVXPY problems and
@@ -9,6 +10,8 @@ from lp_models.cql import cql_state_cvxpy, cql_states_cvxpy
 from lp_models.occupancy import (
     CLARABEL_TOLERANCES,
     DEFAULT_MAX_PAIRS,
+    HIGHS_MAX_PAIRS,
+    HIGHS_ROUTES,
     MULTIPLIER_MASS_TOL,
     SUPPORT_TOL,
     solve_occupancy_lp,
@@ -20,6 +23,8 @@ __all__ = [
     "CLARABEL_TOLERANCES",
     "CONIC_TOLERANCES",
     "DEFAULT_MAX_PAIRS",
+    "HIGHS_MAX_PAIRS",
+    "HIGHS_ROUTES",
     "MULTIPLIER_MASS_TOL",
     "SUPPORT_TOL",
     "cql_state_cvxpy",
