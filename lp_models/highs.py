@@ -129,12 +129,14 @@ def solve_highs_lp(
     start = time.perf_counter()
     if highs.passModel(lp) == highspy.HighsStatus.kError:
         raise SolverError(f"{what}: HiGHS refused the model (passModel); use {fallback}")
-    highs.run()
+    run = highs.run()
     elapsed = time.perf_counter() - start
     status = highs.getModelStatus()
     if status != highspy.HighsModelStatus.kOptimal:
+        failed = " (the run itself failed)" if run == highspy.HighsStatus.kError else ""
         raise SolverError(
-            f"{what}: HiGHS status {highs.modelStatusToString(status)!r}, expected 'Optimal'; "
+            f"{what}: HiGHS status {highs.modelStatusToString(status)!r}{failed} after "
+            f"{elapsed:.1f} s, expected 'Optimal'; "
             "raise its limits (from Python: time_limit=..., simplex_iteration_limit=...), try "
             f"the other direct route (highs-ipm, highs-simplex) or a CVXPY solver, or use "
             f"{fallback}"

@@ -148,7 +148,39 @@ KKT factorization fills in on random graphs). The per-state accuracy of V also d
 (``error_bound`` 1e-7 at S ≤ 10^3, up to 3e-5 at S = 2·10^3), which the certificate reports.
 Beyond that use policy iteration or modified policy iteration (:mod:`exactrl.dp`, CLI
 ``exactrl solve pi`` / ``mpi``). :func:`solve_occupancy_lp` refuses more than ``max_pairs``
-(default :data:`DEFAULT_MAX_PAIRS`) state-action pairs unless told otherwise.
+(default :data:`DEFAULT_MAX_PAIRS` for CVXPY, :data:`HIGHS_MAX_PAIRS` for the direct HiGHS
+routes) state-action pairs unless told otherwise.
+
+The routes compared (``bench/bench_lp.py``, one run, γ = 0.99, random MDPs with 5 actions and 8
+successors per pair; 2 CPU cores shared with two training jobs and another test run, load average
+about 4, so the times are inflated about 1.5-2x; seconds in total, primal / dual in brackets;
+the polish takes under 0.6 s everywhere; every polished V agrees with MPI certified to 1e-10 to
+1e-14 or better):
+
+=============================  ==================  ========================  =================
+problem (states, pairs)        highs-simplex       highs-ipm                 CLARABEL (CVXPY)
+=============================  ==================  ========================  =================
+maze size=36 (915, 3660)       0.06                0.12                      0.06
+maze size=115 (10177, 4.1e4)   0.83 (0.38 / 0.30)  3.4 (1.3 / 2.0)           1.2 (0.56 / 0.37)
+maze size=360 (102190, 4.1e5)  57 (35 / 21)        > 150 (alone: 101 / 115)  22 (13 / 8.7)
+random S=1e3 (5e3 pairs)       7.3 (3.8 / 3.5)     2.6 (2.2 / 0.37)          1.4 (0.68 / 0.59)
+random S=1e4 (5e4 pairs)       fails (see below)   > 200                     > 200 (13 min)
+random S=1e5 (5e5 pairs)       > 100               > 100                     (not run)
+=============================  ==================  ========================  =================
+
+Certificates: the HiGHS answers are vertices, with duality gap 1e-17 and ``error_bound`` 0 on
+the mazes and 6e-8 (simplex) / 6e-7 (ipm) on the random MDP (HiGHS's feasibility tolerance
+1e-7), where Clarabel's interior point has gap 4e-9 and ``error_bound`` 1e-5 (915 states), 5e-5
+(10^4) and 1.6e-4 (10^5) on the mazes, 5e-7 on the random MDP; after the polish all routes
+agree (``polished_error_bound`` 2e-11 or better). So on the maze the CVXPY route scales far past
+its default limit (a near-planar graph: the KKT factorization does not fill in) and is the
+fastest; the direct routes' gain there is a vertex (an exact certificate before the polish), not
+speed, and IPX's interior point is the slowest route (its normal equations are solved by
+preconditioned CG, which the long paths of a maze make hard). On random MDPs every route fills
+in: at 10^4 states the interior points run past 200 s per solve (IPX: 236 s for the primal
+alone) and HiGHS's simplex stops with model status "Not Set" after 94 s, 86 s of them in its
+presolve's search for dependent equations. :data:`HIGHS_MAX_PAIRS` (10^6) admits mazes up to
+about 2.5·10^5 states.
 
 References
 ----------
@@ -230,7 +262,7 @@ HIGHS_ROUTES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
 }
 
 #: Largest S·A the direct HiGHS routes accept by default: 10^6 pairs. The 10^5-state maze
-#: (4·10^5 pairs) takes under a minute with ``highs-simplex``; random MDPs fill in far earlier
+#: (4·10^5 pairs) takes about a minute with ``highs-simplex``; random MDPs fill in far earlier
 #: (module docstring, "Size").
 HIGHS_MAX_PAIRS = 1_000_000
 
@@ -523,18 +555,19 @@ def solve_occupancy_lp(
     if SA > max_pairs:
         if direct:
             why = (
-                "the direct HiGHS route takes ~50 s for the 1e5-state maze (4e5 pairs) and "
-                "minutes from 1e4 states on random MDPs. Use "
+                "the direct HiGHS route takes ~1 min for the 1e5-state maze (4e5 pairs) and "
+                "fails or takes minutes from 1e4 states on random MDPs. Use "
             )
         else:
             why = (
                 "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes "
-                "~2 s at 1e3 states and ~13 min at 1e4 states with 5 actions). Use "
+                "~2 s at 1e3 states and ~13 min at 1e4 states with 5 actions on random MDPs; "
+                "sparse mazes scale further, ~25 s at 1e5 states). Use "
                 + (
                     ""
                     if mdp.gamma >= 1.0
                     else f"the direct HiGHS route (--solver highs-simplex, up to {HIGHS_MAX_PAIRS} "
-                    "pairs by default; ~50 s for a 1e5-state maze), "
+                    "pairs by default; ~1 min and a vertex for a 1e5-state maze), "
                 )
             )
         raise InvalidInputError(
@@ -719,11 +752,15 @@ def _highs_pair(
 
     S, n = flow.shape
     primal_options, dual_options = HIGHS_ROUTES[route]
+    # The flow's right-hand side (1-γ)ν0 is tiny for γ near 1 and a spread-out ν0 (1e-6 at γ =
+    # 0.99, S = 1e4), which HiGHS flags as badly scaled: solve for p / κ with κ = max (1-γ)ν0.
+    # The row duals are unchanged (the optimal value is positively homogeneous in the rhs).
+    kappa = float(np.max(rhs))
     primal = solve_highs_lp(
         -pairs.r,
         flow,
-        rhs,
-        rhs,
+        rhs / kappa,
+        rhs / kappa,
         np.zeros(n),
         np.full(n, np.inf),
         {**primal_options, **options},
@@ -742,7 +779,7 @@ def _highs_pair(
         POLICY_ITERATION,
     )
     return _LPPair(
-        x=primal.x,
+        x=kappa * primal.x,
         multipliers=-primal.row_dual,
         V=dual.x,
         iterations=primal.iterations + dual.iterations,
