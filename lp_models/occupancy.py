@@ -164,7 +164,7 @@ maze size=36 (915, 3660)       0.06                0.12                      0.0
 maze size=115 (10177, 4.1e4)   0.83 (0.38 / 0.30)  3.4 (1.3 / 2.0)           1.2 (0.56 / 0.37)
 maze size=360 (102190, 4.1e5)  57 (35 / 21)        > 150 (alone: 101 / 115)  22 (13 / 8.7)
 random S=1e3 (5e3 pairs)       7.3 (3.8 / 3.5)     2.6 (2.2 / 0.37)          1.4 (0.68 / 0.59)
-random S=1e4 (5e4 pairs)       fails (see below)   > 200                     > 200 (13 min)
+random S=1e4 (5e4 pairs)       > 150 (see below)   > 200                     > 200 (13 min)
 random S=1e5 (5e5 pairs)       > 100               > 100                     (not run)
 =============================  ==================  ========================  =================
 
@@ -178,8 +178,9 @@ fastest; the direct routes' gain there is a vertex (an exact certificate before 
 speed, and IPX's interior point is the slowest route (its normal equations are solved by
 preconditioned CG, which the long paths of a maze make hard). On random MDPs every route fills
 in: at 10^4 states the interior points run past 200 s per solve (IPX: 236 s for the primal
-alone) and HiGHS's simplex stops with model status "Not Set" after 94 s, 86 s of them in its
-presolve's search for dependent equations. :data:`HIGHS_MAX_PAIRS` (10^6) admits mazes up to
+alone) and HiGHS's simplex runs past 150 s (without the scaling of the primal's right-hand side
+by its largest entry it stopped with model status "Not Set" after 94 s, 86 s of them in its
+presolve's search for dependent equations). :data:`HIGHS_MAX_PAIRS` (10^6) admits mazes up to
 about 2.5·10^5 states.
 
 References
