@@ -1,4 +1,5 @@
-r"""The linear program over occupancy measures, and its dual, as two CVXPY problems.
+r"""The linear program over occupancy measures, and its dual: as two CVXPY problems, or (γ < 1) as
+two sparse LPs handed to HiGHS directly.
 
 **Discounted (γ < 1).** With :math:`E \in \{0,1\}^{SA \times S}`, :math:`E_{(s,a), s} = 1`, the
 normalized discounted occupancy measures :math:`p(s,a) = (1-\gamma)\,\mathbb E[\sum_t \gamma^t
@@ -106,12 +107,39 @@ interior-point policy that split the mass between tied optimal actions are kept 
 with any mass on a worse action (an interior point leaves about 1e-10 there) and the uniform row of
 a state without mass become the greedy action, so the polish takes two to four evaluations on the
 built-in environments (the whole LP: 0.04 s at 104 states); V then agrees with policy iteration to
-about 1e-14 up to γ = 0.999. Both certificates are reported: the conic one of the solver's
-(V, p) under the original keys, the polished one under ``polished_*`` keys.
+about 1e-14 up to γ = 0.999. For γ < 1 the polish starts, on the states without mass, from the
+action greedy for the separately solved dual's V (which is :math:`V^*` on every state: the weight
+c > 0), not from the uniform row that ``conic_policy`` reports there: from the uniform row, policy
+iteration needs about one step per cell of the longest path on a maze the start state does not
+explore (10^4 states: 3.7 s of polish against 0.7 s for both LPs). Both certificates are
+reported: the conic one of the solver's (V, p) under the original keys, the polished one under
+``polished_*`` keys.
 
 **Infeasible actions** (``mdp.actions``): only feasible pairs are LP variables (p, x, y) and only
 their inequalities enter the dual; Q is ``-inf`` on infeasible pairs, and a state with no mass
 gets the uniform policy over its feasible actions (``mdp.uniform_policy()``).
+
+**Direct HiGHS routes** (``solver="highs-simplex"`` or ``"highs-ipm"``, γ < 1). The same two
+LPs, the primal :math:`\min -\langle r, p\rangle` s.t. :math:`(E-\gamma P)^\top p =
+(1-\gamma)\nu_0`, p ≥ 0 and, separately, the dual :math:`\min\langle c, V\rangle` s.t.
+:math:`(E-\gamma P)V \ge r`, assembled as scipy.sparse matrices on the feasible pairs and passed
+to HiGHS's C API through ``highspy`` (:func:`lp_models.highs.solve_highs_lp`), with no CVXPY
+canonicalization. The primal's row duals y give the multipliers :math:`-y` (HiGHS's sign
+convention for a minimization), compared with the dual's V as above. ``highs-simplex`` runs the
+primal simplex on the primal and the dual simplex on the dual (the other pairing was 2-5x
+slower on the mazes and random MDPs measured); ``highs-ipm`` runs HiGHS's interior point (IPX)
+with crossover. Either way both answers are vertices (``extras["vertex"]``), so the conic
+certificate is at roundoff (duality gap 1e-17, ``error_bound`` 0 on the mazes below) instead of
+at an interior-point tolerance, and the polish takes one evaluation. The certificate and the
+polish are those of the CVXPY route (one shared function). γ = 1 is refused with an error that
+names the CVXPY route (``solver="CLARABEL"``).
+
+Why ``highspy`` and not ``scipy.optimize.linprog(method="highs-ipm")``: on the 10^5-state maze
+(``gridmaze:size=360``) both run the same interior point with crossover to the same vertex
+(identical certificates: gap 2e-19, all residuals 0), linprog in 103 s + 119 s (primal + dual),
+highspy in 101 s + 115 s; but only highspy selects the *primal* simplex (linprog's
+``highs-ds`` is the dual simplex only), which is what makes the maze fast (below), and it reports
+whether the solution is basic.
 
 **Size.** The CVXPY LP is the reference for small problems, up to about 10^4 state-action pairs.
 Measured with Clarabel on random sparse MDPs (5 actions, 5 successors per pair, γ = 0.95, 2 CPU
@@ -120,7 +148,40 @@ KKT factorization fills in on random graphs). The per-state accuracy of V also d
 (``error_bound`` 1e-7 at S ≤ 10^3, up to 3e-5 at S = 2·10^3), which the certificate reports.
 Beyond that use policy iteration or modified policy iteration (:mod:`exactrl.dp`, CLI
 ``exactrl solve pi`` / ``mpi``). :func:`solve_occupancy_lp` refuses more than ``max_pairs``
-(default :data:`DEFAULT_MAX_PAIRS`) state-action pairs unless told otherwise.
+(default :data:`DEFAULT_MAX_PAIRS` for CVXPY, :data:`HIGHS_MAX_PAIRS` for the direct HiGHS
+routes) state-action pairs unless told otherwise.
+
+The routes compared (``bench/bench_lp.py``, one run, γ = 0.99, random MDPs with 5 actions and 8
+successors per pair; 2 CPU cores shared with two training jobs and another test run, load average
+about 4, so the times are inflated about 1.5-2x; seconds in total, primal / dual in brackets;
+the polish takes under 0.6 s everywhere; every polished V agrees with MPI certified to 1e-10 to
+1e-14 or better):
+
+=============================  ==================  ========================  =================
+problem (states, pairs)        highs-simplex       highs-ipm                 CLARABEL (CVXPY)
+=============================  ==================  ========================  =================
+maze size=36 (915, 3660)       0.06                0.12                      0.06
+maze size=115 (10177, 4.1e4)   0.83 (0.38 / 0.30)  3.4 (1.3 / 2.0)           1.2 (0.56 / 0.37)
+maze size=360 (102190, 4.1e5)  57 (35 / 21)        > 150 (alone: 101 / 115)  22 (13 / 8.7)
+random S=1e3 (5e3 pairs)       7.3 (3.8 / 3.5)     2.6 (2.2 / 0.37)          1.4 (0.68 / 0.59)
+random S=1e4 (5e4 pairs)       > 150 (see below)   > 200                     > 200 (13 min)
+random S=1e5 (5e5 pairs)       > 100               > 100                     (not run)
+=============================  ==================  ========================  =================
+
+Certificates: the HiGHS answers are vertices, with duality gap 1e-17 and ``error_bound`` 0 on
+the mazes and 6e-8 (simplex) / 6e-7 (ipm) on the random MDP (HiGHS's feasibility tolerance
+1e-7), where Clarabel's interior point has gap 4e-9 and ``error_bound`` 1e-5 (915 states), 5e-5
+(10^4) and 1.6e-4 (10^5) on the mazes, 5e-7 on the random MDP; after the polish all routes
+agree (``polished_error_bound`` 2e-11 or better). So on the maze the CVXPY route scales far past
+its default limit (a near-planar graph: the KKT factorization does not fill in) and is the
+fastest; the direct routes' gain there is a vertex (an exact certificate before the polish), not
+speed, and IPX's interior point is the slowest route (its normal equations are solved by
+preconditioned CG, which the long paths of a maze make hard). On random MDPs every route fills
+in: at 10^4 states the interior points run past 200 s per solve (IPX: 236 s for the primal
+alone) and HiGHS's simplex runs past 150 s (without the scaling of the primal's right-hand side
+by its largest entry it stopped with model status "Not Set" after 94 s, 86 s of them in its
+presolve's search for dependent equations). :data:`HIGHS_MAX_PAIRS` (10^6) admits mazes up to
+about 2.5·10^5 states.
 
 References
 ----------
@@ -132,8 +193,10 @@ References
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -148,6 +211,8 @@ __all__ = [
     "CLARABEL_TOLERANCES",
     "DEFAULT_MAX_PAIRS",
     "GAIN_TIE_RTOL",
+    "HIGHS_MAX_PAIRS",
+    "HIGHS_ROUTES",
     "MULTIPLIER_MASS_TOL",
     "POLISH_MAX_STEPS",
     "SUPPORT_TOL",
@@ -181,17 +246,43 @@ MULTIPLIER_MASS_TOL = 1e-3
 SUPPORT_TOL = 1e-8
 
 
+#: The direct HiGHS routes (no CVXPY; module docstring, "Direct HiGHS routes"), by solver name
+#: (case-insensitive): the HiGHS options of the primal solve and of the dual solve. ``highs-ipm``:
+#: HiGHS's interior point (IPX) with crossover, so both answers are vertices; ``highs-simplex``:
+#: the primal simplex on the occupancy primal and the dual simplex on the Bellman dual (both the
+#: pivots of a policy-iteration-like walk over vertices; the other pairing is 2-5x slower here).
+HIGHS_ROUTES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
+    "highs-ipm": (
+        {"solver": "ipm", "run_crossover": "on"},
+        {"solver": "ipm", "run_crossover": "on"},
+    ),
+    "highs-simplex": (
+        {"solver": "simplex", "simplex_strategy": 4},  # primal simplex
+        {"solver": "simplex", "simplex_strategy": 1},  # dual simplex
+    ),
+}
+
+#: Largest S·A the direct HiGHS routes accept by default: 10^6 pairs. The 10^5-state maze
+#: (4·10^5 pairs) takes about a minute with ``highs-simplex``; random MDPs fill in far earlier
+#: (module docstring, "Size").
+HIGHS_MAX_PAIRS = 1_000_000
+
+
 def _resolve_solver(solver: str) -> str:
+    """The canonical name: a key of :data:`HIGHS_ROUTES` or an installed CVXPY solver."""
     import cvxpy as cp
 
     if not isinstance(solver, str):
         raise InvalidInputError(f"solver must be a CVXPY solver name (a string); got {solver!r}")
+    if solver.lower() in HIGHS_ROUTES:
+        return solver.lower()
     installed = cp.installed_solvers()
     name = solver.upper()
     if name not in installed:
         raise InvalidInputError(
             f"unknown or uninstalled CVXPY solver {solver!r}; installed: {', '.join(installed)} "
-            "(case-insensitive); pass one of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
+            f"(case-insensitive), or a direct HiGHS route: {', '.join(HIGHS_ROUTES)}; pass one "
+            "of them, e.g. solver='CLARABEL' (--solver CLARABEL)"
         )
     return name
 
@@ -326,7 +417,7 @@ def solve_occupancy_lp(
     mdp: TabularMDP,
     *,
     solver: str = "CLARABEL",
-    max_pairs: int = DEFAULT_MAX_PAIRS,
+    max_pairs: int | None = None,
     **solver_options: Any,
 ) -> Solution:
     r"""Solve the occupancy-measure LP and, separately, its dual; certify both; polish.
@@ -340,17 +431,24 @@ def solve_occupancy_lp(
         The MDP; γ = 1 selects the (multichain) average-reward LP. Infeasible actions
         (``mdp.actions``) are not LP variables.
     solver : str
-        An installed CVXPY solver (case-insensitive). Clarabel gets :data:`CLARABEL_TOLERANCES`.
-    max_pairs : int
-        Refuse MDPs with more than this many state-action pairs (see "Size" in the module text).
+        An installed CVXPY solver (case-insensitive; Clarabel gets :data:`CLARABEL_TOLERANCES`),
+        or a direct HiGHS route of :data:`HIGHS_ROUTES`, ``"highs-simplex"`` or ``"highs-ipm"``
+        (γ < 1 only; module docstring, "Direct HiGHS routes"). ``"HIGHS"`` is CVXPY's HiGHS.
+    max_pairs : int or None
+        Refuse MDPs with more than this many state-action pairs (see "Size" in the module text);
+        None: :data:`DEFAULT_MAX_PAIRS` for a CVXPY solver, :data:`HIGHS_MAX_PAIRS` for a direct
+        HiGHS route.
     **solver_options
-        Passed to ``Problem.solve`` (override the tolerances, e.g. ``max_iter=500``).
+        Passed to ``Problem.solve`` (override the tolerances, e.g. ``max_iter=500``); for a direct
+        HiGHS route, HiGHS options (``Highs.setOptionValue``, e.g. ``time_limit=60.0``) set for
+        both solves over the route's own.
 
     Returns
     -------
     Solution
-        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"``, ``iterations`` the solver's iterations
-        summed over the problems solved; ``-inf`` in Q on infeasible pairs.
+        ``algorithm="lp"``, ``solver=f"cvxpy/{SOLVER}"`` (direct HiGHS: ``"highs/simplex"``,
+        ``"highs/ipm"``), ``iterations`` the solver's iterations summed over the problems solved
+        (HiGHS: simplex + interior point + crossover); ``-inf`` in Q on infeasible pairs.
 
         - ``V``, ``Q``, ``policy``: the *polished* ones (module docstring, "Polish"): the policy
           after exact policy iteration from the LP's policy and its exact value,
@@ -388,7 +486,10 @@ def solve_occupancy_lp(
           ``conic_V``, ``conic_Q``, ``conic_policy`` (:math:`p^*/\sum_a p^*`; γ = 1 Thm 9.3.8,
           entries at most :data:`SUPPORT_TOL` of their row dropped), ``conic_objective``
           (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
-          ``polished_objective``, ``polish_steps`` (policy evaluations). γ = 1 also: ``gain``
+          ``polished_objective``, ``polish_steps`` (policy evaluations). γ < 1 also:
+          ``times_s`` (seconds of the ``primal`` and the ``dual`` solve, CVXPY's
+          canonicalization included, and of the ``polish``); direct HiGHS also ``vertex``
+          (both solutions basic). γ = 1 also: ``gain``
           (the scalar :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)),
           ``conic_gain_vector``, ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``,
           ``recurrent_class`` (the returned policy's class of each state, -1 if transient) and
@@ -397,10 +498,11 @@ def solve_occupancy_lp(
     Raises
     ------
     InvalidInputError
-        Unknown or uninstalled solver, options the solver rejects, or more than ``max_pairs``
-        state-action pairs.
+        Unknown or uninstalled solver, options the solver rejects, more than ``max_pairs``
+        state-action pairs, or γ = 1 with a direct HiGHS route.
     SolverError
-        A CVXPY status other than ``"optimal"`` (the message names it and the solver).
+        A CVXPY status other than ``"optimal"``, or a HiGHS model status other than "Optimal"
+        (the message names it and the solver).
 
     Examples
     --------
@@ -419,6 +521,14 @@ def solve_occupancy_lp(
     >>> sol.certificate["duality_gap"] < 1e-7, bool(abs(sol.V[0] + 60 / 7) < 1e-12)
     (True, True)
 
+    The same LP handed to HiGHS directly: a vertex, so V is exact before the polish too.
+
+    >>> direct = solve_occupancy_lp(mdp, solver="highs-simplex")
+    >>> direct.solver, direct.extras["vertex"], int(direct.policy[0].argmax())
+    ('highs/simplex', True, 0)
+    >>> bool(np.allclose(direct.extras["conic_V"], [-60 / 7, -20.0], rtol=0.0, atol=1e-12))
+    True
+
     Two absorbing states paying 1 and 2, started half in each (γ = 1): the optimal average
     reward from ν0 is 1.5, the gain vector (1, 2).
 
@@ -430,15 +540,40 @@ def solve_occupancy_lp(
     (1.5, [1.0, 2.0])
     """
     name = _resolve_solver(solver)
+    direct = name in HIGHS_ROUTES
+    if max_pairs is None:
+        max_pairs = HIGHS_MAX_PAIRS if direct else DEFAULT_MAX_PAIRS
     if isinstance(max_pairs, bool) or not isinstance(max_pairs, int | np.integer) or max_pairs < 1:
         raise InvalidInputError(f"max_pairs must be a positive integer; got {max_pairs!r}")
+    if direct and mdp.gamma >= 1.0:
+        raise InvalidInputError(
+            f"solver {name!r} (the direct HiGHS route) solves gamma < 1 only; got gamma = "
+            f"{mdp.gamma}; for the multichain average-reward LP (gamma = 1) use the CVXPY "
+            "route, solver='CLARABEL' (--solver CLARABEL)"
+        )
     S, A = mdp.num_states, mdp.num_actions
     SA = S * A
     if SA > max_pairs:
+        if direct:
+            why = (
+                "the direct HiGHS route takes ~1 min for the 1e5-state maze (4e5 pairs) and "
+                "fails or takes minutes from 1e4 states on random MDPs. Use "
+            )
+        else:
+            why = (
+                "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes "
+                "~2 s at 1e3 states and ~13 min at 1e4 states with 5 actions on random MDPs; "
+                "sparse mazes scale further, ~25 s at 1e5 states). Use "
+                + (
+                    ""
+                    if mdp.gamma >= 1.0
+                    else f"the direct HiGHS route (--solver highs-simplex, up to {HIGHS_MAX_PAIRS} "
+                    "pairs by default; ~1 min and a vertex for a 1e5-state maze), "
+                )
+            )
         raise InvalidInputError(
             f"the LP has S*A = {S}*{A} = {SA} state-action pairs, above max_pairs = {max_pairs}; "
-            "the CVXPY LP is the reference for small MDPs (up to ~1e4 pairs: Clarabel takes ~2 s "
-            "at 1e3 states and ~13 min at 1e4 states with 5 actions). Use "
+            + why
             + (
                 MULTICHAIN_POLICY_ITERATION
                 if mdp.gamma >= 1.0
@@ -447,17 +582,28 @@ def solve_occupancy_lp(
             )
             + ", or pass a larger max_pairs (--max-pairs)"
         )
-    options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
-    options.update(solver_options)
     start = time.perf_counter()
     pairs = _Pairs.of(mdp)
     # The strictly positive weight that makes the dual's solution unique (module docstring).
     weight = 0.5 * (mdp.nu0 + 1.0 / S)
-    solve = _discounted if mdp.gamma < 1.0 else _average
-    fields = solve(mdp, pairs, weight, name, options)
+    if direct:
+        fields = _discounted(
+            mdp, pairs, weight, functools.partial(_highs_pair, route=name, options=solver_options)
+        )
+        label = "highs/" + name.removeprefix("highs-")
+    else:
+        options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
+        options.update(solver_options)
+        if mdp.gamma < 1.0:
+            fields = _discounted(
+                mdp, pairs, weight, functools.partial(_cvxpy_pair, solver=name, options=options)
+            )
+        else:
+            fields = _average(mdp, pairs, weight, name, options)
+        label = f"cvxpy/{name}"
     return Solution(
         algorithm="lp",
-        solver=f"cvxpy/{name}",
+        solver=label,
         status="optimal",
         time_s=time.perf_counter() - start,
         **fields,
@@ -465,33 +611,24 @@ def solve_occupancy_lp(
 
 
 def _discounted(
-    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solver: str, options: dict[str, Any]
+    mdp: TabularMDP, pairs: _Pairs, weight: np.ndarray, solve_pair: Callable[..., _LPPair]
 ) -> dict[str, Any]:
-    """The γ < 1 LP pair, its certificate and the polish: the fields of the Solution."""
-    import cvxpy as cp
+    """The γ < 1 LP pair, its certificate and the polish: the fields of the Solution.
 
+    ``solve_pair(pairs, bellman, flow, rhs, weight)`` solves the primal and, separately, the dual
+    (the CVXPY route :func:`_cvxpy_pair` or the direct HiGHS route :func:`_highs_pair`); the
+    certificate and the polish are the same for both.
+    """
     from exactrl import dp
 
-    S, gamma = mdp.num_states, mdp.gamma
+    gamma = mdp.gamma
     bellman = (pairs.E - gamma * pairs.P).tocsr()  # rows V(s) - γ Σ P V of the feasible pairs
     flow = bellman.T.tocsr()  # (E - γP)ᵀ p = Σ_a p(s',a) - γ Σ P p
     rhs = (1.0 - gamma) * mdp.nu0
-
-    # --- Primal: the occupancy measure. ---
-    p_var = cp.Variable(pairs.index.size)
-    flow_constraint = flow @ p_var == rhs
-    primal = cp.Problem(cp.Maximize(pairs.r @ p_var), [flow_constraint, p_var >= 0])
-    iterations = _solve_lp(primal, solver, options, "occupancy LP (primal)")
-    x = np.asarray(p_var.value, dtype=np.float64)
-    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
+    lp = solve_pair(pairs, bellman, flow, rhs, weight)
+    x, multipliers, V_conic = lp.x, lp.multipliers, lp.V
     p = pairs.scatter(mdp, x)
     primal_value = float(pairs.r @ x)
-
-    # --- Dual: the Bellman inequalities, a separate problem. ---
-    V_var = cp.Variable(S)
-    dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= pairs.r])
-    iterations += _solve_lp(dual, solver, options, "occupancy LP (dual)")
-    V_conic = np.asarray(V_var.value, dtype=np.float64)
     dual_value = float((1.0 - gamma) * (mdp.nu0 @ V_conic))
     Q_conic = mdp.backup(V_conic)
     heavy = p.sum(axis=1) >= MULTIPLIER_MASS_TOL
@@ -504,12 +641,16 @@ def _discounted(
         "multiplier_gap": float(np.max(gap[heavy])) if heavy.any() else 0.0,
         **certify(mdp, V_conic),
     }
-    conic_policy, _ = _policy_from_occupancy(mdp, p)
+    conic_policy, supported = _policy_from_occupancy(mdp, p)
 
-    # --- Polish: exact policy iteration from the LP's policy. ---
-    V, policy, steps = _polish_discounted(mdp, conic_policy)
+    # --- Polish: exact policy iteration from the LP's policy, greedy for the dual's V where the
+    # primal has no mass (module docstring, "Polish"). ---
+    start = time.perf_counter()
+    start_policy = np.where(supported[:, None], conic_policy, dp.greedy_policy(Q_conic))
+    V, policy, steps = _polish_discounted(mdp, start_policy)
     Q = mdp.backup(V)
     polished = certify(mdp, V)
+    polish_time = time.perf_counter() - start
     certificate.update(
         polished_bellman_residual=polished["bellman_residual"],
         polished_error_bound=polished["error_bound"],
@@ -526,16 +667,126 @@ def _discounted(
         "conic_objective": primal_value,
         "polished_objective": float((1.0 - gamma) * (mdp.nu0 @ V)),
         "polish_steps": steps,
+        "times_s": {**lp.times_s, "polish": polish_time},
     }
+    if lp.vertex is not None:
+        extras["vertex"] = lp.vertex
     return {
         "V": V,
         "Q": Q,
         "policy": policy,
         "objective": primal_value,
         "certificate": certificate,
-        "iterations": iterations,
+        "iterations": lp.iterations,
         "extras": extras,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class _LPPair:
+    """The solved γ < 1 pair: the primal's x (on the feasible pairs) and its flow multipliers
+    (the dependent route to V), the separately solved dual's V, the iterations summed, the
+    times of the two solves (``times_s["primal"]``, ``["dual"]``) and, for HiGHS, whether both
+    solutions are vertices (None where the solver does not say)."""
+
+    x: np.ndarray
+    multipliers: np.ndarray
+    V: np.ndarray
+    iterations: int
+    times_s: dict[str, float]
+    vertex: bool | None = None
+
+
+def _cvxpy_pair(
+    pairs: _Pairs,
+    bellman: sp.csr_matrix,
+    flow: sp.csr_matrix,
+    rhs: np.ndarray,
+    weight: np.ndarray,
+    *,
+    solver: str,
+    options: dict[str, Any],
+) -> _LPPair:
+    """The γ < 1 primal and dual as two CVXPY problems (module docstring)."""
+    import cvxpy as cp
+
+    S = flow.shape[0]
+    # --- Primal: the occupancy measure. ---
+    start = time.perf_counter()
+    p_var = cp.Variable(pairs.index.size)
+    flow_constraint = flow @ p_var == rhs
+    primal = cp.Problem(cp.Maximize(pairs.r @ p_var), [flow_constraint, p_var >= 0])
+    iterations = _solve_lp(primal, solver, options, "occupancy LP (primal)")
+    x = np.asarray(p_var.value, dtype=np.float64)
+    multipliers = np.asarray(flow_constraint.dual_value, dtype=np.float64).reshape(S)
+    primal_time = time.perf_counter() - start
+
+    # --- Dual: the Bellman inequalities, a separate problem. ---
+    start = time.perf_counter()
+    V_var = cp.Variable(S)
+    dual = cp.Problem(cp.Minimize(weight @ V_var), [bellman @ V_var >= pairs.r])
+    iterations += _solve_lp(dual, solver, options, "occupancy LP (dual)")
+    V = np.asarray(V_var.value, dtype=np.float64)
+    times = {"primal": primal_time, "dual": time.perf_counter() - start}
+    return _LPPair(x, multipliers, V, iterations, times)
+
+
+def _highs_pair(
+    pairs: _Pairs,
+    bellman: sp.csr_matrix,
+    flow: sp.csr_matrix,
+    rhs: np.ndarray,
+    weight: np.ndarray,
+    *,
+    route: str,
+    options: dict[str, Any],
+) -> _LPPair:
+    r"""The γ < 1 primal and dual as two LPs handed to HiGHS directly (module docstring,
+    "Direct HiGHS routes").
+
+    The primal is :math:`\min -\langle r, p\rangle` s.t. :math:`(E-\gamma P)^\top p =
+    (1-\gamma)\nu_0`, p ≥ 0; HiGHS's row duals y of it satisfy :math:`-r - (E-\gamma P) y \ge
+    0`, so the multipliers on V's scale are :math:`-y`. The dual is :math:`\min \langle c,
+    V\rangle` s.t. :math:`(E-\gamma P) V \ge r`, V free.
+    """
+    from lp_models.highs import solve_highs_lp
+
+    S, n = flow.shape
+    primal_options, dual_options = HIGHS_ROUTES[route]
+    # The flow's right-hand side (1-γ)ν0 is tiny for γ near 1 and a spread-out ν0 (1e-6 at γ =
+    # 0.99, S = 1e4), which HiGHS flags as badly scaled: solve for p / κ with κ = max (1-γ)ν0.
+    # The row duals are unchanged (the optimal value is positively homogeneous in the rhs).
+    kappa = float(np.max(rhs))
+    primal = solve_highs_lp(
+        -pairs.r,
+        flow,
+        rhs / kappa,
+        rhs / kappa,
+        np.zeros(n),
+        np.full(n, np.inf),
+        {**primal_options, **options},
+        "occupancy LP (primal)",
+        POLICY_ITERATION,
+    )
+    dual = solve_highs_lp(
+        weight,
+        bellman,
+        pairs.r,
+        np.full(n, np.inf),
+        np.full(S, -np.inf),
+        np.full(S, np.inf),
+        {**dual_options, **options},
+        "occupancy LP (dual)",
+        POLICY_ITERATION,
+    )
+    return _LPPair(
+        x=kappa * primal.x,
+        multipliers=-primal.row_dual,
+        V=dual.x,
+        iterations=primal.iterations + dual.iterations,
+        times_s={"primal": primal.time_s, "dual": dual.time_s},
+        vertex=primal.vertex and dual.vertex,
+    )
 
 
 def _polish_discounted(mdp: TabularMDP, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
