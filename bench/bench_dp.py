@@ -3,6 +3,10 @@ r"""Benchmark: exact DP solvers of exactrl against QuantEcon and pymdptoolbox, i
 Usage::
 
     python bench/bench_dp.py [--quick] [--out bench/results.md] [--cap 30] [--headline-cap 240]
+                             [--lp-cap 60]
+
+The LP routes (``bench_lp.py``: direct HiGHS and CVXPY + Clarabel, mazes and random MDPs of
+10^3..10^5 states) run at the end of the same run, into their own section of the same file.
 
 Every solver runs in a forked child process with a wall-clock cap (a solver past its cap is
 reported as ``> cap``); only the solve is timed, never the construction of the peer's model.
@@ -232,7 +236,13 @@ def main(argv: list[str] | None = None) -> int:
         "--headline-cap", type=float, default=None,
         help="seconds for QuantEcon MPI on the largest maze (the headline comparison)",
     )  # fmt: skip
+    ap.add_argument(
+        "--lp-cap", type=float, default=None,
+        help="seconds per LP route and problem in the LP section (bench_lp.py; 60, quick 20)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
+    if args.lp_cap is None:
+        args.lp_cap = 20.0 if args.quick else 60.0
     if args.cap is None:
         args.cap = 4.0 if args.quick else 20.0
     if args.headline_cap is None:
@@ -355,6 +365,10 @@ def main(argv: list[str] | None = None) -> int:
     with open(args.out, "w") as f:
         f.write("\n".join(lines) + "\n" + kept)
     print("\n".join(lines[-(len(rows) + len(sweep_rows) + 12) :]))
+    # The LP routes in the same run, into their own section of the same file.
+    import bench_lp
+
+    bench_lp.main(["--cap", str(args.lp_cap), "--out", args.out] + ["--quick"] * args.quick)
     print(f"wrote {args.out}")
     return 0
 

@@ -588,7 +588,9 @@ def threads() -> int:
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
-_POOL: dict[int, ThreadPoolExecutor] = {}
+#: The worker threads of :func:`_in_ranges` by (process, count): a forked child has none of its
+#: parent's threads, so it starts its own pool.
+_POOL: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
 def _in_ranges(kernel, args: tuple, S: int, n: int) -> list:
@@ -599,9 +601,10 @@ def _in_ranges(kernel, args: tuple, S: int, n: int) -> list:
     one thread on this 2-core machine with one core busy)."""
     if n == 1:
         return [kernel(*args, 0, S)]
-    pool = _POOL.get(n)
+    key = (os.getpid(), n)
+    pool = _POOL.get(key)
     if pool is None:
-        pool = _POOL[n] = ThreadPoolExecutor(n - 1, thread_name_prefix="exactrl-dp")
+        pool = _POOL[key] = ThreadPoolExecutor(n - 1, thread_name_prefix="exactrl-dp")
     bounds = [S * i // n for i in range(n + 1)]
     futures = [pool.submit(kernel, *args, bounds[i], bounds[i + 1]) for i in range(1, n)]
     return [kernel(*args, bounds[0], bounds[1])] + [f.result() for f in futures]

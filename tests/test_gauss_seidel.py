@@ -333,3 +333,23 @@ def test_a_bad_thread_count_is_one_clear_error(monkeypatch, value):
         gs.threads()
     monkeypatch.delenv("EXACTRL_NUM_THREADS")
     assert gs.threads() >= 1
+
+
+def test_threads_work_in_a_forked_child_of_a_process_that_used_them(monkeypatch):
+    """A child forked after the pool started gets its own threads (the parent's do not exist
+    there); it solves and exits instead of waiting on them forever."""
+    import multiprocessing
+
+    import exactrl._gauss_seidel as gs
+
+    monkeypatch.setenv("EXACTRL_NUM_THREADS", "2")
+    mdp = random_sparse(S=gs.PARALLEL_MIN_STATES + 1, A=2, k=3, gamma=0.9, seed=5)
+    V = gauss_seidel_mpi(mdp, tol=TOL).V  # starts the pool in this process
+    context = multiprocessing.get_context("fork")
+    with context.Pool(1) as pool:
+        child = pool.apply_async(_solve_values, (mdp,)).get(timeout=120)
+    assert np.array_equal(child, V)
+
+
+def _solve_values(mdp: TabularMDP) -> np.ndarray:
+    return gauss_seidel_mpi(mdp, tol=TOL).V
