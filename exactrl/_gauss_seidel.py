@@ -131,8 +131,10 @@ JACOBI_POLICY_SWEEPS = 50
 
 #: While the greedy policy still changes, its evaluation stops once span(T_pi V - V) is below
 #: this fraction of the Bellman step's span(TV - V): evaluating a policy that the next step
-#: replaces to the final accuracy is wasted. On random sparse MDPs (10^4-10^5 states, γ 0.9 to
-#: 0.999) 0.1 gave the fewest products of 0.01, 0.03, 0.1, 0.3 (bench/dp_profile.md).
+#: replaces to the final accuracy is wasted. Counted by ``python bench/dp_counts.py`` on random
+#: MDPs (5 actions, 8 successors; 10^4 and 10^5 states, γ 0.9 to 0.999), in products
+#: 5 x Bellman steps + policy steps: 60-76 with 0.1, within 6% of the best of 0.01, 0.03, 0.1
+#: and 0.3, against 79-106 for evaluating every policy to the target (at most 10 steps).
 _EVALUATION_KAPPA = 0.1
 
 #: The relative rounding allowed in an action-elimination test (a gap must exceed the bound by
@@ -171,9 +173,11 @@ _STALL_ITERATIONS = 50
 
 
 # The kernels index with unsigned integers (``_u``): numba compiles a negative-index wraparound
-# check into every access through a signed index, which makes these memory-bound loops 1.5-3x
-# slower (bench/dp_profile.md). Unsigned and signed integers must not be mixed in arithmetic
-# (numba types the result as float64), so every index below is converted with ``_u``.
+# check into every access through a signed index, which makes these memory-bound loops 1.4-3x
+# slower (measured once here on a 10^5-state random MDP, 5 actions, 8 successors: the product
+# P V 7.5 against 5.4 ms, copying the rows of a policy 7.3 against 2.4 ms). Unsigned and
+# signed integers must not be mixed in arithmetic (numba types the result as float64), so every
+# index below is converted with ``_u``.
 _u = np.uint64
 
 

@@ -259,7 +259,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         AlgorithmSpec(
             "lp",
             "occupancy-measure LP, primal and dual, in CVXPY (small MDPs) or handed to HiGHS "
-            "directly (--solver highs-simplex / highs-ipm: a 1e5-state maze), V polished by exact "
+            "directly (--solver highs-simplex / highs-ipm), V polished by exact "
             "policy iteration; Puterman's multichain LP at gamma = 1 (CVXPY)",
             "lp_models:solve_occupancy_lp",
             (
