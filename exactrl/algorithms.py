@@ -273,8 +273,9 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                 Option(
                     "max_pairs",
                     int,
-                    "50000 for CVXPY solvers, 1000000 for highs-simplex and highs-ipm",
-                    "refuse MDPs with more state-action pairs (Clarabel's time grows fast)",
+                    50_000,  # the CVXPY solvers' (the default solver's); an int, as it always was
+                    "refuse MDPs with more state-action pairs (Clarabel's time grows fast); "
+                    "1000000 by default for highs-simplex and highs-ipm",
                 ),
             ),
             objective="the LP value <p*, r> = (1 - gamma) <nu0, V*>, the expected reward per "

@@ -197,7 +197,7 @@ def test_cli_help_states_the_defaults():
 
     spec = get_algorithm("lp")
     option = next(o for o in spec.options if o.name == "max_pairs")
-    assert f"{DEFAULT_MAX_PAIRS} for CVXPY" in str(option.default)
-    assert f"{HIGHS_MAX_PAIRS} for highs-simplex" in str(option.default)
+    assert option.default == DEFAULT_MAX_PAIRS  # `exactrl list --json` keeps an int here
+    assert f"{HIGHS_MAX_PAIRS} by default for highs-simplex" in option.help
     solver_help = next(o.help for o in spec.options if o.name == "solver")
     assert all(route in solver_help for route in ROUTES)
