@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import glob
 import json
 import os
 import socket
@@ -238,6 +239,12 @@ def _cancel(ray, pending: dict[Any, Cell], out_dir: str) -> None:
     for cell in pending.values():
         with contextlib.suppress(FileNotFoundError):
             os.remove(running_path(out_dir, cell.id))
+    # A worker killed while it wrote its running file leaves the atomic write's temporary file
+    # (``.exactrl-*.tmp``, exactrl._atomic) behind: every writer of this folder is cancelled now.
+    folder = os.path.dirname(running_path(out_dir, "_"))
+    for leftover in glob.glob(os.path.join(folder, ".exactrl-*.tmp")):
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(leftover)
 
 
 def _finished(ray, ref, cell: Cell, out_dir: str) -> Row:
