@@ -68,6 +68,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import glob
 import hashlib
 import io
 import itertools
@@ -761,6 +762,16 @@ def _start_attempt(out_dir: str, cell: Cell) -> int:
     return attempt
 
 
+def remove_running_leftovers(out_dir: str | os.PathLike) -> None:
+    """Remove the temporary files (``.exactrl-*.tmp``, :mod:`exactrl._atomic`) that a worker
+    killed while it wrote its running file leaves in ``DIR/running``; called once every worker
+    has ended, so that no writer of the folder remains."""
+    folder = os.path.join(os.fspath(out_dir), "running")
+    for leftover in glob.glob(os.path.join(folder, ".exactrl-*.tmp")):
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(leftover)
+
+
 def running_path(out_dir: str | os.PathLike, cell_id: str) -> str:
     """``DIR/running/<id>.json``: the cell's ``{"pid", "host", "started_at", "attempt"}`` while
     it runs (an engine removes it when the worker that ran it died)."""
@@ -1103,6 +1114,7 @@ def run_local(
             if worker.cell is not None:
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(running_path(out_dir, worker.cell.id))
+        remove_running_leftovers(out_dir)
 
 
 # -------------------------------------------------------------------------------- the sweep

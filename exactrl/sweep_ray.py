@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import glob
 import json
 import os
 import socket
@@ -54,7 +53,15 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from exactrl.errors import InvalidInputError
-from exactrl.sweep import RAY_MISSING, Cell, Row, died_row, running_path, worker_execute
+from exactrl.sweep import (
+    RAY_MISSING,
+    Cell,
+    Row,
+    died_row,
+    remove_running_leftovers,
+    running_path,
+    worker_execute,
+)
 
 __all__ = ["check_address", "infeasible", "run_ray"]
 
@@ -239,12 +246,7 @@ def _cancel(ray, pending: dict[Any, Cell], out_dir: str) -> None:
     for cell in pending.values():
         with contextlib.suppress(FileNotFoundError):
             os.remove(running_path(out_dir, cell.id))
-    # A worker killed while it wrote its running file leaves the atomic write's temporary file
-    # (``.exactrl-*.tmp``, exactrl._atomic) behind: every writer of this folder is cancelled now.
-    folder = os.path.dirname(running_path(out_dir, "_"))
-    for leftover in glob.glob(os.path.join(folder, ".exactrl-*.tmp")):
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(leftover)
+    remove_running_leftovers(out_dir)  # every writer of the folder is cancelled now
 
 
 def _finished(ray, ref, cell: Cell, out_dir: str) -> Row:
