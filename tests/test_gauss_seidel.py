@@ -266,10 +266,10 @@ def test_jacobi_elimination_with_tied_and_nearly_tied_actions():
     keep a best action in every state; the certified answer is checked against the oracle."""
     base = random_sparse(S=2000, A=3, k=4, gamma=0.999, seed=7)
     S, A = base.num_states, base.num_actions
-    P = base.P.toarray().reshape(S, A, S)
-    P = np.concatenate([P, P, P], axis=1)  # actions a, a + A (tie), a + 2A (nearly tied)
+    # Actions a, a + A (tie), a + 2A (nearly tied): row s*3A + b of P is base row s*A + b % A.
+    rows = (np.arange(S)[:, None] * A + np.arange(3 * A)[None, :] % A).ravel()
     r = np.concatenate([base.r, base.r, base.r - 1e-10], axis=1)
-    mdp = TabularMDP(P=P, r=r, gamma=base.gamma)
+    mdp = TabularMDP(P=base.P[rows], r=r, gamma=base.gamma)
     sol = _solve(mdp, TOL, 100_000, None, "jacobi")
     check(mdp, sol)
     assert sol.extras["certifications"] == 1  # no optimal action was lost on the way
