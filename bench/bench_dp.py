@@ -9,7 +9,9 @@ The LP routes (``bench_lp.py``: direct HiGHS and CVXPY + Clarabel, mazes and ran
 10^3..10^5 states) run at the end of the same run, into their own section of the same file.
 
 Every solver runs in a forked child process with a wall-clock cap (a solver past its cap is
-reported as ``> cap``); only the solve is timed, never the construction of the peer's model.
+reported as ``> cap``); only the solve is timed, never the construction of the peer's model. A
+solve under :data:`REPEAT_BELOW` seconds runs :data:`REPEATS` times in its child, every library's
+alike, and the best time is reported.
 Every returned V is checked in the parent against a reference V* (the Gauss-Seidel solver at a
 certified 1e-10) and by the Jacobi certificate :func:`exactrl.dp.certify`:
 ``certified = ||TV - V||/(1-γ)``, ``measured = max|V - V_ref|``.
@@ -52,6 +54,27 @@ _MDP = None  # the problem of the current child process (inherited by fork)
 # ------------------------------------------------------------------------------------------
 
 
+#: A solve faster than this many seconds is repeated (REPEATS runs in all, in the same child) and
+#: its best time reported, as ``timeit`` does: on a shared machine the noise only adds time, and
+#: a first run in a fresh process also pays for faulting in the memory it allocates.
+REPEAT_BELOW = 1.0
+REPEATS = 3
+
+
+def _timed(call):
+    """``call()``'s result and its time: the best of :data:`REPEATS` runs when the first is
+    faster than :data:`REPEAT_BELOW` seconds, else the one run's."""
+    t = time.perf_counter()
+    result = call()
+    best = time.perf_counter() - t
+    if best < REPEAT_BELOW:
+        for _ in range(REPEATS - 1):
+            t = time.perf_counter()
+            result = call()
+            best = min(best, time.perf_counter() - t)
+    return result, best
+
+
 def _ours(name: str, acc: float):
     mdp = _MDP
     if name == "exactrl GS-MPI (numba)":
@@ -68,9 +91,8 @@ def _ours(name: str, acc: float):
         call = lambda: solve_occupancy_lp(mdp)  # noqa: E731
     else:
         raise KeyError(name)
-    t = time.perf_counter()
-    sol = call()
-    return np.asarray(sol.V), time.perf_counter() - t
+    sol, seconds = _timed(call)
+    return np.asarray(sol.V), seconds
 
 
 def _quantecon(method: str, acc: float):
@@ -81,9 +103,8 @@ def _quantecon(method: str, acc: float):
     ddp = DiscreteDP(
         mdp.r.ravel(), mdp.P, mdp.gamma, np.repeat(np.arange(S), A), np.tile(np.arange(A), S)
     )
-    t = time.perf_counter()
-    res = ddp.solve(method, epsilon=2.0 * acc, max_iter=10**6)
-    return np.asarray(res.v), time.perf_counter() - t
+    res, seconds = _timed(lambda: ddp.solve(method, epsilon=2.0 * acc, max_iter=10**6))
+    return np.asarray(res.v), seconds
 
 
 def _mdptoolbox(cls: str, acc: float):
@@ -93,13 +114,15 @@ def _mdptoolbox(cls: str, acc: float):
     A = mdp.num_actions
     P = [mdp.P[a::A].tocsr() for a in range(A)]
     R = np.asarray(mdp.r)
-    t = time.perf_counter()
-    if cls == "ValueIteration":
-        solver = tb.ValueIteration(P, R, mdp.gamma, epsilon=acc, max_iter=10**6)
-    else:
-        solver = tb.PolicyIterationModified(P, R, mdp.gamma, epsilon=acc, max_iter=10**6)
-    solver.run()
-    return np.asarray(solver.V, dtype=np.float64), time.perf_counter() - t
+    make = tb.ValueIteration if cls == "ValueIteration" else tb.PolicyIterationModified
+
+    def call():
+        solver = make(P, R, mdp.gamma, epsilon=acc, max_iter=10**6)
+        solver.run()
+        return solver
+
+    solver, seconds = _timed(call)
+    return np.asarray(solver.V, dtype=np.float64), seconds
 
 
 SOLVERS = [
@@ -358,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
         f"- `> cap`: stopped after the cap ({args.cap:g} s; {args.headline_cap:g} s for QuantEcon "
         "MPI on the largest maze); `skipped`: the solver hit the cap on a smaller problem of the "
         "same kind and γ. Times exclude building each library's model. LP only where S·A ≤ 4·10^4.",
+        f"- Each solver runs in its own forked process; one whose first solve took under "
+        f"{REPEAT_BELOW:g} s is run {REPEATS} times there and the best time is shown (every "
+        "library alike).",
         "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
         "- The machine is shared and noisy: compare times within this run only.",
     ]

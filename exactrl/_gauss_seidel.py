@@ -58,7 +58,9 @@ by Jacobi applications :math:`V \leftarrow r_\pi + \gamma P_\pi V`, each computi
   :math:`\operatorname{span}(TV - V)` then also meets while π stays greedy. At most
   :data:`JACOBI_POLICY_SWEEPS` applications.
 - *Cheap steps*: the greedy policy's rows are kept in per-state slots and copied only where the
-  action changed; the kernels read indices as unsigned integers; from
+  action changed; a state left with one action, its greedy one, reads that row from its slot;
+  while nothing is eliminated or kept for a test, a lean all-pairs kernel without the per-pair
+  bookkeeping runs; the kernels read indices as unsigned integers; from
   :data:`PARALLEL_MIN_STATES` states on they run in :func:`threads` threads over contiguous
   ranges of states (each state's arithmetic is the same in any split, so the answer does not
   depend on the number of threads).
@@ -253,16 +255,22 @@ def _shallow_depth(mdp: TabularMDP, is_source: np.ndarray) -> int | None:
 
 @numba.njit(cache=True)
 def _absorbing(indptr, indices, data, A):  # pragma: no cover - compiled
-    """States with P(s | s, a) = 1 for every action (up to 1e-12)."""
+    """States with P(s | s, a) = 1 for every action (up to 1e-12). A state's scan stops at its
+    first action that leaves it, so on most MDPs this reads one row per state."""
     S = (indptr.size - 1) // A
     A_ = _u(A)
     out = np.zeros(S, dtype=np.bool_)
     for s in range(_u(S)):
-        total = 0.0
-        for j in range(_u(indptr[s * A_]), _u(indptr[(s + _u(1)) * A_])):
-            if indices[j] == s:
-                total += data[j]
-        out[s] = total >= A * (1.0 - 1e-12)
+        absorbing = True
+        for row in range(s * A_, (s + _u(1)) * A_):
+            stay = 0.0
+            for j in range(_u(indptr[row]), _u(indptr[row + _u(1)])):
+                if _u(indices[j]) == s:
+                    stay += data[j]
+            if stay < 1.0 - 1e-12:
+                absorbing = False
+                break
+        out[s] = absorbing
     return out
 
 
@@ -317,41 +325,43 @@ def _relabel(indptr, indices, data, r_flat, order, gamma, A, split):  # pragma: 
     ``gamma P`` and ``r`` unchanged (for Jacobi sweeps). States are relabelled ``k = inverse[s]``.
     """
     S = order.size
+    A_ = _u(A)
     inverse = np.empty(S, dtype=np.int64)
-    for k in range(S):
-        inverse[order[k]] = k
+    for k in range(_u(S)):
+        inverse[_u(order[k])] = k
     new_indptr = np.zeros(S * A + 1, dtype=np.int64)
-    for k in range(S):
-        s = order[k]
-        for a in range(A):
-            row = s * A + a
+    for k in range(_u(S)):
+        s = _u(order[k])
+        for a in range(A_):
+            row = s * A_ + a
             count = 0
-            for j in range(indptr[row], indptr[row + 1]):
-                if indices[j] != s or not split:
+            for j in range(_u(indptr[row]), _u(indptr[row + _u(1)])):
+                if _u(indices[j]) != s or not split:
                     count += 1
-            new_indptr[k * A + a + 1] = count
-    for i in range(S * A):
-        new_indptr[i + 1] += new_indptr[i]
+            new_indptr[k * A_ + a + _u(1)] = count
+    for i in range(_u(S * A)):
+        new_indptr[i + _u(1)] += new_indptr[i]
     nnz = new_indptr[S * A]
     new_indices = np.empty(nnz, dtype=np.int32)
     new_data = np.empty(nnz, dtype=np.float64)
     new_r = np.empty(S * A, dtype=np.float64)
-    for k in range(S):
-        s = order[k]
-        for a in range(A):
-            row = s * A + a
+    for k in range(_u(S)):
+        s = _u(order[k])
+        for a in range(A_):
+            row = s * A_ + a
+            j0, j1 = _u(indptr[row]), _u(indptr[row + _u(1)])
             self_p = 0.0
-            for j in range(indptr[row], indptr[row + 1]):
-                if indices[j] == s and split:
+            for j in range(j0, j1):
+                if _u(indices[j]) == s and split:
                     self_p += data[j]
             scale = 1.0 / (1.0 - gamma * self_p)
-            new_r[k * A + a] = r_flat[row] * scale
-            out = new_indptr[k * A + a]
-            for j in range(indptr[row], indptr[row + 1]):
-                if indices[j] != s or not split:
-                    new_indices[out] = inverse[indices[j]]
+            new_r[k * A_ + a] = r_flat[row] * scale
+            out = _u(new_indptr[k * A_ + a])
+            for j in range(j0, j1):
+                if _u(indices[j]) != s or not split:
+                    new_indices[out] = inverse[_u(indices[j])]
                     new_data[out] = gamma * data[j] * scale
-                    out += 1
+                    out += _u(1)
     return new_indptr, new_indices, new_data, new_r
 
 
@@ -375,16 +385,29 @@ def _copy_row(indptr, indices, data, row, scale, idx, dat, fill):  # pragma: no 
 
 
 @numba.njit(cache=True)
+def _record(indptr, indices, data, r, A_, scale, policy, rows, k, a):  # pragma: no cover
+    """Make ``a`` the greedy action of state ``k`` and copy its row (probabilities times
+    ``scale``) and reward into the slotted ``rows`` (:func:`_slotted_rows`). Called only where
+    the action changed; not inlined (inlined, it made the steps 2-3x slower, measured once here
+    on a 10^5-state random MDP)."""
+    start, count, idx, dat, rew = rows
+    policy[k] = a
+    row = k * A_ + _u(a)
+    rew[k] = r[row]
+    first = _u(start[k])
+    count[k] = _copy_row(indptr, indices, data, row, scale, idx, dat, first) - first
+
+
+@numba.njit(cache=True)
 def _bellman_sweep(indptr, indices, data, r, A, V, policy, rows):  # pragma: no cover - compiled
     """One in-place Gauss-Seidel Bellman sweep; returns max |change|. Records the argmax in
     ``policy`` and, where it changed, copies its row into the slotted ``rows`` (see
     :func:`_slotted_rows`)."""
-    start, count, idx, dat, rew = rows
     change = 0.0
     A_ = _u(A)
     for k in range(_u(V.size)):
         best = -np.inf
-        best_a = 0
+        best_a = _u(0)
         for a in range(A_):
             row = k * A_ + a
             acc = r[row] + _row_dot(indptr, indices, data, row, V)
@@ -394,11 +417,7 @@ def _bellman_sweep(indptr, indices, data, r, A, V, policy, rows):  # pragma: no 
         change = max(change, abs(best - V[k]))
         V[k] = best
         if policy[k] != best_a:
-            policy[k] = best_a
-            row = k * A_ + _u(best_a)
-            rew[k] = r[row]
-            first = _u(start[k])
-            count[k] = _copy_row(indptr, indices, data, row, 1.0, idx, dat, first) - first
+            _record(indptr, indices, data, r, A_, 1.0, policy, rows, k, best_a)
     return change
 
 
@@ -463,6 +482,37 @@ def _evaluation(start, count, idx, dat, rew, V, W, goal, steps):  # pragma: no c
 
 
 @numba.njit(cache=True, nogil=True)
+def _bellman_all_range(
+    indptr, indices, data, r, A, gamma, V, out, policy, rows, k0, k1
+):  # pragma: no cover - compiled  # fmt: skip
+    """One Jacobi Bellman step ``out[k] = max_a r + gamma P_a V`` over *every* pair of the states
+    ``k0 .. k1 - 1``: the step of :func:`_bellman_range` while no pair is eliminated and no
+    value is kept for a test, without its per-pair bookkeeping (which made it twice as slow,
+    measured once here: 9.2 against 4.5 ms on a 10^5-state random MDP, 5 actions, 8
+    successors). The same values, greedy policy, rows and returns as :func:`_bellman_range`."""
+    A_ = _u(A)
+    lo = np.inf
+    hi = -np.inf
+    changed = 0
+    for k in range(_u(k0), _u(k1)):
+        top = -np.inf
+        top_a = _u(0)
+        for a in range(A_):
+            row = k * A_ + a
+            value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
+            if value > top:
+                top = value
+                top_a = a
+        out[k] = top
+        if policy[k] != top_a:
+            _record(indptr, indices, data, r, A_, gamma, policy, rows, k, top_a)
+            changed += 1
+        lo = min(lo, top - V[k])
+        hi = max(hi, top - V[k])
+    return lo, hi, changed, 0
+
+
+@numba.njit(cache=True, nogil=True)
 def _bellman_range(
     indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, track, rows,
     k0, k1,
@@ -474,14 +524,16 @@ def _bellman_range(
     ``threshold`` are deactivated (action elimination, see :func:`gauss_seidel_mpi`), then
     ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
     ``PV = P @ V`` where that is given (a non-empty array: scipy's product, faster while every
-    pair is active and one thread runs) and computed here otherwise; ``q`` keeps each active
-    pair's value and ``best`` the maximum, for the next step's test (only with ``track``: while
-    the elimination bound exceeds every possible gap, the test is skipped). Updates the greedy
-    ``policy`` in place and, where it changed, copies its row, probabilities times gamma, into
-    the slotted ``rows`` (:func:`_slotted_rows`). Returns min and max of ``out - V``, the number
-    of states whose action changed and the number of pairs deactivated, over the range.
-    :func:`_in_ranges` runs ranges in threads: each state's arithmetic is the same in any
-    split, so the result does not depend on it.
+    pair is active and one thread runs) and computed here otherwise; a state whose only active
+    pair is its greedy action's reads that row from its slot (contiguous, probabilities already
+    times gamma), as a policy step does. ``q`` keeps each active pair's value and ``best`` the
+    maximum, for the next step's test (only with ``track``: while the elimination bound exceeds
+    every possible gap, the test is skipped). Updates the greedy ``policy`` in place and, where
+    it changed, copies its row, probabilities times gamma, into the slotted ``rows``
+    (:func:`_slotted_rows`). Returns min and max of ``out - V``, the number of states whose
+    action changed and the number of pairs deactivated, over the range. :func:`_in_ranges` runs
+    ranges in threads: each state's arithmetic is the same in any split, so the result does not
+    depend on it.
     """
     start, count, idx, dat, rew = rows
     use_PV = PV.size > 0
@@ -491,35 +543,49 @@ def _bellman_range(
     changed = 0
     dropped = 0
     for k in range(_u(k0), _u(k1)):
-        top = -np.inf
-        top_a = 0
+        base = k * A_
+        survivors = 0
+        last = _u(0)
         for a in range(A_):
-            row = k * A_ + a
+            row = base + a
             if not active[row]:
                 continue
             if best[k] - q[row] > threshold:  # threshold = inf where the last step did not track
                 active[row] = False
                 dropped += 1
                 continue
-            if use_PV:
-                value = r[row] + gamma * PV[row]
-            else:
-                value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
+            survivors += 1
+            last = a
+        if survivors == 1 and policy[k] == last:  # one action left, its row in the slot
+            top = rew[k]
+            first = _u(start[k])
+            for j in range(first, first + _u(count[k])):
+                top += dat[j] * V[_u(idx[j])]
+            top_a = last
             if track:
-                q[row] = value
-            if value > top:
-                top = value
-                top_a = a
+                q[base + last] = top
+        else:
+            top = -np.inf
+            top_a = _u(0)
+            for a in range(A_):
+                row = base + a
+                if not active[row]:
+                    continue
+                if use_PV:
+                    value = r[row] + gamma * PV[row]
+                else:
+                    value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
+                if track:
+                    q[row] = value
+                if value > top:
+                    top = value
+                    top_a = a
         out[k] = top
         if track:
             best[k] = top
         if policy[k] != top_a:
-            policy[k] = top_a
+            _record(indptr, indices, data, r, A_, gamma, policy, rows, k, top_a)
             changed += 1
-            row = k * A_ + _u(top_a)
-            rew[k] = r[row]
-            first = _u(start[k])
-            count[k] = _copy_row(indptr, indices, data, row, gamma, idx, dat, first) - first
         lo = min(lo, top - V[k])
         hi = max(hi, top - V[k])
     return lo, hi, changed, dropped
@@ -876,19 +942,25 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         if iteration >= max_iter:
             raise _limit(tol, max_iter, estimate)
         iteration += 1
-        # scipy's product while most pairs are active, the compiled rows of the active ones
-        # after; none at the start, where V is constant and P V = V (rows sum to one).
-        if iteration == 1:
-            PV = np.full(S * A, V[0])
-        else:  # (scipy's product is single-threaded: with threads the compiled rows are faster)
-            PV = P @ V if n == 1 and 2 * n_active > S * A else no_product
         # Track the values for the next elimination test only once its bound, predicted from
         # the last one, may come near the largest possible gap, span(r) + γ span(V).
         gaps = r_span + gamma * float(V.max() - V.min())
         track = threshold < _TRACK_FACTOR * gaps
-        step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
-                threshold if tracked else np.inf, track, rows)  # fmt: skip
-        parts = _in_ranges(_bellman_range, step, S, n)
+        if iteration > 1 and not (tracked or track) and n_active == S * A:
+            # Nothing to eliminate or keep: the lean all-pairs step.
+            step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows)
+            parts = _in_ranges(_bellman_all_range, step, S, n)
+        else:
+            # No product at the start, where V is constant and P V = V (rows sum to one); then
+            # scipy's while most pairs are active and one thread runs (it is single-threaded),
+            # the compiled rows of the active pairs otherwise.
+            if iteration == 1:
+                PV = np.full(S * A, V[0])
+            else:
+                PV = P @ V if n == 1 and 2 * n_active > S * A else no_product
+            step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
+                    threshold if tracked else np.inf, track, rows)  # fmt: skip
+            parts = _in_ranges(_bellman_range, step, S, n)
         lo, hi = min(p[0] for p in parts), max(p[1] for p in parts)
         changed, dropped = sum(p[2] for p in parts), sum(p[3] for p in parts)
         tracked = track

@@ -302,6 +302,85 @@ def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
     assert not np.array_equal(V, V_same)  # the sweep did run
 
 
+def test_lean_all_pairs_step_equals_the_general_step_bit_for_bit():
+    """With every pair active and nothing to test, the lean kernel gives the general kernel's
+    values, greedy actions, slotted rows and returned range exactly (the same arithmetic)."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=300, A=4, k=5, gamma=0.95, seed=3)
+    S, A, P, r = mdp.num_states, mdp.num_actions, mdp.P, mdp.r.ravel()
+    V = np.random.default_rng(0).normal(size=S)
+    outputs = []
+    for lean in (True, False):
+        rows = gs._slotted_rows(P.indptr, P.indices, S, A)
+        out, policy = np.empty(S), np.full(S, -1, dtype=np.int64)
+        common = (P.indptr, P.indices, P.data, r, A, mdp.gamma, V)
+        if lean:
+            ret = gs._bellman_all_range(*common, out, policy, rows, 0, S)
+        else:
+            active, q, best = np.ones(S * A, dtype=np.bool_), np.empty(S * A), np.empty(S)
+            ret = gs._bellman_range(
+                *common, np.empty(0), out, policy, active, q, best, np.inf, False, rows, 0, S
+            )
+        outputs.append((ret, out, policy, rows))
+    (ret1, out1, pol1, rows1), (ret2, out2, pol2, rows2) = outputs
+    assert ret1 == ret2 and ret1[2] == S  # every state's action was new
+    assert np.array_equal(out1, out2) and np.array_equal(pol1, pol2)
+    (start, count1, idx1, dat1, rew1), (_, count2, idx2, dat2, rew2) = rows1, rows2
+    assert np.array_equal(count1, count2) and np.array_equal(rew1, rew2)
+    filled = np.concatenate([np.arange(start[k], start[k] + count1[k]) for k in range(S)])
+    assert np.array_equal(idx1[filled], idx2[filled]) and np.array_equal(dat1[filled], dat2[filled])
+    assert np.array_equal(out1, mdp.backup(V).max(axis=1))
+
+
+def test_a_state_left_with_its_greedy_action_reads_the_slot_row():
+    """Where elimination left one pair, the greedy action's, the step reads its slotted row:
+    the same value as the full backup up to rounding, and that action stays greedy."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=300, A=4, k=5, gamma=0.95, seed=5)
+    S, A, P, r, gamma = mdp.num_states, mdp.num_actions, mdp.P, mdp.r.ravel(), mdp.gamma
+    V = np.random.default_rng(1).normal(size=S)
+    rows = gs._slotted_rows(P.indptr, P.indices, S, A)
+    out, policy = np.empty(S), np.full(S, -1, dtype=np.int64)
+    gs._bellman_all_range(P.indptr, P.indices, P.data, r, A, gamma, V, out, policy, rows, 0, S)
+    # Keep only the greedy pair active in even states; the slots then hold its row.
+    active = np.ones((S, A), dtype=np.bool_)
+    even = np.arange(0, S, 2)
+    active[even] = False
+    active[even, policy[even]] = True
+    active = active.ravel()
+    dat = rows[3]
+    dat *= 1.0 + 1e-9  # a mark: only values read through the slots see it
+    W = V + 0.5
+    q, best = np.empty(S * A), np.empty(S)
+    ret = gs._bellman_range(P.indptr, P.indices, P.data, r, A, gamma, W, np.empty(0), out,
+                            policy, active, q, best, np.inf, True, rows, 0, S)  # fmt: skip
+    Q = mdp.backup(W)
+    assert ret[2] == 0  # no action changed: the even states have one, the odd ones keep theirs
+    exact = Q[np.arange(S), policy]
+    marked = np.abs(out - exact) > 1e-12 * np.abs(exact).max()
+    assert marked[even].all() and not marked[1::2].any()  # the slot was read exactly there
+    assert np.allclose(out, exact, rtol=0.0, atol=1e-8 * np.abs(exact).max())
+    assert np.array_equal(q.reshape(S, A)[even, policy[even]], out[even])
+    assert np.array_equal(best, out)
+
+
+def test_absorbing_states_are_those_every_action_keeps():
+    """A state is absorbing only if every action stays in it with probability one."""
+    import exactrl._gauss_seidel as gs
+
+    P = np.zeros((3, 2, 3))
+    P[0, :, 0] = 1.0  # both actions stay: absorbing
+    P[1, 0, 1] = 1.0  # the first stays, the second leaves
+    P[1, 1, 2] = 1.0
+    P[2, 0, 0] = 1.0  # the first leaves, the second stays
+    P[2, 1, 2] = 1.0
+    mdp = TabularMDP(P=P, r=np.zeros((3, 2)), gamma=0.9)
+    got = gs._absorbing(mdp.P.indptr, mdp.P.indices, mdp.P.data, mdp.num_actions)
+    assert got.tolist() == [True, False, False]
+
+
 def test_threads_give_the_same_answer_bit_for_bit(monkeypatch):
     """The Jacobi kernels split the states into ranges, one per thread: V, Q and the counts
     are identical for 1, 2 and 3 threads (each state's arithmetic does not depend on the split)."""
