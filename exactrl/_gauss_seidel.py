@@ -523,8 +523,8 @@ def _bellman_range(
     For each state, first the pairs whose gap ``best[k] - q[row]`` at the previous step exceeds
     ``threshold`` are deactivated (action elimination, see :func:`gauss_seidel_mpi`), then
     ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
-    ``PV = P @ V`` where that is given (a non-empty array: scipy's product, faster while every
-    pair is active and one thread runs) and computed here otherwise; a state whose only active
+    ``PV = P @ V`` where that is given (a non-empty array: the first step's, where V is
+    constant) and computed here otherwise; a state whose only active
     pair is its greedy action's reads that row from its slot (contiguous, probabilities already
     times gamma), as a policy step does. ``q`` keeps each active pair's value and ``best`` the
     maximum, for the next step's test (only with ``track``: while the elimination bound exceeds
@@ -556,6 +556,8 @@ def _bellman_range(
                 continue
             survivors += 1
             last = a
+        top = -np.inf
+        top_a = _u(0)
         if survivors == 1 and policy[k] == last:  # one action left, its row in the slot
             top = rew[k]
             first = _u(start[k])
@@ -564,9 +566,15 @@ def _bellman_range(
             top_a = last
             if track:
                 q[base + last] = top
+        elif survivors == A_ and not use_PV:  # every action left: no tests in the loop (27%
+            for a in range(A_):  # faster, measured once here); q is scratch unless tracked
+                row = base + a
+                value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
+                q[row] = value
+                if value > top:
+                    top = value
+                    top_a = a
         else:
-            top = -np.inf
-            top_a = _u(0)
             for a in range(A_):
                 row = base + a
                 if not active[row]:
@@ -951,13 +959,10 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
             step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows)
             parts = _in_ranges(_bellman_all_range, step, S, n)
         else:
-            # No product at the start, where V is constant and P V = V (rows sum to one); then
-            # scipy's while most pairs are active and one thread runs (it is single-threaded),
-            # the compiled rows of the active pairs otherwise.
-            if iteration == 1:
-                PV = np.full(S * A, V[0])
-            else:
-                PV = P @ V if n == 1 and 2 * n_active > S * A else no_product
+            # No product at the start, where V is constant and P V = V (rows sum to one); the
+            # compiled rows of the active pairs after (faster than scipy's product followed by
+            # the step, by 5-15% on 10^4 and 10^5 random states in one thread, measured once).
+            PV = np.full(S * A, V[0]) if iteration == 1 else no_product
             step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
                     threshold if tracked else np.inf, track, rows)  # fmt: skip
             parts = _in_ranges(_bellman_range, step, S, n)
