@@ -183,10 +183,10 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
     V = np.zeros(S)
     policy = np.zeros(S, dtype=np.int64)
     rows = gs._slotted_rows(ip, ix, S, A)
-    gs._bellman_sweep(ip, ix, data, r, A, V, np.full(S, -1, dtype=np.int64), rows)
+    gs._bellman_sweep(ip, ix, data, r, A, V, np.full(S, -1, dtype=np.int64), rows, 0, S)
     out = []
     nbytes = data.nbytes + ix.nbytes + ip.nbytes + r.nbytes + 2 * V.nbytes + policy.nbytes
-    t = _best_time(lambda: gs._bellman_sweep(ip, ix, data, r, A, V, policy, rows))
+    t = _best_time(lambda: gs._bellman_sweep(ip, ix, data, r, A, V, policy, rows, 0, S))
     out.append(("Gauss-Seidel Bellman sweep", nbytes, nbytes / bw, t))
     # Jacobi steps on the natural order (as the shallow route runs them, one thread).
     rows = gs._slotted_rows(P.indptr, P.indices, S, A)

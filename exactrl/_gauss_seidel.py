@@ -32,6 +32,15 @@ The order
 the states with the largest reward; states that reach none of them keep their natural order at the
 end. The kernel is relabelled once into that order so that the sweeps stream through memory.
 
+From :data:`GAUSS_SEIDEL_PARALLEL_MIN_STATES` states on, the sweeps run in :func:`threads`
+contiguous blocks of that order at the same time, each Gauss-Seidel within its block. An entry of
+P whose column lies in another block reads a *ghost* copy of that value, refreshed before every
+sweep (:func:`_ghost_columns`): across blocks the sweep is a Jacobi one, no block reads what
+another writes, and the iterates are deterministic for a given number of blocks (they differ
+between numbers of blocks, within the certificate). Each state's update still sees values at
+least as large as at the start of the sweep, so the monotonicity and the stopping estimate below
+hold as they are.
+
 Shallow MDPs and Jacobi sweeps
 ------------------------------
 Where the largest BFS distance (the *depth*) is below :math:`1/(1-\gamma)`, Jacobi sweeps run
@@ -151,6 +160,11 @@ _TRACK_FACTOR = 10.0
 #: The Jacobi kernels (shallow MDPs) run in :func:`threads` threads from this many states on;
 #: below it in the calling thread (handing work to a thread costs tens of microseconds).
 PARALLEL_MIN_STATES = 20_000
+
+#: The Gauss-Seidel sweeps (deep MDPs) run in :func:`threads` blocks from this many states on:
+#: on the 8·10^5-state maze (γ 0.99) two blocks took 1.55 s against 2.50 s, on 2.9·10^5 states
+#: 0.42 against 0.57 s, on 9.7·10^4 states no faster (measured once here, 2 cores).
+GAUSS_SEIDEL_PARALLEL_MIN_STATES = 150_000
 
 #: Levels of the bottom-up BFS probe that recognizes shallow MDPs without the full ordering.
 PROBE_LEVELS = 12
@@ -365,6 +379,33 @@ def _relabel(indptr, indices, data, r_flat, order, gamma, A, split):  # pragma: 
     return new_indptr, new_indices, new_data, new_r
 
 
+@numba.njit(cache=True)
+def _ghost_columns(indptr, indices, A, bounds):  # pragma: no cover - compiled
+    """Point every entry of P whose column lies in another block of states than its row (the
+    blocks ``bounds[b] .. bounds[b + 1] - 1``) at a ghost slot ``S + g``, in place; returns the
+    state each ghost copies. Blocks swept at the same time then read their own block's current
+    values and the others' values as the ghosts hold them, copied before the sweep: no block
+    reads what another writes, so the sweep is deterministic."""
+    S = (indptr.size - 1) // A
+    A_ = _u(A)
+    block = np.empty(S, dtype=np.int64)
+    for b in range(bounds.size - 1):
+        block[bounds[b] : bounds[b + 1]] = b
+    ghost = np.full(S, -1, dtype=np.int64)
+    source = np.empty(S, dtype=np.int64)
+    G = 0
+    for k in range(_u(S)):
+        for j in range(_u(indptr[k * A_]), _u(indptr[(k + _u(1)) * A_])):
+            c = _u(indices[j])
+            if block[c] != block[k]:
+                if ghost[c] < 0:
+                    ghost[c] = G
+                    source[G] = c
+                    G += 1
+                indices[j] = S + ghost[c]
+    return source[:G].copy()
+
+
 @numba.njit(cache=True, inline="always")
 def _row_dot(indptr, indices, data, row, V):  # pragma: no cover - compiled
     """``sum_j data[j] * V[indices[j]]`` over the CSR row ``row`` (unsigned)."""
@@ -398,14 +439,15 @@ def _record(indptr, indices, data, r, A_, scale, policy, rows, k, a):  # pragma:
     count[k] = _copy_row(indptr, indices, data, row, scale, idx, dat, first) - first
 
 
-@numba.njit(cache=True)
-def _bellman_sweep(indptr, indices, data, r, A, V, policy, rows):  # pragma: no cover - compiled
-    """One in-place Gauss-Seidel Bellman sweep; returns max |change|. Records the argmax in
-    ``policy`` and, where it changed, copies its row into the slotted ``rows`` (see
-    :func:`_slotted_rows`)."""
+@numba.njit(cache=True, nogil=True)
+def _bellman_sweep(indptr, indices, data, r, A, V, policy, rows, k0, k1):  # pragma: no cover
+    """One in-place Gauss-Seidel Bellman sweep over the states ``k0 .. k1 - 1``; returns max
+    |change|. Records the argmax in ``policy`` and, where it changed, copies its row into the
+    slotted ``rows`` (see :func:`_slotted_rows`). ``V`` may be longer than the states: its
+    ghost entries (:func:`_ghost_columns`) are read, never written."""
     change = 0.0
     A_ = _u(A)
-    for k in range(_u(V.size)):
+    for k in range(_u(k0), _u(k1)):
         best = -np.inf
         best_a = _u(0)
         for a in range(A_):
@@ -434,12 +476,12 @@ def _slotted_rows(indptr: np.ndarray, indices: np.ndarray, S: int, A: int) -> tu
             np.empty(size), np.empty(S))  # fmt: skip
 
 
-@numba.njit(cache=True)
-def _policy_sweeps(start, count, idx, dat, rew, V, sweeps):  # pragma: no cover - compiled
-    """``sweeps`` in-place Gauss-Seidel evaluation sweeps of a policy given by its slotted rows
-    (:func:`_slotted_rows`)."""
+@numba.njit(cache=True, nogil=True)
+def _policy_sweeps(start, count, idx, dat, rew, V, sweeps, k0, k1):  # pragma: no cover
+    """``sweeps`` in-place Gauss-Seidel evaluation sweeps, over the states ``k0 .. k1 - 1``, of
+    a policy given by its slotted rows (:func:`_slotted_rows`)."""
     for _ in range(sweeps):
-        for k in range(_u(V.size)):
+        for k in range(_u(k0), _u(k1)):
             value = rew[k]
             first = _u(start[k])
             for j in range(first, first + _u(count[k])):
@@ -742,7 +784,9 @@ def gauss_seidel_mpi(
     :math:`V + (\min + \max)(TV - V)/(2(1-\gamma))` (``extras["sweep"]`` says which ran). Such
     MDPs are recognized by a cheap bottom-up BFS probe before the full ordering is built (module
     docstring). From :data:`PARALLEL_MIN_STATES` states on the Jacobi kernels run in
-    :func:`threads` threads (``EXACTRL_NUM_THREADS``; the answer is the same for any number).
+    :func:`threads` threads (``EXACTRL_NUM_THREADS``; the answer is the same for any number);
+    from :data:`GAUSS_SEIDEL_PARALLEL_MIN_STATES` states on the Gauss-Seidel sweeps run in as many
+    blocks (module docstring; the answer depends on the number, within the certificate).
 
     Parameters
     ----------
@@ -766,8 +810,9 @@ def gauss_seidel_mpi(
         ``sweep_estimate`` (the last stopping estimate); ``extras`` hold ``sweep``
         (``"gauss-seidel"`` or ``"jacobi"``), ``sweeps`` (Bellman and policy sweeps in all),
         ``depth`` (of the BFS order), ``shift`` (the midpoint shift applied),
-        ``certifications`` (Jacobi verifications computed) and, for Jacobi sweeps,
-        ``eliminated`` (state-action pairs dropped by action elimination) and ``threads``.
+        ``certifications`` (Jacobi verifications computed), ``threads`` (threads, or blocks
+        of Gauss-Seidel sweeps) and, for Jacobi sweeps, ``eliminated`` (state-action pairs
+        dropped by action elimination).
 
     Raises
     ------
@@ -886,10 +931,17 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
     indptr, indices, data, r = _relabel(
         P.indptr, P.indices, P.data, mdp.r.ravel(), order, gamma, A, True
     )
+    # Blocks of states swept at the same time, one per thread, each reading the others through
+    # ghosts (_ghost_columns) refreshed before every sweep.
+    n = 1 if S < GAUSS_SEIDEL_PARALLEL_MIN_STATES else threads()
+    bounds = np.array([S * i // n for i in range(n + 1)], dtype=np.int64)
+    source = _ghost_columns(indptr, indices, A, bounds) if n > 1 else np.empty(0, np.int64)
     # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
-    V = np.full(S, _lowest_reward(mdp) / (1.0 - gamma))
+    V_ghosts = np.full(S + source.size, _lowest_reward(mdp) / (1.0 - gamma))
+    V = V_ghosts[:S]
     policy = np.full(S, -1, dtype=np.int64)  # no action yet: the first sweep copies every row
     rows = _slotted_rows(indptr, indices, S, A)
+    bellman = (indptr, indices, data, r, A, V_ghosts, policy, rows)
     target = 2.0 * (1.0 - gamma) * tol  # span(TV - V) at which the shifted V certifies
     stall = _Stall(tol)
     certifications = sweeps = iteration = 0
@@ -898,8 +950,15 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         if iteration >= max_iter:
             raise _limit(tol, max_iter, history[-1] if history else np.inf)
         iteration += 1
-        estimate = _bellman_sweep(indptr, indices, data, r, A, V, policy, rows)
-        _policy_sweeps(*rows, V, policy_sweeps)
+        if n == 1:
+            estimate = _bellman_sweep(*bellman, 0, S)
+            _policy_sweeps(*rows, V_ghosts, policy_sweeps, 0, S)
+        else:
+            V_ghosts[S:] = V[source]
+            estimate = max(_in_ranges(_bellman_sweep, bellman, S, n))
+            for _ in range(policy_sweeps):
+                V_ghosts[S:] = V[source]
+                _in_ranges(_policy_sweeps, (*rows, V_ghosts, 1), S, n)
         sweeps += 1 + policy_sweeps
         history.append(estimate)
         if progress is not None:
@@ -913,7 +972,8 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         certifications += 1
         candidate, bound, shift, Q = _verify(mdp, V_natural)
         if bound["error_bound"] <= tol:
-            return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q, {}
+            more = {"threads": n}
+            return candidate, bound, shift, estimate, iteration, sweeps, certifications, Q, more
         # Schedule the next check from the observed rate of decrease.
         back = min(5, len(history) - 1)
         rate = (history[-1] / history[-1 - back]) ** (1.0 / back) if back else 0.5

@@ -287,7 +287,7 @@ def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
     start, count, idx, dat, rew = rows
     V = np.zeros(S)
     policy = np.full(S, -1, dtype=np.int64)
-    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows)
+    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows, 0, S)
     for k in range(S):
         row = P[k * A + policy[k]]
         seg = slice(start[k], start[k] + count[k])
@@ -296,7 +296,7 @@ def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
     before = policy.copy()
     dat[start[:-1]] = -1.0  # a marker in every slot
     V_same = V.copy()
-    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows)
+    gs._bellman_sweep(P.indptr, P.indices, P.data, mdp.r.ravel(), A, V, policy, rows, 0, S)
     kept = policy == before
     assert kept.any() and (dat[start[:-1]][kept] == -1.0).all()
     assert not np.array_equal(V, V_same)  # the sweep did run
@@ -401,6 +401,49 @@ def test_threads_give_the_same_answer_bit_for_bit(monkeypatch):
     for other in solutions[1:]:
         assert np.array_equal(other.V, first.V) and np.array_equal(other.Q, first.Q)
         assert other.extras["sweeps"] == first.extras["sweeps"]
+
+
+def test_ghost_columns_point_across_blocks_only_and_back_to_their_state():
+    """After _ghost_columns every entry of a block's rows reads a state of that block or a
+    ghost, and each ghost stands for the column the entry had before."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = small_maze(20, slip=0.2, seed=1, gamma=0.99)
+    S, A, P = mdp.num_states, mdp.num_actions, mdp.P
+    order, _ = gs._order_and_depth(mdp)
+    ip, ix, *_ = gs._relabel(P.indptr, P.indices, P.data, mdp.r.ravel(), order, 0.99, A, True)
+    before = ix.copy()
+    bounds = np.array([0, S // 3, 2 * S // 3, S])
+    source = gs._ghost_columns(ip, ix, A, bounds)
+    row_state = np.repeat(np.arange(S), np.diff(ip).reshape(S, A).sum(axis=1))
+    block = np.searchsorted(bounds, np.arange(S), side="right") - 1
+    ghost = ix >= S
+    assert ghost.any() and source.size == np.unique(before[ghost]).size
+    assert np.array_equal(source[ix[ghost] - S], before[ghost])  # a ghost stands for its column
+    assert (block[before[ghost]] != block[row_state[ghost]]).all()  # only across blocks
+    assert np.array_equal(ix[~ghost], before[~ghost])
+    assert (block[ix[~ghost]] == block[row_state[~ghost]]).all()
+
+
+@pytest.mark.parametrize("n", ["2", "3"])
+def test_gauss_seidel_in_blocks_is_certified_and_deterministic(monkeypatch, n):
+    """Gauss-Seidel sweeps in 2 or 3 blocks (threads) reach the certificate, agree with the
+    one-block answer within it, and give the same answer bit for bit when run again."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = small_maze(40, slip=0.2, seed=2, gamma=0.99)
+    solve = lambda: gs._solve(mdp, TOL, 100_000, None, "gauss-seidel")  # noqa: E731
+    serial = solve()
+    assert serial.extras["sweep"] == "gauss-seidel" and serial.extras["threads"] == 1
+    monkeypatch.setattr(gs, "GAUSS_SEIDEL_PARALLEL_MIN_STATES", 1)
+    monkeypatch.setenv("EXACTRL_NUM_THREADS", n)
+    first, again = solve(), solve()
+    assert first.extras["threads"] == int(n)
+    check(mdp, first)
+    bound = first.certificate["error_bound"] + serial.certificate["error_bound"]
+    assert np.max(np.abs(first.V - serial.V)) <= bound
+    assert not np.array_equal(first.V, serial.V)  # the blocks did run: other iterates
+    assert np.array_equal(first.V, again.V) and first.extras["sweeps"] == again.extras["sweeps"]
 
 
 @pytest.mark.parametrize("value", ["0", "two", "-1", "1.5"])
