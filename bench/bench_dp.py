@@ -11,7 +11,8 @@ The LP routes (``bench_lp.py``: direct HiGHS and CVXPY + Clarabel, mazes and ran
 Every solver runs in a forked child process with a wall-clock cap (a solver past its cap is
 reported as ``> cap``); only the solve is timed, never the construction of the peer's model. A
 solve under :data:`REPEAT_BELOW` seconds runs :data:`REPEATS` times in its child, every library's
-alike, and the best time is reported.
+alike: the best time is reported, the first in brackets, and a speed-up compares best with best
+only where both solvers were repeated (first with first otherwise).
 Every returned V is checked in the parent against a reference V* (the Gauss-Seidel solver at a
 certified 1e-10) and by the Jacobi certificate :func:`exactrl.dp.certify`:
 ``certified = ||TV - V||/(1-γ)``, ``measured = max|V - V_ref|``.
@@ -62,17 +63,23 @@ REPEATS = 3
 
 
 def _timed(call):
-    """``call()``'s result and its time: the best of :data:`REPEATS` runs when the first is
-    faster than :data:`REPEAT_BELOW` seconds, else the one run's."""
-    t = time.perf_counter()
-    result = call()
-    best = time.perf_counter() - t
-    if best < REPEAT_BELOW:
-        for _ in range(REPEATS - 1):
-            t = time.perf_counter()
-            result = call()
-            best = min(best, time.perf_counter() - t)
-    return result, best
+    """``(result, times)``: ``call()``'s result and the seconds of its runs, :data:`REPEATS`
+    of them when the first is faster than :data:`REPEAT_BELOW` seconds, else the one."""
+    times = []
+    while True:
+        t = time.perf_counter()
+        result = call()
+        times.append(time.perf_counter() - t)
+        if times[0] >= REPEAT_BELOW or len(times) == REPEATS:
+            return result, times
+
+
+def _ratio(reference: list[float], times: list[float]) -> float:
+    """``reference`` time over ``times``: best over best where both were repeated, else first
+    run over first run (a repeated run must not meet another library's single first one)."""
+    if len(reference) > 1 and len(times) > 1:
+        return min(reference) / min(times)
+    return reference[0] / times[0]
 
 
 def _ours(name: str, acc: float):
@@ -91,8 +98,8 @@ def _ours(name: str, acc: float):
         call = lambda: solve_occupancy_lp(mdp)  # noqa: E731
     else:
         raise KeyError(name)
-    sol, seconds = _timed(call)
-    return np.asarray(sol.V), seconds
+    sol, times = _timed(call)
+    return np.asarray(sol.V), times
 
 
 def _quantecon(method: str, acc: float):
@@ -103,8 +110,8 @@ def _quantecon(method: str, acc: float):
     ddp = DiscreteDP(
         mdp.r.ravel(), mdp.P, mdp.gamma, np.repeat(np.arange(S), A), np.tile(np.arange(A), S)
     )
-    res, seconds = _timed(lambda: ddp.solve(method, epsilon=2.0 * acc, max_iter=10**6))
-    return np.asarray(res.v), seconds
+    res, times = _timed(lambda: ddp.solve(method, epsilon=2.0 * acc, max_iter=10**6))
+    return np.asarray(res.v), times
 
 
 def _mdptoolbox(cls: str, acc: float):
@@ -121,8 +128,8 @@ def _mdptoolbox(cls: str, acc: float):
         solver.run()
         return solver
 
-    solver, seconds = _timed(call)
-    return np.asarray(solver.V, dtype=np.float64), seconds
+    solver, times = _timed(call)
+    return np.asarray(solver.V, dtype=np.float64), times
 
 
 SOLVERS = [
@@ -170,9 +177,11 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
     writes, their streaming time at bw, its measured time)``, best of 5.
 
     Kernels: the Gauss-Seidel Bellman sweep (relabelled, self-loops divided out, as the maze
-    route runs it); the Jacobi Bellman step over all pairs (the shallow route's first steps);
-    the Jacobi policy step (one row per state). Bytes: P's data and indices, the row pointer, r,
-    V read and written, the policy; the Jacobi policy step reads the slotted rows.
+    route runs it); the Jacobi Bellman step over all pairs (the shallow route's first steps),
+    plain and keeping every pair's value for action elimination (the steps after); the Jacobi
+    policy step (one row per state). One thread each, against one core's bandwidth. Bytes: P's
+    data and indices, the row pointer, r, V read and written, the policy (and q, the flags and
+    the row maxima where values are kept); the Jacobi policy step reads the slotted rows.
     """
     S, A = mdp.num_states, mdp.num_actions
     P = mdp.P
@@ -197,10 +206,17 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
     step = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, np.empty(0), TV,
             np.full(S, -1, dtype=np.int64), active, q, best, np.inf, False, rows)  # fmt: skip
     gs._bellman_range(*step, 0, S)  # fills the greedy rows
-    nbytes = (P.data.nbytes + P.indices.nbytes + P.indptr.nbytes + r_flat.nbytes + active.nbytes
+    lean = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, TV, step[9], rows)
+    nbytes = (P.data.nbytes + P.indices.nbytes + P.indptr.nbytes + r_flat.nbytes
               + 2 * V.nbytes + policy.nbytes)  # fmt: skip
-    t = _best_time(lambda: gs._bellman_range(*step, 0, S))
+    t = _best_time(lambda: gs._bellman_all_range(*lean, 0, S))
     out.append(("Jacobi Bellman step (all pairs)", nbytes, nbytes / bw, t))
+    # The same step keeping every pair's value for the next elimination test (q read and
+    # written, the activity flags read).
+    tracked = (*step[:13], 1e300, True, rows)
+    nbytes += active.nbytes + 2 * q.nbytes + best.nbytes
+    t = _best_time(lambda: gs._bellman_range(*tracked, 0, S))
+    out.append(("Jacobi Bellman step (all pairs, values kept)", nbytes, nbytes / bw, t))
     start, count, idx, dat, rew = rows
     used = int(count.sum())
     nbytes = used * (idx.itemsize + dat.itemsize) + start.nbytes + count.nbytes + rew.nbytes
@@ -316,13 +332,15 @@ def main(argv: list[str] | None = None) -> int:
                     cap = args.cap
                     if name == "QuantEcon MPI" and (kind, size) == largest:
                         cap = args.headline_cap
-                    out = run_capped(func, (arg, target), cap)  # -> (V, seconds)
+                    out = run_capped(func, (arg, target), cap)  # -> (V, times)
                     if out[0] == "ok":
-                        V, seconds = out[1]
+                        V, times = out[1]
+                        seconds = min(times)
                         cert = dp.certify(mdp, V)["error_bound"]
                         err = float(np.max(np.abs(V - V_ref)))
-                        results[(name, target)] = seconds
-                        entry = (label, S, gamma, target, name, f"{seconds:.3f}", cert, err)
+                        results[(name, target)] = times
+                        shown = f"{seconds:.3f}" + (f" [{times[0]:.3f}]" if len(times) > 1 else "")
+                        entry = (label, S, gamma, target, name, shown, cert, err)
                     elif out[0] == "cap":
                         if not (name == "QuantEcon MPI" and (kind, size) == largest):
                             capped.add((kind, gamma, name))
@@ -340,9 +358,9 @@ def main(argv: list[str] | None = None) -> int:
                 t = results.get((row[4], row[3]))
                 speed = ""
                 if qe and t:
-                    speed = f"{qe / t:.1f}x"
+                    speed = f"{_ratio(qe, t):.1f}x"
                 elif t and row[3] in qe_caps:
-                    speed = f"> {float(qe_caps[row[3]][2:]) / t:.0f}x"
+                    speed = f"> {float(qe_caps[row[3]][2:]) / t[0]:.0f}x"
                 rows[i] = (*row, speed)
     elapsed = time.perf_counter() - start
     lines += [f"- total benchmark time: {elapsed:.0f} s", ""]
@@ -382,8 +400,9 @@ def main(argv: list[str] | None = None) -> int:
         "MPI on the largest maze); `skipped`: the solver hit the cap on a smaller problem of the "
         "same kind and γ. Times exclude building each library's model. LP only where S·A ≤ 4·10^4.",
         f"- Each solver runs in its own forked process; one whose first solve took under "
-        f"{REPEAT_BELOW:g} s is run {REPEATS} times there and the best time is shown (every "
-        "library alike).",
+        f"{REPEAT_BELOW:g} s is run {REPEATS} times there (every library alike): the time shown "
+        "is the best, [the first run's] in brackets. A speed-up is best over best where both "
+        "solvers were repeated, first run over first run otherwise.",
         "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
         "- The machine is shared and noisy: compare times within this run only.",
     ]

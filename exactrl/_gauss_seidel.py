@@ -261,7 +261,8 @@ def _shallow_depth(mdp: TabularMDP, is_source: np.ndarray) -> int | None:
     levels = min(PROBE_LEVELS, math.ceil(1.0 / (1.0 - mdp.gamma)))
     P = mdp.P
     state_ptr = np.ascontiguousarray(P.indptr[:: mdp.num_actions])
-    depth = int(_probe_depth(state_ptr, P.indices, P.data, is_source, levels))
+    n = 1 if mdp.num_states < PARALLEL_MIN_STATES else threads()
+    depth = _probe_depth(state_ptr, P.indices, P.data, is_source, levels, n)
     if depth < 0 or depth * (1.0 - mdp.gamma) >= 1.0:
         return None
     return depth
@@ -641,50 +642,77 @@ def _bellman_range(
     return lo, hi, changed, dropped
 
 
-@numba.njit(cache=True)
-def _probe_depth(state_ptr, indices, data, is_source, max_levels):  # pragma: no cover
+@numba.njit(cache=True, nogil=True)
+def _probe_start(is_source, level, pending, sizes, k0, k1):  # pragma: no cover - compiled
+    """Level 0 of :func:`_probe_depth` on the states ``k0 .. k1 - 1``: the sources get level 0,
+    the others are listed in ``pending[k0:]``, their number in ``sizes[k0]``; returns the
+    number of sources."""
+    n = 0
+    for s in range(_u(k0), _u(k1)):
+        if is_source[s]:
+            level[s] = 0
+        else:
+            pending[_u(k0) + _u(n)] = s
+            n += 1
+    sizes[k0] = n
+    return (k1 - k0) - n
+
+
+@numba.njit(cache=True, nogil=True)
+def _probe_level(state_ptr, indices, data, level, pending, sizes, ell, k0, k1):  # pragma: no cover
+    """Level ``ell`` of :func:`_probe_depth` for the pending states of the range ``k0 .. k1 - 1``
+    (``pending[k0:k0 + sizes[k0]]``): each with a successor (P > 0) at level ``ell - 1`` gets
+    level ``ell``, the others stay listed; returns the number of new states.
+
+    Ranges run in threads at the same time: a state read here may be given level ``ell`` by
+    another range meanwhile, which leaves the test ``== ell - 1`` as it was, so the levels are
+    the same as in one thread."""
+    first = _u(k0)
+    n = sizes[k0]
+    kept = 0
+    for i in range(first, first + _u(n)):
+        s = _u(pending[i])
+        found = False
+        for j in range(_u(state_ptr[s]), _u(state_ptr[s + _u(1)])):
+            if level[_u(indices[j])] == ell - 1 and data[j] > 0.0:
+                found = True
+                break
+        if found:
+            level[s] = ell
+        else:
+            pending[first + _u(kept)] = s
+            kept += 1
+    sizes[k0] = kept
+    return n - kept
+
+
+def _probe_depth(state_ptr, indices, data, is_source, max_levels, n=1) -> int:
     """The BFS depth of :func:`sweep_order` where it is below ``max_levels``, else -1.
 
     A *bottom-up* BFS on the forward graph: level l takes every unvisited state with a successor
     (P > 0) at level l - 1. No reverse adjacency is built, the kernel is streamed in storage order
     and a state's scan stops at its first such successor: on fast-mixing graphs, where every state
     is reached within a few levels, this costs a few passes over the kernel; on deep graphs it
-    gives up after ``max_levels`` levels.
+    gives up after ``max_levels`` levels. Each level runs over ``n`` ranges of states in threads
+    (:func:`_in_ranges`); the depth is the same for any ``n``.
     """
     S = state_ptr.size - 1
     level = np.full(S, -1, dtype=np.int16)  # max_levels < 2**15; a small array stays in cache
     pending = np.empty(S, dtype=np.int64)
-    n = 0
-    for s in range(S):
-        if is_source[s]:
-            level[s] = 0
-        else:
-            pending[n] = s
-            n += 1
-    previous = S - n  # the sources, level 0
+    sizes = np.zeros(S + 1, dtype=np.int64)  # sizes[k0]: the pending states of range k0 ..
+    previous = sum(_in_ranges(_probe_start, (is_source, level, pending, sizes), S, n))
+    left = S - previous
     for ell in range(1, max_levels + 1):
-        if n == 0:
+        if left == 0:
             return ell - 1
-        kept = 0
-        for i in range(n):
-            s = _u(pending[i])
-            found = False
-            for j in range(_u(state_ptr[s]), _u(state_ptr[s + _u(1)])):
-                if level[_u(indices[j])] == ell - 1 and data[j] > 0.0:
-                    found = True
-                    break
-            if found:
-                level[s] = ell
-            else:
-                pending[kept] = s
-                kept += 1
-        new = n - kept
+        step = (state_ptr, indices, data, level, pending, sizes, ell)
+        new = sum(_in_ranges(_probe_level, step, S, n))
+        left -= new
         if new == 0:  # nothing new: the states left reach no source
             return ell - 1
-        if new < _PROBE_GROWTH * previous and 2 * kept > S:
+        if new < _PROBE_GROWTH * previous and 2 * left > S:
             return -1  # a slowly growing frontier (a maze): the graph is deep, give up early
         previous = new
-        n = kept
     return -1
 
 

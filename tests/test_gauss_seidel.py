@@ -227,6 +227,26 @@ def test_probe_gives_up_on_mazes_and_the_full_bfs_picks_gauss_seidel():
     check(mdp, sol)
 
 
+def test_probe_in_threads_gives_the_same_depth():
+    """The probe's levels over 1, 2 or 3 ranges of states (threads): the same depth, or the same
+    refusal on a maze, whatever the split."""
+    import exactrl._gauss_seidel as gs
+
+    for mdp, levels in (
+        (random_sparse(S=3000, A=3, k=2, gamma=0.99, seed=5), 12),
+        (random_sparse(S=3000, A=2, k=1, gamma=0.99, seed=6), 12),  # sparse: some unreached
+        (small_maze(30, slip=0.2, seed=0, gamma=0.99), 12),
+        (small_maze(30, slip=0.2, seed=0, gamma=0.99), 200),
+    ):
+        P = mdp.P
+        state_ptr = np.ascontiguousarray(P.indptr[:: mdp.num_actions])
+        args = (state_ptr, P.indices, P.data, gs._is_source(mdp), levels)
+        depths = {gs._probe_depth(*args, n) for n in (1, 2, 3)}
+        assert len(depths) == 1
+        depth = depths.pop()
+        assert depth == -1 or depth == gs._order_and_depth(mdp)[1]
+
+
 @pytest.mark.parametrize("gamma", [0.5, 0.9])
 def test_probe_depth_matches_the_bfs_or_defers(gamma):
     import exactrl._gauss_seidel as gs
