@@ -206,7 +206,7 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
     step = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, np.empty(0), TV,
             np.full(S, -1, dtype=np.int64), active, q, best, np.inf, False, rows)  # fmt: skip
     gs._bellman_range(*step, 0, S)  # fills the greedy rows
-    lean = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, TV, step[9], rows)
+    lean = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, TV, step[9], rows, True)
     nbytes = (P.data.nbytes + P.indices.nbytes + P.indptr.nbytes + r_flat.nbytes
               + 2 * V.nbytes + policy.nbytes)  # fmt: skip
     t = _best_time(lambda: gs._bellman_all_range(*lean, 0, S))

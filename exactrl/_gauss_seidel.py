@@ -526,13 +526,14 @@ def _evaluation(start, count, idx, dat, rew, V, W, goal, steps):  # pragma: no c
 
 @numba.njit(cache=True, nogil=True)
 def _bellman_all_range(
-    indptr, indices, data, r, A, gamma, V, out, policy, rows, k0, k1
+    indptr, indices, data, r, A, gamma, V, out, policy, rows, record, k0, k1
 ):  # pragma: no cover - compiled  # fmt: skip
     """One Jacobi Bellman step ``out[k] = max_a r + gamma P_a V`` over *every* pair of the states
     ``k0 .. k1 - 1``: the step of :func:`_bellman_range` while no pair is eliminated and no
     value is kept for a test, without its per-pair bookkeeping (which made it twice as slow,
     measured once here: 9.2 against 4.5 ms on a 10^5-state random MDP, 5 actions, 8
-    successors). The same values, greedy policy, rows and returns as :func:`_bellman_range`."""
+    successors). The same values, greedy policy, rows and returns as :func:`_bellman_range`;
+    without ``record``, ``policy`` and ``rows`` are not touched (the values only)."""
     A_ = _u(A)
     lo = np.inf
     hi = -np.inf
@@ -547,7 +548,7 @@ def _bellman_all_range(
                 top = value
                 top_a = a
         out[k] = top
-        if policy[k] != top_a:
+        if record and policy[k] != top_a:
             _record(indptr, indices, data, r, A_, gamma, policy, rows, k, top_a)
             changed += 1
         lo = min(lo, top - V[k])
@@ -874,9 +875,17 @@ def gauss_seidel_mpi(
 def _verify(
     mdp: TabularMDP, V: np.ndarray
 ) -> tuple[np.ndarray, dict[str, float], float, np.ndarray]:
-    """The midpoint-shifted V, its certificate and its backup Q, or V's where V certifies better."""
-    delta = _row_max(mdp.backup(V)) - V
-    lo, hi = float(delta.min()), float(delta.max())
+    """The midpoint-shifted V, its certificate and its backup Q, or V's where V certifies better.
+
+    The shift comes from the compiled Jacobi step (in threads from :data:`PARALLEL_MIN_STATES`
+    states on); the certificate from :func:`exactrl.dp.certify_with_backup`'s own backup."""
+    S, A, P = mdp.num_states, mdp.num_actions, mdp.P
+    n = 1 if S < PARALLEL_MIN_STATES else threads()
+    unused = _slotted_rows(P.indptr[:1], P.indices, 0, A)  # no rows: nothing is recorded
+    step = (P.indptr, P.indices, P.data, mdp.r.ravel(), A, mdp.gamma, V, np.empty(S),
+            np.empty(0, dtype=np.int64), unused, False)  # fmt: skip
+    parts = _in_ranges(_bellman_all_range, step, S, n)
+    lo, hi = min(p[0] for p in parts), max(p[1] for p in parts)
     shift = (lo + hi) / (2.0 * (1.0 - mdp.gamma))
     candidate = V + shift
     bound, Q = certify_with_backup(mdp, candidate)
@@ -1044,7 +1053,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         track = threshold < _TRACK_FACTOR * gaps
         if iteration > 1 and not (tracked or track) and n_active == S * A:
             # Nothing to eliminate or keep: the lean all-pairs step.
-            step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows)
+            step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows, True)
             parts = _in_ranges(_bellman_all_range, step, S, n)
         else:
             # No product at the start, where V is constant and P V = V (rows sum to one); the

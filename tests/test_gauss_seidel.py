@@ -336,7 +336,7 @@ def test_lean_all_pairs_step_equals_the_general_step_bit_for_bit():
         out, policy = np.empty(S), np.full(S, -1, dtype=np.int64)
         common = (P.indptr, P.indices, P.data, r, A, mdp.gamma, V)
         if lean:
-            ret = gs._bellman_all_range(*common, out, policy, rows, 0, S)
+            ret = gs._bellman_all_range(*common, out, policy, rows, True, 0, S)
         else:
             active, q, best = np.ones(S * A, dtype=np.bool_), np.empty(S * A), np.empty(S)
             ret = gs._bellman_range(
@@ -363,7 +363,9 @@ def test_a_state_left_with_its_greedy_action_reads_the_slot_row():
     V = np.random.default_rng(1).normal(size=S)
     rows = gs._slotted_rows(P.indptr, P.indices, S, A)
     out, policy = np.empty(S), np.full(S, -1, dtype=np.int64)
-    gs._bellman_all_range(P.indptr, P.indices, P.data, r, A, gamma, V, out, policy, rows, 0, S)
+    gs._bellman_all_range(
+        P.indptr, P.indices, P.data, r, A, gamma, V, out, policy, rows, True, 0, S
+    )
     # Keep only the greedy pair active in even states; the slots then hold its row.
     active = np.ones((S, A), dtype=np.bool_)
     even = np.arange(0, S, 2)
@@ -384,6 +386,21 @@ def test_a_state_left_with_its_greedy_action_reads_the_slot_row():
     assert np.allclose(out, exact, rtol=0.0, atol=1e-8 * np.abs(exact).max())
     assert np.array_equal(q.reshape(S, A)[even, policy[even]], out[even])
     assert np.array_equal(best, out)
+
+
+def test_verification_shift_is_the_midpoint_of_the_jacobi_residual():
+    """_verify's shift (from the compiled step) is (min + max)(TV - V)/(2(1-γ)) of the
+    vectorized backup, and its certificate is certify() of the shifted V."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = small_maze(15, slip=0.2, seed=4, gamma=0.95)
+    V = np.random.default_rng(2).normal(size=mdp.num_states)
+    delta = mdp.backup(V).max(axis=1) - V
+    expected = (delta.min() + delta.max()) / (2.0 * (1.0 - mdp.gamma))
+    candidate, bound, shift, Q = gs._verify(mdp, V)
+    assert shift == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    assert np.array_equal(candidate, V + shift)
+    assert bound == certify(mdp, candidate) and np.array_equal(Q, mdp.backup(candidate))
 
 
 def test_absorbing_states_are_those_every_action_keeps():
