@@ -206,8 +206,8 @@ command = "sample"
 algorithm = "qreps"
 env = "nchain"
 transitions = [200, 300]
-steps = 1000
-"""
+steps = 5000
+"""  # the sampled cells run for seconds: the interrupt must find them running on a loaded machine
 
 
 def _alive(pid: int) -> bool:
