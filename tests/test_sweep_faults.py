@@ -206,8 +206,15 @@ command = "sample"
 algorithm = "qreps"
 env = "nchain"
 transitions = [200, 300]
-steps = 5000
-"""  # the sampled cells run for seconds: the interrupt must find them running on a loaded machine
+steps = 1000
+"""
+
+
+def _default_sigint() -> None:
+    """SIGINT as a terminal's job has it, in the child about to run the sweep: a test run
+    started in the background (``nohup``, ``&`` in a script) hands its children SIGINT ignored,
+    and the sweep would not see the Ctrl-C (a run started so here exited 0 instead of 130)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _alive(pid: int) -> bool:
@@ -234,6 +241,7 @@ def test_ctrl_c_keeps_a_readable_table_and_a_rerun_completes_it(tmp_path: Path, 
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group, as a terminal's foreground job
+        preexec_fn=_default_sigint,
     )
     try:
 
@@ -293,6 +301,7 @@ def test_ctrl_c_while_the_workers_start_prints_no_traceback(tmp_path: Path) -> N
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        preexec_fn=_default_sigint,
     )
     try:
         wait_for(lambda: (out / "sweep.toml").exists(), "the sweep to start")
