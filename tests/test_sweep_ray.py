@@ -201,7 +201,9 @@ def test_an_interrupt_cancels_the_outstanding_tasks(tmp_path) -> None:
     with pytest.raises(KeyboardInterrupt):
         run_ray(cells, tmp_path, retries=2, on_row=on_row)
     started = {name for name in os.listdir(tmp_path / "attempts")}
-    deadline = time.monotonic() + 20
+    # Ray runs its workers at niceness 15: beside other CPU-bound jobs the killed ones take
+    # longer than 20 s to give their CPU back (a run beside two training jobs saw it).
+    deadline = time.monotonic() + 60
     while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
         time.sleep(0.1)
     assert ray.available_resources().get("CPU", 0) == 2, "the cancelled tasks hold no CPU"
