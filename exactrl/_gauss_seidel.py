@@ -417,6 +417,17 @@ def _row_dot(indptr, indices, data, row, V):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
+def _slot_value(start, count, idx, dat, rew, V, k):  # pragma: no cover - compiled
+    """``rew[k] + sum_j dat[j] * V[idx[j]]`` over state ``k``'s slotted row (:func:`_slotted_rows`):
+    its greedy action's value (unsigned)."""
+    value = rew[k]
+    first = _u(start[k])
+    for j in range(first, first + _u(count[k])):
+        value += dat[j] * V[_u(idx[j])]
+    return value
+
+
+@numba.njit(cache=True, inline="always")
 def _copy_row(indptr, indices, data, row, scale, idx, dat, fill):  # pragma: no cover - compiled
     """Append the CSR row ``row``, probabilities times ``scale``, at ``fill``; the new fill."""
     for j in range(_u(indptr[row]), _u(indptr[row + _u(1)])):
@@ -483,11 +494,7 @@ def _policy_sweeps(start, count, idx, dat, rew, V, sweeps, k0, k1):  # pragma: n
     a policy given by its slotted rows (:func:`_slotted_rows`)."""
     for _ in range(sweeps):
         for k in range(_u(k0), _u(k1)):
-            value = rew[k]
-            first = _u(start[k])
-            for j in range(first, first + _u(count[k])):
-                value += dat[j] * V[_u(idx[j])]
-            V[k] = value
+            V[k] = _slot_value(start, count, idx, dat, rew, V, k)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -498,10 +505,7 @@ def _policy_range(start, count, idx, dat, rew, V, out, k0, k1):  # pragma: no co
     lo = np.inf
     hi = -np.inf
     for k in range(_u(k0), _u(k1)):
-        value = rew[k]
-        first = _u(start[k])
-        for j in range(first, first + _u(count[k])):
-            value += dat[j] * V[_u(idx[j])]
+        value = _slot_value(start, count, idx, dat, rew, V, k)
         out[k] = value
         lo = min(lo, value - V[k])
         hi = max(hi, value - V[k])
@@ -603,10 +607,7 @@ def _bellman_range(
         top = -np.inf
         top_a = _u(0)
         if survivors == 1 and policy[k] == last:  # one action left, its row in the slot
-            top = rew[k]
-            first = _u(start[k])
-            for j in range(first, first + _u(count[k])):
-                top += dat[j] * V[_u(idx[j])]
+            top = _slot_value(start, count, idx, dat, rew, V, k)
             top_a = last
             if track:
                 q[base + last] = top
@@ -742,6 +743,12 @@ def threads() -> int:
 _POOL: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
+def _range_bounds(S: int, n: int) -> list[int]:
+    """The ``n + 1`` bounds of the contiguous ranges of ``range(S)`` that :func:`_in_ranges`
+    hands to its threads (the Gauss-Seidel blocks must be the same ranges)."""
+    return [S * i // n for i in range(n + 1)]
+
+
 def _in_ranges(kernel, args: tuple, S: int, n: int) -> list:
     """``kernel(*args, k0, k1)`` on ``n`` contiguous ranges of ``range(S)``, the first in this
     thread and the others in a pool of ``n - 1`` threads (the kernels release the GIL); the
@@ -754,7 +761,7 @@ def _in_ranges(kernel, args: tuple, S: int, n: int) -> list:
     pool = _POOL.get(key)
     if pool is None:
         pool = _POOL[key] = ThreadPoolExecutor(n - 1, thread_name_prefix="exactrl-dp")
-    bounds = [S * i // n for i in range(n + 1)]
+    bounds = _range_bounds(S, n)
     futures = [pool.submit(kernel, *args, bounds[i], bounds[i + 1]) for i in range(1, n)]
     return [kernel(*args, bounds[0], bounds[1])] + [f.result() for f in futures]
 
@@ -971,7 +978,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
     # Blocks of states swept at the same time, one per thread, each reading the others through
     # ghosts (_ghost_columns) refreshed before every sweep.
     n = 1 if S < GAUSS_SEIDEL_PARALLEL_MIN_STATES else threads()
-    bounds = np.array([S * i // n for i in range(n + 1)], dtype=np.int64)
+    bounds = np.array(_range_bounds(S, n), dtype=np.int64)
     source = _ghost_columns(indptr, indices, A, bounds) if n > 1 else np.empty(0, np.int64)
     # Start below V*: T V0 >= V0, so the iterates increase monotonically (module docstring).
     V_ghosts = np.full(S + source.size, _lowest_reward(mdp) / (1.0 - gamma))
