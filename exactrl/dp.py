@@ -456,7 +456,10 @@ def finish_solution(
         V=V,
         Q=Q,
         policy=greedy_policy(Q),
-        objective=float(mdp.nu0 @ V),
+        # numpy's pairwise sum, not a BLAS dot: the dot wakes OpenBLAS's threads, which then spin
+        # for about 0.1 s on the cores of the next solve's kernels (the next 10^5-state MPI solve
+        # took 35% longer, measured), and its summation order may depend on their number.
+        objective=float(np.sum(mdp.nu0 * V)),
         certificate=certificate,
         solver=solver,
         status="optimal",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -42,7 +44,9 @@ def test_vi_pi_mpi_agree(mdp):
         cert = dp.certify(mdp, solution.V)  # recomputed independently of the solver
         assert cert["error_bound"] <= SOLVER_TOL
         np.testing.assert_array_equal(solution.Q, mdp.backup(solution.V))
-        assert solution.objective == float(mdp.nu0 @ solution.V)
+        assert math.isclose(
+            solution.objective, math.fsum(mdp.nu0 * solution.V), rel_tol=1e-13, abs_tol=1e-13
+        )
 
 
 @EXAMPLES
