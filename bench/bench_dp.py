@@ -36,6 +36,7 @@ import os
 import sys
 import time
 
+import numba
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -163,6 +164,31 @@ def bandwidth() -> float:
     return 2 * a.nbytes / best
 
 
+@numba.njit(cache=True)
+def _read_words(words):  # pragma: no cover - compiled
+    """The wrapping sum of ``words`` (uint64): integer addition is associative, so the compiler
+    vectorizes the loop and the time is that of reading the bytes."""
+    total = np.uint64(0)
+    for j in range(words.size):
+        total += words[j]
+    return total
+
+
+def _reader(arrays):
+    """A call that reads every byte of ``arrays`` once (as 8-byte words; a tail under 8 bytes
+    is left out), in a vectorized compiled loop: the time no kernel reading those arrays can
+    beat on this core, from wherever they are in the caches."""
+    words = [np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays]
+    words = [w[: w.size // 8 * 8].view(np.uint64) for w in words]
+    return lambda: [_read_words(w) for w in words]
+
+
+def read_bandwidth() -> float:
+    """One core's read bandwidth in bytes/s: :func:`_reader` on a 400 MB array, best of 5."""
+    a = np.ones(50_000_000)
+    return a.nbytes / _best_time(_reader([a]))
+
+
 def _best_time(call, repeat: int = 5) -> float:
     best = np.inf
     for _ in range(repeat):
@@ -172,16 +198,18 @@ def _best_time(call, repeat: int = 5) -> float:
     return best
 
 
-def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
+def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float, float]]:
     """Each kernel of one MPI step against the bandwidth bound: ``(kernel, bytes it reads and
-    writes, their streaming time at bw, its measured time)``, best of 5.
+    writes, their streaming time at bw, the time to read the same arrays once, its measured
+    time)``, best of 5.
 
     Kernels: the Gauss-Seidel Bellman sweep (relabelled, self-loops divided out, as the maze
     route runs it); the Jacobi Bellman step over all pairs (the shallow route's first steps),
     plain and keeping every pair's value for action elimination (the steps after); the Jacobi
     policy step (one row per state). One thread each, against one core's bandwidth. Bytes: P's
     data and indices, the row pointer, r, V read and written, the policy (and q, the flags and
-    the row maxima where values are kept); the Jacobi policy step reads the slotted rows.
+    the row maxima where values are kept); the Jacobi policy step reads the slotted rows. The
+    read time (:func:`_reader`) reads each of those arrays once, the ones written included.
     """
     S, A = mdp.num_states, mdp.num_actions
     P = mdp.P
@@ -194,9 +222,14 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
     rows = gs._slotted_rows(ip, ix, S, A)
     gs._bellman_sweep(ip, ix, data, r, A, V, np.full(S, -1, dtype=np.int64), rows, 0, S)
     out = []
-    nbytes = data.nbytes + ix.nbytes + ip.nbytes + r.nbytes + 2 * V.nbytes + policy.nbytes
-    t = _best_time(lambda: gs._bellman_sweep(ip, ix, data, r, A, V, policy, rows, 0, S))
-    out.append(("Gauss-Seidel Bellman sweep", nbytes, nbytes / bw, t))
+
+    def row(kernel, arrays, extra, call):
+        nbytes = sum(a.nbytes for a in arrays) + extra
+        out.append((kernel, nbytes, nbytes / bw, _best_time(_reader(arrays)), _best_time(call)))
+
+    sweep = (ip, ix, data, r, A, V, policy, rows, 0, S)
+    row("Gauss-Seidel Bellman sweep", [data, ix, ip, r, V, policy], V.nbytes,
+        lambda: gs._bellman_sweep(*sweep))  # fmt: skip
     # Jacobi steps on the natural order (as the shallow route runs them, one thread).
     rows = gs._slotted_rows(P.indptr, P.indices, S, A)
     r_flat = mdp.r.ravel()
@@ -207,22 +240,18 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float]]:
             np.full(S, -1, dtype=np.int64), active, q, best, np.inf, False, rows)  # fmt: skip
     gs._bellman_range(*step, 0, S)  # fills the greedy rows
     lean = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, TV, step[9], rows, True)
-    nbytes = (P.data.nbytes + P.indices.nbytes + P.indptr.nbytes + r_flat.nbytes
-              + 2 * V.nbytes + policy.nbytes)  # fmt: skip
-    t = _best_time(lambda: gs._bellman_all_range(*lean, 0, S))
-    out.append(("Jacobi Bellman step (all pairs)", nbytes, nbytes / bw, t))
+    arrays = [P.data, P.indices, P.indptr, r_flat, V, TV, policy]
+    row("Jacobi Bellman step (all pairs)", arrays, 0,
+        lambda: gs._bellman_all_range(*lean, 0, S))  # fmt: skip
     # The same step keeping every pair's value for the next elimination test (q read and
     # written, the activity flags read).
     tracked = (*step[:13], 1e300, True, rows)
-    nbytes += active.nbytes + 2 * q.nbytes + best.nbytes
-    t = _best_time(lambda: gs._bellman_range(*tracked, 0, S))
-    out.append(("Jacobi Bellman step (all pairs, values kept)", nbytes, nbytes / bw, t))
+    row("Jacobi Bellman step (all pairs, values kept)", [*arrays, active, q, best], q.nbytes,
+        lambda: gs._bellman_range(*tracked, 0, S))  # fmt: skip
     start, count, idx, dat, rew = rows
     used = int(count.sum())
-    nbytes = used * (idx.itemsize + dat.itemsize) + start.nbytes + count.nbytes + rew.nbytes
-    nbytes += 2 * V.nbytes
-    t = _best_time(lambda: gs._policy_range(*rows, V, W, 0, S))
-    out.append(("Jacobi policy step", nbytes, nbytes / bw, t))
+    row("Jacobi policy step", [idx[:used], dat[:used], start, count, rew, V, W], 0,
+        lambda: gs._policy_range(*rows, V, W, 0, S))  # fmt: skip
     return out
 
 
@@ -291,6 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# exactrl DP benchmark", "", *machine("numpy", "scipy", "numba", "quantecon")]
     bw = bandwidth()
     lines.append(f"- STREAM-like copy bandwidth (numpy, 400 MB, 1 core): {bw / 1e9:.1f} GB/s")
+    lines.append(
+        f"- read bandwidth (a compiled vectorized read of 400 MB, 1 core): "
+        f"{read_bandwidth() / 1e9:.1f} GB/s"
+    )
     print("\n".join(lines), flush=True)
     warm_up()
     rows, sweep_rows = [], []
@@ -306,8 +339,8 @@ def main(argv: list[str] | None = None) -> int:
             ref = gs.gauss_seidel_mpi(mdp, tol=1e-10 if gamma < 0.999 else 1e-9)
             V_ref = np.asarray(ref.V)
             if gamma == 0.99:
-                for kernel, nbytes, t_bw, t_sweep in sweep_bound(mdp, bw):
-                    sweep_rows.append((label, S, kernel, nbytes, t_bw, t_sweep))
+                for kernel, nbytes, t_bw, t_read, t_sweep in sweep_bound(mdp, bw):
+                    sweep_rows.append((label, S, kernel, nbytes, t_bw, t_read, t_sweep))
             results = {}
             accuracies = [acc] + ([1e-6] if (kind, size) == second and gamma == 0.99 else [])
             for target in accuracies:
@@ -380,13 +413,14 @@ def main(argv: list[str] | None = None) -> int:
         "Each kernel of an MPI step against the memory-bandwidth bound (γ = 0.99 problems, one "
         "thread; bytes read and written once):",
         "",
-        "| problem | S | kernel | bytes | streaming time at copy bandwidth (ms) | measured (ms) | ratio |",  # noqa: E501
-        "|---|---:|---|---:|---:|---:|---:|",
+        "| problem | S | kernel | bytes | streaming time at copy bandwidth (ms) | reading the same arrays once (ms) | measured (ms) | ratio to copy bandwidth | ratio to reading |",  # noqa: E501
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for label, S, kernel, nbytes, t_bw, t_sweep in sweep_rows:
+    for label, S, kernel, nbytes, t_bw, t_read, t_sweep in sweep_rows:
         lines.append(
             f"| {label} | {S} | {kernel} | {nbytes / 1e6:.1f} MB | {1e3 * t_bw:.2f} | "
-            f"{1e3 * t_sweep:.2f} | {t_sweep / t_bw:.1f}x |"
+            f"{1e3 * t_read:.2f} | {1e3 * t_sweep:.2f} | {t_sweep / t_bw:.1f}x | "
+            f"{t_sweep / t_read:.1f}x |"
         )
     lines += [
         "",
@@ -404,6 +438,13 @@ def main(argv: list[str] | None = None) -> int:
         "is the best, [the first run's] in brackets. A speed-up is best over best where both "
         "solvers were repeated, first run over first run otherwise.",
         "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
+        "- The two bounds of the kernel table: the copy bandwidth counts a copy's read and write "
+        "streams together, which a kernel that mostly reads cannot use, since one core reads "
+        "slower than that (the read bandwidth above). So the second bound is measured: a "
+        "compiled, vectorized read of the kernel's own arrays, once each, from wherever they "
+        "sit in the caches (the 10^4- and 10^5-state problems fit in this machine's L3). It "
+        "has none of the kernel's indexed reads of V, so a kernel whose V is larger than the "
+        "L2 cache (random successors, 10^6 states) stays well above it.",
         "- The machine is shared and noisy: compare times within this run only.",
     ]
     kept = kept_sections(args.out)  # the other scripts' sections (bench_cli.py) stay

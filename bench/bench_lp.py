@@ -1,10 +1,12 @@
 r"""The occupancy LP's routes against each other and against modified policy iteration.
 
 For each problem, each LP route of :func:`lp_models.solve_occupancy_lp` (``highs-simplex``,
-``highs-ipm``: HiGHS directly; ``CLARABEL``: CVXPY + Clarabel) runs in a forked child with a wall
-cap; reported are the time of the primal solve, of the separate dual solve, of the polish (exact
-policy iteration from the LP's policy) and the rest (building the sparse matrices, the
-certificate), the certificate, and the distance of the polished V to V* from modified policy
+started from MPI's policy, ``highs-simplex cold`` without that start, ``highs-ipm``: HiGHS
+directly; ``CLARABEL``: CVXPY + Clarabel) runs in a forked child with a wall cap; reported are
+the time of the warm start's MPI solve, of the primal solve, of the separate dual solve, of the
+polish (exact policy iteration from the LP's policy) and the rest (building the sparse matrices,
+the certificate), the solver's iterations (simplex pivots from the warm start: 0 where MPI's
+policy was optimal), the certificate, and the distance of the polished V to V* from modified policy
 iteration certified to :data:`REFERENCE_TOL` (``exactrl.dp.modified_policy_iteration``, the
 Gauss-Seidel kernel on large MDPs).
 
@@ -30,8 +32,8 @@ from _common import machine, run_capped, update_section
 
 from exactrl import dp, envs
 
-#: The routes measured, fastest first on the maze.
-ROUTES = ("highs-simplex", "highs-ipm", "CLARABEL")
+#: The routes measured, fastest first on the maze; "cold": ``warm_start=False``.
+ROUTES = ("highs-simplex", "highs-simplex cold", "highs-ipm", "CLARABEL")
 
 #: V* of the reference (MPI) is certified to this sup-norm distance.
 REFERENCE_TOL = 1e-10
@@ -40,7 +42,9 @@ REFERENCE_TOL = 1e-10
 def _solve(mdp, route: str) -> dict:
     from lp_models import solve_occupancy_lp
 
-    sol = solve_occupancy_lp(mdp, solver=route, max_pairs=10**8)
+    solver, _, how = route.partition(" ")
+    warm_start = False if how == "cold" else None
+    sol = solve_occupancy_lp(mdp, solver=solver, max_pairs=10**8, warm_start=warm_start)
     times = dict(sol.extras["times_s"])
     times["other"] = sol.time_s - sum(times.values())
     return {
@@ -96,13 +100,14 @@ def problem_list(quick: bool) -> list[tuple[str, object]]:
 
 def _cells(row: dict) -> str:
     if row["status"] == "cap":
-        return f"| over cap ({row['wall_s']:.0f} s) | | | | | |"
+        return f"| over cap ({row['wall_s']:.0f} s) | | | | | | |"
     if row["status"] == "error":
-        return f"| error: {row['message'][:80]} | | | | | |"
+        return f"| error: {row['message'][:80]} | | | | | | |"
     t, c = row["times_s"], row["certificate"]
     return (
-        f"| {row['time_s']:.2f} | {t['primal']:.2f} / {t['dual']:.2f} / {t['polish']:.2f} / "
-        f"{t['other']:.2f} | {c['duality_gap']:.1e} | {c['error_bound']:.1e} | "
+        f"| {row['time_s']:.2f} | {t.get('warm_start', 0.0):.2f} / {t['primal']:.2f} / "
+        f"{t['dual']:.2f} / {t['polish']:.2f} / {t['other']:.2f} | {row['iterations']} | "
+        f"{c['duality_gap']:.1e} | {c['error_bound']:.1e} | "
         f"{c['polished_error_bound']:.1e} | {row['V_error']:.1e} |"
     )
 
@@ -121,9 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         f"CLARABEL on random MDPs only up to its default max_pairs; γ = 0.99; V* from MPI to "
         f"{REFERENCE_TOL:g}",
         "",
-        "| problem | S | pairs | route | total s | primal / dual / polish / other s | "
-        "duality gap | error bound | polished error bound | max abs(V - V*) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| problem | S | pairs | route | total s | warm start / primal / dual / polish / other s | "
+        "iterations | duality gap | error bound | polished error bound | max abs(V - V*) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     from lp_models import DEFAULT_MAX_PAIRS
 
@@ -134,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         # it scales there, past its default max_pairs) and on random MDPs up to that default; the
         # 1e5 random MDP gets half the cap (it fills in: both HiGHS routes are far over it).
         maze = label.startswith("gridmaze")
-        routes = ROUTES if maze or pairs <= DEFAULT_MAX_PAIRS else ROUTES[:2]
+        routes = ROUTES if maze or pairs <= DEFAULT_MAX_PAIRS else ROUTES[:3]
         cap = args.cap / 2 if mdp.num_states >= 100_000 and "random" in label else args.cap
         for row in solve_lp_routes(mdp, cap, routes):
             line = f"| {label} | {mdp.num_states} | {pairs} | {row['route']} " + _cells(row)

@@ -22,12 +22,29 @@ __all__ = ["ALGORITHMS", "FROM_SIGNATURE", "AlgorithmSpec", "Option", "get_algor
 FROM_SIGNATURE = "(the function's default)"
 
 
+def on_off(text: str) -> bool:
+    """The value of a yes/no option on the command line: on, off (or true, false, yes, no, 1, 0).
+
+    >>> on_off("off"), on_off("Yes")
+    (False, True)
+    """
+    value = text.strip().lower()
+    if value in ("on", "true", "yes", "1"):
+        return True
+    if value in ("off", "false", "no", "0"):
+        return False
+    raise ValueError(f"expected on or off; got {text!r}")
+
+
+on_off.__name__ = "on|off"  # argparse names the type in its error: "invalid on|off value"
+
+
 @dataclasses.dataclass(frozen=True)
 class Option:
     """A keyword argument of an algorithm that the command line exposes as ``--NAME``."""
 
     name: str
-    type: type
+    type: Callable[[str], object]  # the argparse type: int, float, str or on_off
     default: object
     help: str
 
@@ -276,6 +293,13 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                     50_000,  # the CVXPY solvers' (the default solver's); an int, as it always was
                     "refuse MDPs with more state-action pairs (Clarabel's time grows fast); "
                     "1000000 by default for highs-simplex and highs-ipm",
+                ),
+                Option(
+                    "warm_start",
+                    on_off,
+                    None,
+                    "on|off: start highs-simplex from the basis of MPI's greedy policy (the "
+                    "simplex pivots on until it is optimal); on by default for highs-simplex",
                 ),
             ),
             objective="the LP value <p*, r> = (1 - gamma) <nu0, V*>, the expected reward per "

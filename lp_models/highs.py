@@ -55,6 +55,7 @@ def solve_highs_lp(
     options: dict[str, Any],
     what: str,
     fallback: str,
+    basis: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> HighsResult:
     r"""Solve :math:`\min \langle c, x\rangle` s.t. ``row_lower <= A x <= row_upper``,
     ``col_lower <= x <= col_upper`` with HiGHS (``±np.inf`` for a missing bound).
@@ -76,6 +77,13 @@ def solve_highs_lp(
         The problem's name, for the error messages.
     fallback : str
         What to use instead, named in the error when HiGHS does not reach "Optimal".
+    basis : (ndarray of bool, ndarray of bool), optional
+        A starting basis for the simplex: which columns (shape (n,)) and which rows (their
+        slacks, shape (m,)) are basic, m of them in all and the basis matrix nonsingular; every
+        other column and row sits at its lower bound (upper where there is none, zero where
+        it is free). The simplex pivots on from there until the basis is optimal, so a wrong
+        guess costs pivots, never the answer; HiGHS factorizes the basis when it is set (in
+        the time reported).
 
     Returns
     -------
@@ -99,6 +107,16 @@ def solve_highs_lp(
     ...                      np.full(2, np.inf), {"solver": "simplex"}, "example", "nothing")
     >>> res.x.tolist(), res.row_dual.tolist(), res.vertex
     ([0.0, 1.0], [-2.0], True)
+
+    Started from the wrong vertex (x_0 basic), the simplex pivots to the same answer.
+
+    >>> wrong = (np.array([True, False]), np.array([False]))
+    >>> res = solve_highs_lp(np.array([-1.0, -2.0]), sp.csr_matrix([[1.0, 1.0]]),
+    ...                      np.array([-np.inf]), np.array([1.0]), np.zeros(2),
+    ...                      np.full(2, np.inf), {"solver": "simplex"}, "example", "nothing",
+    ...                      basis=wrong)
+    >>> res.x.tolist(), res.iterations > 0
+    ([0.0, 1.0], True)
     """
     import highspy
 
@@ -129,6 +147,16 @@ def solve_highs_lp(
     start = time.perf_counter()
     if highs.passModel(lp) == highspy.HighsStatus.kError:
         raise SolverError(f"{what}: HiGHS refused the model (passModel); use {fallback}")
+    if basis is not None:
+        start_basis = highspy.HighsBasis()
+        start_basis.col_status = _statuses(basis[0], col_lower, col_upper)
+        start_basis.row_status = _statuses(basis[1], row_lower, row_upper)
+        start_basis.valid = True
+        if highs.setBasis(start_basis) == highspy.HighsStatus.kError:
+            raise SolverError(
+                f"{what}: HiGHS refused the starting basis (setBasis: singular or of the wrong "
+                f"size); start without one, or use {fallback}"
+            )
     run = highs.run()
     elapsed = time.perf_counter() - start
     status = highs.getModelStatus()
@@ -158,3 +186,15 @@ def solve_highs_lp(
         vertex=bool(info.basis_validity == 1),
         time_s=elapsed,
     )
+
+
+def _statuses(basic: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> list:
+    """HiGHS basis statuses: basic where ``basic``, else at the lower bound, the upper where
+    there is no lower one, zero for a free variable."""
+    import highspy
+
+    status = highspy.HighsBasisStatus
+    at_bound = np.where(
+        np.isfinite(lower), status.kLower, np.where(np.isfinite(upper), status.kUpper, status.kZero)
+    )
+    return np.where(np.asarray(basic, dtype=bool), status.kBasic, at_bound).tolist()

@@ -262,6 +262,9 @@ HIGHS_ROUTES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     ),
 }
 
+#: The direct route that starts from a basis by default (``warm_start``, module docstring).
+WARM_START_ROUTE = "highs-simplex"
+
 #: Largest S·A the direct HiGHS routes accept by default: 10^6 pairs. The 10^5-state maze
 #: (4·10^5 pairs) takes about a minute with ``highs-simplex``; random MDPs fill in far earlier
 #: (module docstring, "Size").
@@ -418,6 +421,7 @@ def solve_occupancy_lp(
     *,
     solver: str = "CLARABEL",
     max_pairs: int | None = None,
+    warm_start: bool | None = None,
     **solver_options: Any,
 ) -> Solution:
     r"""Solve the occupancy-measure LP and, separately, its dual; certify both; polish.
@@ -438,6 +442,10 @@ def solve_occupancy_lp(
         Refuse MDPs with more than this many state-action pairs (see "Size" in the module text);
         None: :data:`DEFAULT_MAX_PAIRS` for a CVXPY solver, :data:`HIGHS_MAX_PAIRS` for a direct
         HiGHS route.
+    warm_start : bool or None
+        ``highs-simplex`` only: start both simplex runs from the basis of the greedy policy of
+        :func:`exactrl.dp.modified_policy_iteration` (module docstring, "Warm start"). None:
+        on for ``highs-simplex``; True with another solver is an error.
     **solver_options
         Passed to ``Problem.solve`` (override the tolerances, e.g. ``max_iter=500``); for a direct
         HiGHS route, HiGHS options (``Highs.setOptionValue``, e.g. ``time_limit=60.0``) set for
@@ -541,6 +549,15 @@ def solve_occupancy_lp(
     """
     name = _resolve_solver(solver)
     direct = name in HIGHS_ROUTES
+    if warm_start is None:
+        warm_start = name == WARM_START_ROUTE
+    elif not isinstance(warm_start, bool | np.bool_):
+        raise InvalidInputError(f"warm_start must be True, False or None; got {warm_start!r}")
+    elif warm_start and name != WARM_START_ROUTE:
+        raise InvalidInputError(
+            f"warm_start applies to the simplex route only (solver={WARM_START_ROUTE!r}, "
+            f"--solver {WARM_START_ROUTE}); got solver={solver!r}: drop warm_start (--warm-start)"
+        )
     if max_pairs is None:
         max_pairs = HIGHS_MAX_PAIRS if direct else DEFAULT_MAX_PAIRS
     if isinstance(max_pairs, bool) or not isinstance(max_pairs, int | np.integer) or max_pairs < 1:
@@ -587,9 +604,14 @@ def solve_occupancy_lp(
     # The strictly positive weight that makes the dual's solution unique (module docstring).
     weight = 0.5 * (mdp.nu0 + 1.0 / S)
     if direct:
-        fields = _discounted(
-            mdp, pairs, weight, functools.partial(_highs_pair, route=name, options=solver_options)
+        solve_pair = functools.partial(
+            _highs_pair,
+            route=name,
+            options=solver_options,
+            start=_start(mdp) if warm_start else None,
         )
+        fields = _discounted(mdp, pairs, weight, solve_pair)
+        fields["extras"]["warm_start"] = bool(warm_start)
         label = "highs/" + name.removeprefix("highs-")
     else:
         options = dict(CLARABEL_TOLERANCES) if name == "CLARABEL" else {}
@@ -731,6 +753,18 @@ def _cvxpy_pair(
     return _LPPair(x, multipliers, V, iterations, times)
 
 
+def _start(mdp: TabularMDP) -> tuple[np.ndarray, float]:
+    """The warm start's guess: the flat pairs ``s*A + π(s)`` of the greedy policy π of modified
+    policy iteration at its default tolerance (feasible pairs: Q is -inf on the others), and
+    the seconds it took."""
+    from exactrl import dp
+
+    start = time.perf_counter()
+    policy = np.argmax(dp.modified_policy_iteration(mdp).policy, axis=1)
+    greedy = np.arange(mdp.num_states) * mdp.num_actions + policy
+    return greedy, time.perf_counter() - start
+
+
 def _highs_pair(
     pairs: _Pairs,
     bellman: sp.csr_matrix,
@@ -740,6 +774,7 @@ def _highs_pair(
     *,
     route: str,
     options: dict[str, Any],
+    start: tuple[np.ndarray, float] | None = None,
 ) -> _LPPair:
     r"""The γ < 1 primal and dual as two LPs handed to HiGHS directly (module docstring,
     "Direct HiGHS routes").
@@ -748,11 +783,23 @@ def _highs_pair(
     (1-\gamma)\nu_0`, p ≥ 0; HiGHS's row duals y of it satisfy :math:`-r - (E-\gamma P) y \ge
     0`, so the multipliers on V's scale are :math:`-y`. The dual is :math:`\min \langle c,
     V\rangle` s.t. :math:`(E-\gamma P) V \ge r`, V free.
+
+    ``start`` (a policy, one action per state, and the seconds it took): both LPs start from its
+    basis (module docstring, "Warm start"): in the primal the pairs (s, π(s)) are basic, in the
+    dual V and the slacks of the other pairs.
     """
     from lp_models.highs import solve_highs_lp
 
     S, n = flow.shape
     primal_options, dual_options = HIGHS_ROUTES[route]
+    primal_basis = dual_basis = None
+    times = {}
+    if start is not None:
+        greedy, times["warm_start"] = start
+        chosen = np.zeros(n, dtype=bool)
+        chosen[np.searchsorted(pairs.index, greedy)] = True  # feasible pairs: in pairs.index
+        primal_basis = (chosen, np.zeros(S, dtype=bool))
+        dual_basis = (np.ones(S, dtype=bool), ~chosen)
     # The flow's right-hand side (1-γ)ν0 is tiny for γ near 1 and a spread-out ν0 (1e-6 at γ =
     # 0.99, S = 1e4), which HiGHS flags as badly scaled: solve for p / κ with κ = max (1-γ)ν0.
     # The row duals are unchanged (the optimal value is positively homogeneous in the rhs).
@@ -767,6 +814,7 @@ def _highs_pair(
         {**primal_options, **options},
         "occupancy LP (primal)",
         POLICY_ITERATION,
+        basis=primal_basis,
     )
     dual = solve_highs_lp(
         weight,
@@ -778,13 +826,14 @@ def _highs_pair(
         {**dual_options, **options},
         "occupancy LP (dual)",
         POLICY_ITERATION,
+        basis=dual_basis,
     )
     return _LPPair(
         x=kappa * primal.x,
         multipliers=-primal.row_dual,
         V=dual.x,
         iterations=primal.iterations + dual.iterations,
-        times_s={"primal": primal.time_s, "dual": dual.time_s},
+        times_s={**times, "primal": primal.time_s, "dual": dual.time_s},
         vertex=primal.vertex and dual.vertex,
     )
 
