@@ -125,7 +125,8 @@ def _build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
             + "; ".join(f"{s.name}: {s.summary}" for s in ALGORITHMS.values())
             + ". The LP (CVXPY) is for small MDPs, up to about 10^4 state-action pairs; its "
             "direct HiGHS route (--solver highs-simplex) solves a 10^5-state maze in about a "
-            "minute; use pi or mpi beyond that."
+            "second, started from MPI's policy (a minute with --warm-start off); use pi or mpi "
+            "beyond that."
         ),
     )
     solve.add_argument("algorithm", metavar="ALGORITHM", help="one of: " + ", ".join(ALGORITHMS))

@@ -141,6 +141,21 @@ highspy in 101 s + 115 s; but only highspy selects the *primal* simplex (linprog
 ``highs-ds`` is the dual simplex only), which is what makes the maze fast (below), and it reports
 whether the solution is basic.
 
+**Warm start** (``highs-simplex``, on by default: ``warm_start``, ``--warm-start on|off``). Both
+simplex runs start from the basis of one deterministic policy π, the greedy policy of
+:func:`exactrl.dp.modified_policy_iteration`: in the primal the pairs (s, π(s)) are basic (the
+basis matrix is :math:`(I - \gamma P_\pi)^\top`, nonsingular for γ < 1, and
+:math:`p_\pi = (1-\gamma)\nu_0^\top (I - \gamma P_\pi)^{-1} \ge 0` is feasible), in the dual V
+and the slacks of the other pairs (V = V^π, with nonnegative multipliers: dual feasible). The
+basis is optimal exactly when π is, so the simplex checks the guess (reduced costs, primal
+feasibility at HiGHS's 1e-7 tolerances) and pivots on from it where it is not: a wrong guess
+costs pivots, never the answer (tests start it from the worst-looking policy). From MPI's policy
+the solver reports 0 iterations on the mazes and random MDPs measured; the time left is HiGHS's
+factorization of the basis, which stays sparse on mazes (the 10^5-state maze: about 1 s in all,
+against about a minute cold) and fills in on random MDPs (10^3 states: 0.8 s against 7.9 s
+cold; 10^4 states: 212 s to factorize, as long as the cold run or longer). ``iterations`` and
+``extras["warm_start"]`` say what ran; ``extras["times_s"]["warm_start"]`` is MPI's time.
+
 **Size.** The CVXPY LP is the reference for small problems, up to about 10^4 state-action pairs.
 Measured with Clarabel on random sparse MDPs (5 actions, 5 successors per pair, γ = 0.95, 2 CPU
 cores; primal + dual): S = 100: 0.05 s; 10^3: 2 s; 2·10^3: 8 s; 3·10^3: 21 s; 10^4: 13 min (the
@@ -151,14 +166,14 @@ Beyond that use policy iteration or modified policy iteration (:mod:`exactrl.dp`
 (default :data:`DEFAULT_MAX_PAIRS` for CVXPY, :data:`HIGHS_MAX_PAIRS` for the direct HiGHS
 routes) state-action pairs unless told otherwise.
 
-The routes compared (``bench/bench_lp.py``, one run, γ = 0.99, random MDPs with 5 actions and 8
-successors per pair; 2 CPU cores shared with two training jobs and another test run, load average
-about 4, so the times are inflated about 1.5-2x; seconds in total, primal / dual in brackets;
-the polish takes under 0.6 s everywhere; every polished V agrees with MPI certified to 1e-10 to
-1e-14 or better):
+The routes compared without the warm start (``bench/bench_lp.py``, one run, γ = 0.99, random MDPs
+with 5 actions and 8 successors per pair; 2 CPU cores shared with two training jobs and another
+test run, load average about 4, so the times are inflated about 1.5-2x; seconds in total, primal /
+dual in brackets; the polish takes under 0.6 s everywhere; every polished V agrees with MPI
+certified to 1e-10 to 1e-14 or better):
 
 =============================  ==================  ========================  =================
-problem (states, pairs)        highs-simplex       highs-ipm                 CLARABEL (CVXPY)
+problem (states, pairs)        highs-simplex cold  highs-ipm                 CLARABEL (CVXPY)
 =============================  ==================  ========================  =================
 maze size=36 (915, 3660)       0.06                0.12                      0.06
 maze size=115 (10177, 4.1e4)   0.83 (0.38 / 0.30)  3.4 (1.3 / 2.0)           1.2 (0.56 / 0.37)
@@ -266,8 +281,8 @@ HIGHS_ROUTES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
 WARM_START_ROUTE = "highs-simplex"
 
 #: Largest S·A the direct HiGHS routes accept by default: 10^6 pairs. The 10^5-state maze
-#: (4·10^5 pairs) takes about a minute with ``highs-simplex``; random MDPs fill in far earlier
-#: (module docstring, "Size").
+#: (4·10^5 pairs) takes about a second with ``highs-simplex`` from MPI's policy, a minute cold;
+#: random MDPs fill in far earlier (module docstring, "Warm start" and "Size").
 HIGHS_MAX_PAIRS = 1_000_000
 
 
@@ -496,8 +511,9 @@ def solve_occupancy_lp(
           (:math:`\langle p^*, r\rangle`; γ = 1 :math:`\langle\nu_0, g_\mathrm{conic}\rangle`),
           ``polished_objective``, ``polish_steps`` (policy evaluations). γ < 1 also:
           ``times_s`` (seconds of the ``primal`` and the ``dual`` solve, CVXPY's
-          canonicalization included, and of the ``polish``); direct HiGHS also ``vertex``
-          (both solutions basic). γ = 1 also: ``gain``
+          canonicalization included, and of the ``polish``; ``warm_start``: MPI's, for the
+          warm start); direct HiGHS also ``vertex`` (both solutions basic) and
+          ``warm_start`` (whether the simplex started from MPI's policy). γ = 1 also: ``gain``
           (the scalar :math:`\langle\nu_0, g\rangle`), ``gain_vector`` (g, (S,)),
           ``conic_gain_vector``, ``gain_multipliers`` (λ), ``y`` (S, A), ``reference_state``,
           ``recurrent_class`` (the returned policy's class of each state, -1 if transient) and
@@ -573,8 +589,9 @@ def solve_occupancy_lp(
     if SA > max_pairs:
         if direct:
             why = (
-                "the direct HiGHS route takes ~1 min for the 1e5-state maze (4e5 pairs) and "
-                "fails or takes minutes from 1e4 states on random MDPs. Use "
+                "the direct HiGHS route takes ~1 s for the 1e5-state maze (4e5 pairs) started "
+                "from MPI's policy (~1 min without) and minutes from 1e4 states on random MDPs, "
+                "whose factorizations fill in. Use "
             )
         else:
             why = (
@@ -585,7 +602,7 @@ def solve_occupancy_lp(
                     ""
                     if mdp.gamma >= 1.0
                     else f"the direct HiGHS route (--solver highs-simplex, up to {HIGHS_MAX_PAIRS} "
-                    "pairs by default; ~1 min and a vertex for a 1e5-state maze), "
+                    "pairs by default; ~1 s and a vertex for a 1e5-state maze), "
                 )
             )
         raise InvalidInputError(
