@@ -480,7 +480,7 @@ def _slotted_rows(indptr: np.ndarray, indices: np.ndarray, S: int, A: int) -> tu
     action's: state k's slot starts at ``start[k]`` and holds its longest row, so that a
     Bellman step copies only the rows of the states whose action changed (``count[k]`` entries;
     ``rew[k]`` the reward)."""
-    slot = np.diff(indptr).reshape(S, A).max(axis=1)
+    slot = _row_max(np.diff(indptr).reshape(S, A))
     start = np.zeros(S + 1, dtype=np.int64)
     np.cumsum(slot, out=start[1:])
     size = int(start[-1])
