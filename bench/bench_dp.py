@@ -236,7 +236,7 @@ def sweep_bound(mdp, bw: float) -> list[tuple[str, float, float, float, float]]:
     TV, W = np.empty(S), np.empty(S)
     active = np.ones(S * A, dtype=np.bool_)
     q, best = np.empty(S * A), np.empty(S)
-    step = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, np.empty(0), TV,
+    step = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, np.nan, TV,
             np.full(S, -1, dtype=np.int64), active, q, best, np.inf, False, rows)  # fmt: skip
     gs._bellman_range(*step, 0, S)  # fills the greedy rows
     lean = (P.indptr, P.indices, P.data, r_flat, A, mdp.gamma, V, TV, step[9], rows, True)

@@ -562,7 +562,7 @@ def _bellman_all_range(
 
 @numba.njit(cache=True, nogil=True)
 def _bellman_range(
-    indptr, indices, data, r, A, gamma, V, PV, out, policy, active, q, best, threshold, track, rows,
+    indptr, indices, data, r, A, gamma, V, pv, out, policy, active, q, best, threshold, track, rows,
     k0, k1,
 ):  # pragma: no cover - compiled  # fmt: skip
     """One Jacobi Bellman step over the active pairs of the states ``k0 .. k1 - 1``, with the
@@ -570,9 +570,9 @@ def _bellman_range(
 
     For each state, first the pairs whose gap ``best[k] - q[row]`` at the previous step exceeds
     ``threshold`` are deactivated (action elimination, see :func:`gauss_seidel_mpi`), then
-    ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product read from
-    ``PV = P @ V`` where that is given (a non-empty array: the first step's, where V is
-    constant) and computed here otherwise; a state whose only active
+    ``out[k] = max_a r + gamma P_a V`` over the active pairs, each row's product ``P_a V`` the
+    number ``pv`` where that is given (the first step's: V is constant and every row of P sums
+    to one, so ``P_a V = V[0]``) and computed here where ``pv`` is NaN; a state whose only active
     pair is its greedy action's reads that row from its slot (contiguous, probabilities already
     times gamma), as a policy step does. ``q`` keeps each active pair's value and ``best`` the
     maximum, for the next step's test (only with ``track``: while the elimination bound exceeds
@@ -584,7 +584,7 @@ def _bellman_range(
     depend on it.
     """
     start, count, idx, dat, rew = rows
-    use_PV = PV.size > 0
+    pv_given = pv == pv  # not NaN
     A_ = _u(A)
     lo = np.inf
     hi = -np.inf
@@ -611,7 +611,7 @@ def _bellman_range(
             top_a = last
             if track:
                 q[base + last] = top
-        elif survivors == A_ and not use_PV:  # every action left: no tests in the loop (27%
+        elif survivors == A_ and not pv_given:  # every action left: no tests in the loop (27%
             for a in range(A_):  # faster, measured once here); q is scratch unless tracked
                 row = base + a
                 value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
@@ -624,8 +624,8 @@ def _bellman_range(
                 row = base + a
                 if not active[row]:
                     continue
-                if use_PV:
-                    value = r[row] + gamma * PV[row]
+                if pv_given:
+                    value = r[row] + gamma * pv
                 else:
                     value = r[row] + gamma * _row_dot(indptr, indices, data, row, V)
                 if track:
@@ -1039,7 +1039,6 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     q, best = np.empty(S * A), np.empty(S)
     n_active = S * A
     rows = _slotted_rows(P.indptr, P.indices, S, A)  # the greedy rows, times gamma
-    no_product = np.empty(0)
     n = 1 if S < PARALLEL_MIN_STATES else threads()
     threshold = np.inf  # nothing to eliminate before the first step
     tracked = False  # whether the last step kept q and best for the elimination test
@@ -1063,11 +1062,11 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
             step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows, True)
             parts = _in_ranges(_bellman_all_range, step, S, n)
         else:
-            # No product at the start, where V is constant and P V = V (rows sum to one); the
-            # compiled rows of the active pairs after (faster than scipy's product followed by
-            # the step, by 5-15% on 10^4 and 10^5 random states in one thread, measured once).
-            PV = np.full(S * A, V[0]) if iteration == 1 else no_product
-            step = (P.indptr, P.indices, P.data, r, A, gamma, V, PV, TV, policy, active, q, best,
+            # No product at the start, where V is constant and P V = V[0] (rows sum to one);
+            # the compiled rows of the active pairs after (faster than scipy's product followed
+            # by the step, by 5-15% on 10^4 and 10^5 random states in one thread, measured once).
+            pv = V[0] if iteration == 1 else np.nan
+            step = (P.indptr, P.indices, P.data, r, A, gamma, V, pv, TV, policy, active, q, best,
                     threshold if tracked else np.inf, track, rows)  # fmt: skip
             parts = _in_ranges(_bellman_range, step, S, n)
         lo, hi = min(p[0] for p in parts), max(p[1] for p in parts)

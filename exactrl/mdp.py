@@ -447,7 +447,10 @@ class TabularMDP:
 
     def backup(self, V: np.ndarray) -> np.ndarray:
         r"""The Bellman backup :math:`Q = r + \gamma P V`, shape ``(S, A)``."""
-        return self.r + self.gamma * (self.P @ V).reshape(self.r.shape)
+        Q = (self.P @ V).reshape(self.r.shape)
+        Q *= self.gamma  # in place: the same numbers as r + gamma * (P V), one array fewer
+        Q += self.r
+        return Q
 
     def replace(self, **changes) -> TabularMDP:
         """A copy with some fields changed (e.g. ``mdp.replace(gamma=0.9)``), validated again."""

@@ -340,7 +340,7 @@ def test_lean_all_pairs_step_equals_the_general_step_bit_for_bit():
         else:
             active, q, best = np.ones(S * A, dtype=np.bool_), np.empty(S * A), np.empty(S)
             ret = gs._bellman_range(
-                *common, np.empty(0), out, policy, active, q, best, np.inf, False, rows, 0, S
+                *common, np.nan, out, policy, active, q, best, np.inf, False, rows, 0, S
             )
         outputs.append((ret, out, policy, rows))
     (ret1, out1, pol1, rows1), (ret2, out2, pol2, rows2) = outputs
@@ -376,7 +376,7 @@ def test_a_state_left_with_its_greedy_action_reads_the_slot_row():
     dat *= 1.0 + 1e-9  # a mark: only values read through the slots see it
     W = V + 0.5
     q, best = np.empty(S * A), np.empty(S)
-    ret = gs._bellman_range(P.indptr, P.indices, P.data, r, A, gamma, W, np.empty(0), out,
+    ret = gs._bellman_range(P.indptr, P.indices, P.data, r, A, gamma, W, np.nan, out,
                             policy, active, q, best, np.inf, True, rows, 0, S)  # fmt: skip
     Q = mdp.backup(W)
     assert ret[2] == 0  # no action changed: the even states have one, the odd ones keep theirs
