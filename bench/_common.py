@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import multiprocessing as mp
 import os
 import platform
@@ -64,14 +65,24 @@ def machine(*packages: str) -> list[str]:
         load = os.getloadavg()[0]
     except OSError:
         load = float("nan")
-    versions = ", ".join(
-        f"{name} {getattr(importlib.import_module(name), '__version__', '?')}" for name in packages
-    )
+    versions = ", ".join(f"{name} {_version(name)}" for name in packages)
     return [
         f"- CPU: {model}, {os.cpu_count()} logical cores, {memory} RAM, "
         f"load average at start {load:.2f}",
         f"- Python {platform.python_version()}, {versions}",
     ]
+
+
+def _version(package: str) -> str:
+    """The package's ``__version__``, else its installed distribution's (highspy has no
+    ``__version__``), else "?"."""
+    version = getattr(importlib.import_module(package), "__version__", None)
+    if version is None:
+        try:
+            version = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            version = "?"
+    return str(version)
 
 
 def _markers(name: str) -> tuple[str, str]:
