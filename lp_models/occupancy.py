@@ -151,8 +151,8 @@ basis is optimal exactly when π is, so the simplex checks the guess (reduced co
 feasibility at HiGHS's 1e-7 tolerances) and pivots on from it where it is not: a wrong guess
 costs pivots, never the answer (tests start it from the worst-looking policy). From MPI's policy
 the solver reports 0 iterations on the mazes and random MDPs measured; the time left is HiGHS's
-factorization of the basis, which stays sparse on mazes (the 10^5-state maze: about 1 s in all,
-against about a minute cold) and fills in on random MDPs (10^3 states: 0.8 s against 7.9 s
+factorization of the basis, which stays sparse on mazes (the 10^5-state maze: about 1.4 s in
+all, against about a minute cold) and fills in on random MDPs (10^3 states: 0.8 s against 7 s
 cold; 10^4 states: 212 s to factorize, as long as the cold run or longer). ``iterations`` and
 ``extras["warm_start"]`` say what ran; ``extras["times_s"]["warm_start"]`` is MPI's time.
 
@@ -801,9 +801,9 @@ def _highs_pair(
     0`, so the multipliers on V's scale are :math:`-y`. The dual is :math:`\min \langle c,
     V\rangle` s.t. :math:`(E-\gamma P) V \ge r`, V free.
 
-    ``start`` (a policy, one action per state, and the seconds it took): both LPs start from its
-    basis (module docstring, "Warm start"): in the primal the pairs (s, π(s)) are basic, in the
-    dual V and the slacks of the other pairs.
+    ``start`` (:func:`_start`: the flat pairs ``s*A + π(s)`` of a policy π and the seconds it
+    took): both LPs start from its basis (module docstring, "Warm start"): in the primal the
+    pairs (s, π(s)) are basic, in the dual V and the slacks of the other pairs.
     """
     from lp_models.highs import solve_highs_lp
 
@@ -813,8 +813,12 @@ def _highs_pair(
     times = {}
     if start is not None:
         greedy, times["warm_start"] = start
-        chosen = np.zeros(n, dtype=bool)
-        chosen[np.searchsorted(pairs.index, greedy)] = True  # feasible pairs: in pairs.index
+        if not np.isin(greedy, pairs.index).all():
+            raise SolverError(
+                "occupancy LP: the warm start's policy takes an infeasible action; start without "
+                "it (warm_start=False, --warm-start off)"
+            )
+        chosen = np.isin(pairs.index, greedy)
         primal_basis = (chosen, np.zeros(S, dtype=bool))
         dual_basis = (np.ones(S, dtype=bool), ~chosen)
     # The flow's right-hand side (1-γ)ν0 is tiny for γ near 1 and a spread-out ν0 (1e-6 at γ =

@@ -180,6 +180,18 @@ def test_warm_start_from_a_wrong_policy_still_ends_at_the_optimum(env, monkeypat
     assert abs(sol.objective - cold.objective) <= VERTEX_TOL
 
 
+def test_warm_start_on_an_infeasible_action_is_refused(monkeypatch):
+    """A guess on an infeasible pair is not a basis of the LP (whose columns are the feasible
+    pairs): refused in one line that names the way out."""
+    P = np.zeros((2, 2, 2))
+    P[:, :, 1] = 1.0
+    mdp = TabularMDP(P=P, r=[[0.0, -np.inf], [1.0, 0.0]], gamma=0.9)
+    assert not mdp.actions[0, 1]
+    monkeypatch.setattr(occupancy, "_start", lambda mdp: (np.array([1, 2]), 0.0))
+    with pytest.raises(SolverError, match=r"infeasible action.*--warm-start off"):
+        solve_occupancy_lp(mdp, solver="highs-simplex")
+
+
 def test_warm_start_arguments(two_state_mdp):
     with pytest.raises(InvalidInputError, match=r"warm_start applies to the simplex route only"):
         solve_occupancy_lp(two_state_mdp, warm_start=True)  # Clarabel
