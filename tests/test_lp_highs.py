@@ -44,6 +44,18 @@ def agree(V: np.ndarray, W: np.ndarray) -> bool:
     return bool(np.max(np.abs(V - W)) <= AGREEMENT_RTOL * max(1.0, float(np.max(np.abs(W)))))
 
 
+def random_mdp(
+    *, seed: int, S: int, A: int, density: float, gamma: float, linked: int = 0
+) -> TabularMDP:
+    """A random MDP: exponential weights on a ``density`` fraction of the successors, plus a
+    little mass on state ``linked`` from every pair (so every state reaches it), normal rewards."""
+    rng = np.random.default_rng(seed)
+    P = rng.exponential(size=(S, A, S)) * (rng.random((S, A, S)) < density)
+    P[:, :, linked] += 1e-3
+    P /= P.sum(axis=2, keepdims=True)
+    return TabularMDP(P=P, r=rng.normal(size=(S, A)), gamma=gamma)
+
+
 def check_against_pi(mdp: TabularMDP, sol) -> None:
     """V against policy iteration, the conic certificate at vertex level, the policy optimal."""
     pi = dp.policy_iteration(mdp)
@@ -115,12 +127,7 @@ def test_random_mdps_against_pi(route, warm, mdp):
 
 def test_random_mdp_against_clarabel():
     """A random sparse MDP with 200 states: both HiGHS routes and Clarabel, to their bounds."""
-    rng = np.random.default_rng(3)
-    S, A = 200, 3
-    P = rng.exponential(size=(S, A, S)) * (rng.random((S, A, S)) < 0.05)
-    P[:, :, 0] += 1e-3
-    P /= P.sum(axis=2, keepdims=True)
-    mdp = TabularMDP(P=P, r=rng.normal(size=(S, A)), gamma=0.95)
+    mdp = random_mdp(seed=3, S=200, A=3, density=0.05, gamma=0.95)
     ref = solve_occupancy_lp(mdp)
     for route, warm in RUNS:
         sol = solve_occupancy_lp(mdp, solver=route, warm_start=warm)
@@ -146,12 +153,7 @@ def test_maze_above_clarabels_limit_certified_quickly():
 def test_warm_start_from_the_optimal_policy_needs_no_pivot():
     """From MPI's policy (optimal, and on a random MDP without ties) HiGHS finds the starting
     basis optimal: no simplex pivot in either LP; cold, the simplex pivots. Same vertex."""
-    rng = np.random.default_rng(5)
-    S, A = 300, 4
-    P = rng.exponential(size=(S, A, S)) * (rng.random((S, A, S)) < 0.03)
-    P[:, :, 1] += 1e-3
-    P /= P.sum(axis=2, keepdims=True)
-    mdp = TabularMDP(P=P, r=rng.normal(size=(S, A)), gamma=0.97)
+    mdp = random_mdp(seed=5, S=300, A=4, density=0.03, gamma=0.97, linked=1)
     warm = solve_occupancy_lp(mdp, solver="highs-simplex")
     cold = solve_occupancy_lp(mdp, solver="highs-simplex", warm_start=False)
     assert warm.extras["warm_start"] is True and cold.extras["warm_start"] is False
