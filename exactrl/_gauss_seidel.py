@@ -196,6 +196,17 @@ _STALL_ITERATIONS = 50
 # index below is converted with ``_u``.
 _u = np.uint64
 
+# The Jacobi kernels may reorder and fuse the floating-point operations of a row's product
+# (LLVM's ``reassoc`` and ``contract``): then the sum over a row vectorizes, with gathers. Measured
+# once here on a 10^4-state random MDP (5 actions, 8 successors): the all-pairs Bellman step
+# 268 -> 229 us, the policy step 65 -> 44 us; at 10^5 4.9 -> 4.5 and 1.12 -> 1.00 ms; at 10^6
+# 178 -> 155 and 38 -> 34 ms. A row's sum then differs from scipy's left-to-right one by
+# rounding, and still does not depend on how the states are split between threads (each row is
+# summed by the same code). The flags assume nothing about infinities or NaN: infeasible pairs
+# have r = -inf, and a NaN ``pv`` asks :func:`_bellman_range` for the products. The Gauss-Seidel
+# sweeps keep the plain order: on the mazes (1-3 entries a row) the flags gained nothing.
+_REORDER = {"reassoc", "contract"}
+
 
 # --------------------------------------------------------------------------------------------
 # The ordering
@@ -497,7 +508,7 @@ def _policy_sweeps(start, count, idx, dat, rew, V, sweeps, k0, k1):  # pragma: n
             V[k] = _slot_value(start, count, idx, dat, rew, V, k)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
 def _policy_range(start, count, idx, dat, rew, V, out, k0, k1):  # pragma: no cover - compiled
     """One Jacobi application ``out = rew + P_pi V`` on the states ``k0 .. k1 - 1`` of a policy
     given by its slotted rows (probabilities already multiplied by gamma, see
@@ -528,7 +539,7 @@ def _evaluation(start, count, idx, dat, rew, V, W, goal, steps):  # pragma: no c
     return steps
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
 def _bellman_all_range(
     indptr, indices, data, r, A, gamma, V, out, policy, rows, record, k0, k1
 ):  # pragma: no cover - compiled  # fmt: skip
@@ -560,7 +571,7 @@ def _bellman_all_range(
     return lo, hi, changed, 0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
 def _bellman_range(
     indptr, indices, data, r, A, gamma, V, pv, out, policy, active, q, best, threshold, track, rows,
     k0, k1,

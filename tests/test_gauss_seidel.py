@@ -350,7 +350,14 @@ def test_lean_all_pairs_step_equals_the_general_step_bit_for_bit():
     assert np.array_equal(count1, count2) and np.array_equal(rew1, rew2)
     filled = np.concatenate([np.arange(start[k], start[k] + count1[k]) for k in range(S)])
     assert np.array_equal(idx1[filled], idx2[filled]) and np.array_equal(dat1[filled], dat2[filled])
-    assert np.array_equal(out1, mdp.backup(V).max(axis=1))
+    # scipy's backup sums each row left to right, the kernels in their own order (_REORDER):
+    # equal up to the rounding of two sums of n terms, n + 2 ulps of the sum of |terms| each.
+    Q = mdp.backup(V)
+    n = np.diff(P.indptr).max() + 2
+    scale = (np.abs(r) + mdp.gamma * (abs(P) @ np.abs(V))).reshape(S, A).max(axis=1)
+    rounding = 2 * n * np.finfo(float).eps * scale
+    assert np.all(np.abs(out1 - Q.max(axis=1)) <= rounding)
+    assert np.all(Q[np.arange(S), pol1] >= Q.max(axis=1) - rounding)  # a greedy action of Q
 
 
 def test_a_state_left_with_its_greedy_action_reads_the_slot_row():
