@@ -59,7 +59,10 @@ by Jacobi applications :math:`V \leftarrow r_\pi + \gamma P_\pi V`, each computi
   :math:`\gamma\operatorname{span}\delta/(1-\gamma)`: such a pair is optimal for no V* and is
   skipped by every later Bellman step (the restricted MDP has the same V*, so the argument
   repeats). The certificate is always computed with every action; if it fails where the span
-  test passed (only by rounding), every action is brought back.
+  test passed (only by rounding), every action is brought back. From
+  :data:`ELIMINATION_MIN_STATES` states on: on smaller MDPs the kernel's arrays stay in the
+  cache, a step over every pair is cheap, and the bookkeeping of the tests cost more than the
+  eliminated pairs saved.
 - *Adaptive evaluation depth*: while the greedy policy still changes, its evaluation stops once
   :math:`\operatorname{span}(T_\pi V - V) \le` :data:`_EVALUATION_KAPPA` times
   :math:`\operatorname{span}(TV - V)` (evaluating a policy that the next step replaces to the
@@ -156,6 +159,12 @@ _ELIMINATION_ROUNDOFF = 1e-12
 #: test's bound is below this many times the largest possible gap (the bounds shrink by about
 #: this factor per step on fast-mixing MDPs; earlier steps could not eliminate anything).
 _TRACK_FACTOR = 10.0
+
+#: Action elimination runs from this many states on (module docstring). Measured here on
+#: random MDPs (5 actions, 8 successors, γ 0.9 / 0.99 / 0.999), best solve times with and
+#: without it: 10^4 states 7.1 / 6.7 / 7.7 against 6.1 / 6.6 / 7.1 ms; 10^5 states 81 / 78 / 83
+#: against 80 / 84 / 78 ms; 10^6 states 1.57 / 1.69 / 2.15 against 1.72 / 2.01 / 2.14 s.
+ELIMINATION_MIN_STATES = 100_000
 
 #: The Jacobi kernels (shallow MDPs) run in :func:`threads` threads from this many states on;
 #: below it in the calling thread (handing work to a thread costs tens of microseconds).
@@ -825,8 +834,9 @@ def gauss_seidel_mpi(
     exploit and the slowest error is the constant vector, which Jacobi sweeps keep constant and
     the midpoint shift removes for free, while Gauss-Seidel sweeps bend it and must wait for it to
     decay like :math:`\gamma^n`. There Jacobi iterations run instead (a Bellman step, then an
-    evaluation of its greedy policy by Jacobi applications, with action elimination and an
-    adaptive evaluation depth, module docstring) and stop on the exact span test
+    evaluation of its greedy policy by Jacobi applications, with action elimination from
+    :data:`ELIMINATION_MIN_STATES` states on and an adaptive evaluation depth, module docstring)
+    and stop on the exact span test
     :math:`\operatorname{span}(TV - V) \le 2(1-\gamma)\,\mathrm{tol}`, certifying the shifted
     :math:`V + (\min + \max)(TV - V)/(2(1-\gamma))` (``extras["sweep"]`` says which ran). Such
     MDPs are recognized by a cheap bottom-up BFS probe before the full ordering is built (module
@@ -859,7 +869,7 @@ def gauss_seidel_mpi(
         ``depth`` (of the BFS order), ``shift`` (the midpoint shift applied),
         ``certifications`` (Jacobi verifications computed), ``threads`` (threads, or blocks
         of Gauss-Seidel sweeps) and, for Jacobi sweeps, ``eliminated`` (state-action pairs
-        dropped by action elimination).
+        dropped by action elimination; 0 below :data:`ELIMINATION_MIN_STATES` states).
 
     Raises
     ------
@@ -939,8 +949,12 @@ def _limit(tol: float, max_iter: int, estimate: float) -> SolverError:
     )
 
 
-def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> Solution:
-    """The solver; ``method`` "auto" | "gauss-seidel" | "jacobi" (the benchmark explores them)."""
+def _solve(
+    mdp, tol, max_iter, progress, method="auto", policy_sweeps=None, eliminate=None
+) -> Solution:
+    """The solver; ``method`` "auto" | "gauss-seidel" | "jacobi" (the benchmark explores them);
+    ``eliminate``: action elimination in Jacobi iterations, None for from
+    :data:`ELIMINATION_MIN_STATES` states on."""
     start = time.perf_counter()
     order = None
     is_source = _is_source(mdp)
@@ -954,7 +968,7 @@ def _solve(mdp, tol, max_iter, progress, method="auto", policy_sweeps=None) -> S
         state = _gauss_seidel_loop(mdp, tol, max_iter, progress, order, sweeps)
     else:
         sweeps = JACOBI_POLICY_SWEEPS if policy_sweeps is None else policy_sweeps
-        state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps)
+        state = _jacobi_loop(mdp, tol, max_iter, progress, sweeps, eliminate)
     candidate, bound, shift, estimate, iteration, total_sweeps, certifications, Q, more = state
     return finish_solution(
         "mpi",
@@ -1037,7 +1051,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         next_check = iteration + max(1, math.ceil(needed))
 
 
-def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
+def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps, eliminate=None):
     """Jacobi MPI with action elimination and adaptive evaluation depth (see
     :func:`gauss_seidel_mpi`)."""
     S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
@@ -1052,6 +1066,8 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
     rows = _slotted_rows(P.indptr, P.indices, S, A)  # the greedy rows, times gamma
     n = 1 if S < PARALLEL_MIN_STATES else threads()
     threshold = np.inf  # nothing to eliminate before the first step
+    if eliminate is None:
+        eliminate = S >= ELIMINATION_MIN_STATES
     tracked = False  # whether the last step kept q and best for the elimination test
     r_span = float(np.max(mdp.finite_r, initial=0.0) - _lowest_reward(mdp))
     # Rounding in q and best: a gap must exceed the elimination bound by this much.
@@ -1067,7 +1083,7 @@ def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps):
         # Track the values for the next elimination test only once its bound, predicted from
         # the last one, may come near the largest possible gap, span(r) + γ span(V).
         gaps = r_span + gamma * float(V.max() - V.min())
-        track = threshold < _TRACK_FACTOR * gaps
+        track = eliminate and threshold < _TRACK_FACTOR * gaps
         if iteration > 1 and not (tracked or track) and n_active == S * A:
             # Nothing to eliminate or keep: the lean all-pairs step.
             step = (P.indptr, P.indices, P.data, r, A, gamma, V, TV, policy, rows, True)

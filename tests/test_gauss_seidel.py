@@ -271,7 +271,7 @@ def test_jacobi_eliminates_only_suboptimal_actions_and_still_certifies(monkeypat
     seen = []
     real = gs._bellman_range
     monkeypatch.setattr(gs, "_bellman_range", lambda *a: seen.append(a[10]) or real(*a))
-    sol = gs._solve(mdp, TOL, 100_000, None, "jacobi")
+    sol = gs._solve(mdp, TOL, 100_000, None, "jacobi", eliminate=True)  # on below its size
     check(mdp, sol)
     assert sol.extras["certifications"] == 1  # a wrong elimination fails it and restores all
     active = seen[-1].reshape(mdp.num_states, mdp.num_actions)  # after the last step's test
@@ -290,9 +290,32 @@ def test_jacobi_elimination_with_tied_and_nearly_tied_actions():
     rows = (np.arange(S)[:, None] * A + np.arange(3 * A)[None, :] % A).ravel()
     r = np.concatenate([base.r, base.r, base.r - 1e-10], axis=1)
     mdp = TabularMDP(P=base.P[rows], r=r, gamma=base.gamma)
-    sol = _solve(mdp, TOL, 100_000, None, "jacobi")
+    sol = _solve(mdp, TOL, 100_000, None, "jacobi", eliminate=True)
     check(mdp, sol)
     assert sol.extras["certifications"] == 1  # no optimal action was lost on the way
+
+
+def test_elimination_runs_from_its_size_on_and_the_answers_agree(monkeypatch):
+    """Below ELIMINATION_MIN_STATES states every Bellman step after the first is the lean
+    all-pairs one and nothing is eliminated; from it on (here by lowering the bound) pairs are
+    dropped. Both answers are certified and agree with the oracle."""
+    import exactrl._gauss_seidel as gs
+
+    mdp = random_sparse(S=1500, A=4, k=3, gamma=0.99, seed=8)
+    steps = []
+    real = gs._bellman_range
+    monkeypatch.setattr(gs, "_bellman_range", lambda *a: steps.append(1) or real(*a))
+    assert mdp.num_states < gs.ELIMINATION_MIN_STATES
+    plain = gauss_seidel_mpi(mdp, tol=TOL)
+    assert plain.extras["sweep"] == "jacobi" and plain.extras["eliminated"] == 0
+    assert len(steps) == 1  # the first step only (constant V); the others were lean
+    monkeypatch.setattr(gs, "ELIMINATION_MIN_STATES", mdp.num_states)
+    pruned = gauss_seidel_mpi(mdp, tol=TOL)
+    assert pruned.extras["eliminated"] > 0 and len(steps) > 2
+    for sol in (plain, pruned):
+        check(mdp, sol)
+    bound = plain.certificate["error_bound"] + pruned.certificate["error_bound"]
+    assert np.max(np.abs(plain.V - pruned.V)) <= bound + ROUNDING
 
 
 def test_slotted_rows_are_copied_only_where_the_greedy_action_changed():
@@ -431,6 +454,7 @@ def test_threads_give_the_same_answer_bit_for_bit(monkeypatch):
     import exactrl._gauss_seidel as gs
 
     mdp = random_sparse(S=gs.PARALLEL_MIN_STATES + 1, A=3, k=3, gamma=0.99, seed=11)
+    monkeypatch.setattr(gs, "ELIMINATION_MIN_STATES", mdp.num_states)  # its kernel in threads
     solutions = []
     for n in ("1", "2", "3"):
         monkeypatch.setenv("EXACTRL_NUM_THREADS", n)

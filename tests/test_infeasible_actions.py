@@ -89,13 +89,15 @@ def quantecon_sa_product(zero_row: bool) -> TabularMDP:
 
 
 def solve_all(mdp: TabularMDP):
-    """vi, pi, mpi (numpy and the numba kernel, both sweep kinds) at SOLVER_TOL."""
+    """vi, pi, mpi (numpy and the numba kernel, both sweep kinds, Jacobi with and without action
+    elimination) at SOLVER_TOL."""
     yield dp.value_iteration(mdp, tol=SOLVER_TOL)
     yield dp.policy_iteration(mdp, tol=SOLVER_TOL)
     yield dp.modified_policy_iteration(mdp, tol=SOLVER_TOL, backend="numpy")
     yield gauss_seidel_mpi(mdp, tol=SOLVER_TOL)
     for method in ("gauss-seidel", "jacobi"):
         yield gauss_seidel_solve(mdp, SOLVER_TOL, 100_000, None, method)
+    yield gauss_seidel_solve(mdp, SOLVER_TOL, 100_000, None, "jacobi", eliminate=True)
 
 
 def test_quantecon_puterman_example_gives_their_answer():
