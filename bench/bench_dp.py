@@ -58,9 +58,12 @@ _MDP = None  # the problem of the current child process (inherited by fork)
 
 #: A solve faster than this many seconds is repeated (REPEATS runs in all, in the same child) and
 #: its best time reported, as ``timeit`` does: on a shared machine the noise only adds time, and
-#: a first run in a fresh process also pays for faulting in the memory it allocates.
+#: a first run in a fresh process also pays for faulting in the memory it allocates. Five runs,
+#: ``timeit``'s default: with three, a 10^4-state solve (6-7 ms) often had not reached its
+#: steady time by the third run in a fresh child (runs measured here: 11, 7.3, 6.1, 5.9, 6.0 ms;
+#: QuantEcon's 21.7, 14.5, 13.5, 14.3, 13.6 ms).
 REPEAT_BELOW = 1.0
-REPEATS = 3
+REPEATS = 5
 
 
 def _timed(call):
