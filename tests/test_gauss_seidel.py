@@ -454,7 +454,7 @@ def test_threads_give_the_same_answer_bit_for_bit(monkeypatch):
     import exactrl._gauss_seidel as gs
 
     mdp = random_sparse(S=gs.PARALLEL_MIN_STATES + 1, A=3, k=3, gamma=0.99, seed=11)
-    monkeypatch.setattr(gs, "ELIMINATION_MIN_STATES", mdp.num_states)  # its kernel in threads
+    monkeypatch.setattr(gs, "ELIMINATION_MIN_STATES", mdp.num_states)  # its steps in threads too
     solutions = []
     for n in ("1", "2", "3"):
         monkeypatch.setenv("EXACTRL_NUM_THREADS", n)
