@@ -10,9 +10,10 @@ The LP routes (``bench_lp.py``: direct HiGHS and CVXPY + Clarabel, mazes and ran
 
 Every solver runs in a forked child process with a wall-clock cap (a solver past its cap is
 reported as ``> cap``); only the solve is timed, never the construction of the peer's model. A
-solve under :data:`REPEAT_BELOW` seconds runs :data:`REPEATS` times in its child, every library's
-alike: the best time is reported, the first in brackets, and a speed-up compares best with best
-only where both solvers were repeated (first with first otherwise).
+solve under :data:`REPEAT_BELOW` seconds runs at least :data:`REPEATS` times, and for at least
+:data:`REPEAT_SECONDS` seconds in all, in its child, every library's alike: the best time is
+reported, the first in brackets, and a speed-up compares best with best only where both solvers
+were repeated (first with first otherwise).
 Every returned V is checked in the parent against a reference V* (the Gauss-Seidel solver at a
 certified 1e-10) and by the Jacobi certificate :func:`exactrl.dp.certify`:
 ``certified = ||TV - V||/(1-γ)``, ``measured = max|V - V_ref|``.
@@ -56,25 +57,30 @@ _MDP = None  # the problem of the current child process (inherited by fork)
 # ------------------------------------------------------------------------------------------
 
 
-#: A solve faster than this many seconds is repeated (REPEATS runs in all, in the same child) and
-#: its best time reported, as ``timeit`` does: on a shared machine the noise only adds time, and
-#: a first run in a fresh process also pays for faulting in the memory it allocates. Five runs,
-#: ``timeit``'s default: with three, a 10^4-state solve (6-7 ms) often had not reached its
-#: steady time by the third run in a fresh child (runs measured here: 11, 7.3, 6.1, 5.9, 6.0 ms;
-#: QuantEcon's 21.7, 14.5, 13.5, 14.3, 13.6 ms).
+#: A solve faster than this many seconds is repeated (at least REPEATS runs and REPEAT_SECONDS
+#: seconds in all, in the same child) and its best time reported, as ``timeit`` does: on a shared
+#: machine the noise only adds time, and a first run in a fresh process also pays for faulting in
+#: the memory it allocates. Five runs at least, ``timeit``'s default: with three, a 10^4-state
+#: solve (6-7 ms) often had not reached its steady time by the third run in a fresh child (runs
+#: measured here: 11, 7.3, 6.1, 5.9, 6.0 ms; QuantEcon's 21.7, 14.5, 13.5, 14.3, 13.6 ms). Half a
+#: second at least, so that a few milliseconds of another process on the shared machine cannot
+#: slow every run of a short solve: in one run five 10^4-state solves all took 11 ms or more,
+#: against 6-7 ms in the run before.
 REPEAT_BELOW = 1.0
 REPEATS = 5
+REPEAT_SECONDS = 0.5
 
 
 def _timed(call):
-    """``(result, times)``: ``call()``'s result and the seconds of its runs, :data:`REPEATS`
-    of them when the first is faster than :data:`REPEAT_BELOW` seconds, else the one."""
+    """``(result, times)``: ``call()``'s result and the seconds of its runs: when the first is
+    faster than :data:`REPEAT_BELOW` seconds, at least :data:`REPEATS` of them and
+    :data:`REPEAT_SECONDS` in all, else the one."""
     times = []
     while True:
         t = time.perf_counter()
         result = call()
         times.append(time.perf_counter() - t)
-        if times[0] >= REPEAT_BELOW or len(times) == REPEATS:
+        if times[0] >= REPEAT_BELOW or (len(times) >= REPEATS and sum(times) >= REPEAT_SECONDS):
             return result, times
 
 
@@ -437,7 +443,8 @@ def main(argv: list[str] | None = None) -> int:
         "MPI on the largest maze); `skipped`: the solver hit the cap on a smaller problem of the "
         "same kind and γ. Times exclude building each library's model. LP only where S·A ≤ 4·10^4.",
         f"- Each solver runs in its own forked process; one whose first solve took under "
-        f"{REPEAT_BELOW:g} s is run {REPEATS} times there (every library alike): the time shown "
+        f"{REPEAT_BELOW:g} s is run at least {REPEATS} times and for at least {REPEAT_SECONDS:g} s "
+        "there (every library alike): the time shown "
         "is the best, [the first run's] in brackets. A speed-up is best over best where both "
         "solvers were repeated, first run over first run otherwise.",
         "- Speedup `> Nx`: QuantEcon MPI hit its cap, so the ratio is at least cap / time.",
