@@ -1051,7 +1051,7 @@ def _gauss_seidel_loop(mdp, tol, max_iter, progress, order, policy_sweeps):
         next_check = iteration + max(1, math.ceil(needed))
 
 
-def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps, eliminate=None):
+def _jacobi_loop(mdp, tol, max_iter, progress, policy_sweeps, eliminate):
     """Jacobi MPI with action elimination and adaptive evaluation depth (see
     :func:`gauss_seidel_mpi`)."""
     S, A, gamma = mdp.num_states, mdp.num_actions, mdp.gamma
